@@ -1,0 +1,307 @@
+"""The `shapegen` command line (CONTRACT.md). Thin: parses, calls the library, prints.
+
+Exit status: 0 success; 1 the job ran but something failed or a check found a problem;
+2 bad usage or bad input. Every failure prints a one-line cause.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import InputError, NotAvailableError, ShapegenError
+
+
+def _run(fn):
+    """Turn library errors into the contract's exit codes with a one-line cause."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            code = fn(*args, **kwargs)
+        except InputError as e:
+            click.echo(f"shapegen: error: {e}", err=True)
+            sys.exit(2)
+        except ShapegenError as e:
+            click.echo(f"shapegen: failed: {e}", err=True)
+            sys.exit(1)
+        except KeyboardInterrupt:
+            click.echo("shapegen: interrupted; finished shards are kept, rerun to resume",
+                       err=True)
+            sys.exit(130)
+        sys.exit(int(code or 0))
+
+    return wrapper
+
+
+def _not_yet(what: str) -> None:
+    raise NotAvailableError(f"{what} is not available in this version of shapegen yet")
+
+
+def _print_json(obj) -> None:
+    click.echo(json.dumps(obj, indent=None, sort_keys=True, default=float))
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="shapegen")
+@click.option("-v", "--verbose", count=True, help="More log output (-vv for debug).")
+def main(verbose: int) -> None:
+    """Build training and test data for single-image 3D shape reconstruction (SDFNet).
+
+    Meshes in (ShapeNetCore.v2, ABC, or a folder), sharded HDF5 datasets out: watertight
+    meshes, near-surface signed distances, and Cycles renders (RGB, depth, normals,
+    silhouettes) under the Basic and LRBg conditions; then train and evaluate SDFNet on them.
+    """
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    logging.captureWarnings(True)
+
+
+# --------------------------------------------------------------------------- build / render
+@main.command()
+@click.argument("root", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="Dataset folder to write (created; reruns resume).")
+@click.option("--source", type=click.Choice(["shapenet", "abc", "folder"]), default="shapenet",
+              show_default=True, help="Layout of ROOT.")
+@click.option("--split", "split", default=None,
+              help="Split file (JSON) or preset name; default: the source's preset.")
+@click.option("--subset", type=click.Choice(["train", "val", "test", "all"]), default="all",
+              show_default=True, help="Which subset of the split to build.")
+@click.option("--scene", "scenes", multiple=True,
+              help="Scene preset name (basic, lrbg) or TOML file; repeatable. "
+                   "Default: basic and lrbg.")
+@click.option("--dof", type=click.Choice(["2", "3"]), default="3", show_default=True,
+              help="2: azimuth/elevation views; 3: a random object rotation first.")
+@click.option("--views", type=int, default=25, show_default=True, help="Views per object.")
+@click.option("--resolution", type=int, default=256, show_default=True, help="Image size (px).")
+@click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
+@click.option("--backgrounds", type=click.Path(path_type=Path), default=None,
+              help="Folder of background photos (SUN397-style); default: the bundled ones.")
+@click.option("--sdf-points", type=int, default=100_000, show_default=True)
+@click.option("--surface-points", type=int, default=100_000, show_default=True)
+@click.option("--iou-points", type=int, default=100_000, show_default=True)
+@click.option("--grid-resolution", type=int, default=256, show_default=True,
+              help="Marching-cubes resolution of the watertight surface.")
+@click.option("--shard-size", type=int, default=128, show_default=True,
+              help="Objects per shard.")
+@click.option("--workers", type=int, default=0, help="Worker processes (0: one per core).")
+@click.option("--executor", type=click.Choice(["local", "ray", "slurm"]), default="local",
+              show_default=True)
+@click.option("--limit", type=int, default=None, help="Build at most N objects.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--stages", default="geometry,render", show_default=True,
+              help="Comma-separated stages to run: geometry, render.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto",
+              show_default=True, help="Render device.")
+@click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
+@click.option("--merge-only", is_flag=True, help="Only merge finished shards into index.json.")
+@_run
+def build(root, out, **opts):
+    """Build a dataset from the meshes under ROOT into OUT (geometry, renders, shards).
+
+    Sources -> split -> geometry (watertight mesh, SDF, surface and IoU points) -> render
+    (one set per scene) -> HDF5 shards -> index.json. Failures go to OUT/failures.jsonl and
+    the build goes on; a rerun resumes and skips what is done.
+    """
+    from .pipeline import build_dataset
+    return build_dataset(root, out, **opts)
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--scene", required=True, help="Scene preset name or TOML file.")
+@click.option("--name", default=None, help="Name of the new render set (default: the scene's).")
+@click.option("--subset", type=click.Choice(["train", "val", "test", "all"]), default="all",
+              show_default=True)
+@click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
+@click.option("--backgrounds", type=click.Path(path_type=Path), default=None)
+@click.option("--workers", type=int, default=0)
+@click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto")
+@click.option("--executor", type=click.Choice(["local", "ray", "slurm"]), default="local")
+@click.option("--ray-address", default=None)
+@_run
+def render(out, **opts):
+    """(Re)render an existing dataset with a scene, reusing its geometry and poses."""
+    from .pipeline import render_dataset
+    return render_dataset(out, **opts)
+
+
+# --------------------------------------------------------------------------- checks
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--pixels", type=int, default=2000, show_default=True,
+              help="Depth pixels per view back-projected onto the mesh.")
+@_run
+def verify(out, pixels):
+    """Check a dataset: checksums, schema, shapes, NaNs, mask vs depth, depth vs mesh."""
+    from .shards.verify import verify_dataset
+    problems = verify_dataset(out, pixels=pixels)
+    for p in problems:
+        click.echo(p)
+    if problems:
+        click.echo(f"verify: {len(problems)} problem(s) in {out}", err=True)
+        return 1
+    click.echo(f"verify: {out} is consistent")
+    return 0
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--uid", default=None, help="Show one object.")
+@click.option("--preview", type=click.Path(path_type=Path), default=None,
+              help="Write a contact sheet PNG (RGB, depth, normals, mask).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@_run
+def inspect(out, uid, preview, as_json):
+    """Counts per split and category, sizes and failures of a dataset."""
+    from .shards.inspect import inspect_dataset
+    return inspect_dataset(out, uid=uid, preview=preview, as_json=as_json, echo=click.echo)
+
+
+@main.command()
+@click.argument("root", type=click.Path(path_type=Path))
+@click.option("--source", type=click.Choice(["shapenet", "abc"]), required=True)
+@click.option("--preset", type=click.Choice(["shapenet-13-42", "abc-30k"]), required=True)
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Split file.")
+@_run
+def split(root, source, preset, out):
+    """Write a split file (the original project's JSON form) for the models under ROOT."""
+    from .sources import discover
+    from .splits import make_split, write_split
+    records = discover(root, source)
+    s = make_split(records, preset)
+    write_split(s, out)
+    counts = {k: sum(len(v) for v in s[k].values()) for k in s}
+    click.echo(f"split: {len(records)} models -> train {counts['train']}, val {counts['val']}, "
+               f"test {counts['test']}; wrote {out}")
+
+
+# --------------------------------------------------------------------------- evaluation
+@main.command()
+@click.argument("pred_mesh", type=click.Path(path_type=Path))
+@click.argument("gt_mesh", type=click.Path(path_type=Path))
+@click.option("--pred-points", type=int, default=300_000, show_default=True)
+@click.option("--gt-points", type=int, default=100_000, show_default=True)
+@click.option("--thresholds", default=None,
+              help="F-score thresholds in %% of the unit side, comma-separated.")
+@click.option("--convention", type=click.Choice(["paper", "occnet"]), default="paper",
+              show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@_run
+def metrics(pred_mesh, gt_mesh, as_json, **opts):
+    """Chamfer distance, normal consistency, F-scores and IoU of PRED_MESH against GT_MESH."""
+    from .eval.cli import metrics_command
+    return metrics_command(pred_mesh, gt_mesh, as_json=as_json, echo=click.echo, **opts)
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--samples", default="10000,100000", show_default=True,
+              help="Point counts N, comma-separated.")
+@click.option("--plot", type=click.Path(path_type=Path), default=None)
+@click.option("--limit", type=int, default=None, help="At most N objects.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+@_run
+def floor(out, as_json, **opts):
+    """The sampling floor: each surface scored against a second sampling of itself."""
+    from .eval.cli import floor_command
+    return floor_command(out, as_json=as_json, echo=click.echo, **opts)
+
+
+# --------------------------------------------------------------------------- trainer
+@main.group()
+def train() -> None:
+    """Train the bundled models (2.5D estimator, SDFNet) on a dataset's shards."""
+
+
+_common_train = [
+    click.argument("out", type=click.Path(path_type=Path)),
+    click.option("--renders", required=True, help="Render set to train on (e.g. lrbg)."),
+    click.option("--out", "run_dir", required=True, type=click.Path(path_type=Path),
+                 help="Run directory (checkpoint.pt, log.jsonl); resumes if present."),
+    click.option("--subset", default="train", show_default=True),
+    click.option("--steps", type=int, default=1000, show_default=True),
+    click.option("--batch-size", type=int, default=8, show_default=True),
+    click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+                 show_default=True),
+    click.option("--workers", type=int, default=0, show_default=True,
+                 help="DataLoader worker processes."),
+    click.option("--seed", type=int, default=0, show_default=True),
+]
+
+
+def _with(options):
+    def deco(fn):
+        for opt in reversed(options):
+            fn = opt(fn)
+        return fn
+    return deco
+
+
+@train.command("estimator")
+@_with(_common_train)
+@_run
+def train_estimator(out, **opts):
+    """Train the 2.5D sketch estimator (RGB -> depth and normals, MSE)."""
+    from .sdfnet.cli import train_estimator_command
+    return train_estimator_command(out, echo=click.echo, **opts)
+
+
+@train.command("sdfnet")
+@_with(_common_train)
+@click.option("--input", "input_kind", type=click.Choice(["img", "est", "gt"]), default="img",
+              show_default=True)
+@click.option("--coords", type=click.Choice(["oc", "2dof", "3dof"]), default="3dof",
+              show_default=True)
+@click.option("--rep", type=click.Choice(["sdf", "occ"]), default="sdf", show_default=True)
+@click.option("--estimator", type=click.Path(path_type=Path), default=None,
+              help="Run directory of a trained estimator (for --input est).")
+@_run
+def train_sdfnet(out, **opts):
+    """Train SDFNet (or the OccNet VC baseline with --rep occ)."""
+    from .sdfnet.cli import train_sdfnet_command
+    return train_sdfnet_command(out, echo=click.echo, **opts)
+
+
+@main.command("eval")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--checkpoint", required=True, type=click.Path(path_type=Path),
+              help="Run directory (or checkpoint.pt) of a trained SDFNet.")
+@click.option("--renders", default=None, help="Render set to test on (default: the run's).")
+@click.option("--subset", default="test", show_default=True)
+@click.option("--resolution", type=int, default=128, show_default=True)
+@click.option("--limit", type=int, default=None)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
+@click.option("--write-meshes", type=click.Path(path_type=Path), default=None,
+              help="Folder for predicted meshes and side-by-side PNGs.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True)
+@_run
+def eval_(out, as_json, **opts):
+    """Reconstruct each test object from one view and score it against its ground truth."""
+    from .sdfnet.cli import eval_command
+    return eval_command(out, as_json=as_json, echo=click.echo, **opts)
+
+
+# --------------------------------------------------------------------------- demo
+@main.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("demo_out"),
+              show_default=True)
+@_run
+def demo(out):
+    """Run the pipeline on the bundled sample meshes and photos."""
+    from .pipeline.demo import run_demo
+    return run_demo(out, echo=click.echo)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

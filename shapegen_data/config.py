@@ -1,0 +1,354 @@
+"""Frozen configuration with the paper's defaults; TOML in, stable hash out.
+
+Every stage reads one of these dataclasses. A stage's hash (`stable_hash`) covers exactly the
+fields that change its output: fields marked ``hash=False`` (names, worker counts, devices) are
+left out, so renaming a scene or adding workers never invalidates a finished shard.
+
+Defaults come from the paper (camera 2.2 units from the origin, 50 mm lens, 32 mm sensor,
+256 px, 25 views, elevation [-50, 50], azimuth [0, 360]) and from the original project's
+``shapenet_rendering_parameters.json`` (light, material and Cycles values).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+#: Bumped when a stage's code changes its output for the same configuration; part of the
+#: keys that make builds incremental (issue: "keyed by source sha256, config hash, code version").
+CODE_VERSIONS = {"geometry": 1, "render": 1}
+
+
+def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
+       choices: tuple | None = None, hash: bool = True, doc: str = "") -> Any:
+    """A dataclass field with validation metadata (range or choices) and a hash flag."""
+    meta = {"lo": lo, "hi": hi, "choices": choices, "hash": hash, "doc": doc}
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("use tuples for defaults")
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- camera and poses
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole camera looking at the origin (paper, supplement: 'Camera Parameters')."""
+
+    distance: float = _f(2.2, lo=0.5, hi=100.0, doc="camera distance from the origin (units)")
+    focal_length_mm: float = _f(50.0, lo=1.0, hi=1000.0, doc="lens focal length (mm)")
+    sensor_mm: float = _f(32.0, lo=1.0, hi=200.0, doc="sensor width (mm), square images")
+    resolution: int = _f(256, lo=8, hi=8192, doc="image width = height (pixels)")
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Viewer-centred poses: 2-DOF (azimuth, elevation) or 3-DOF (object rotation first)."""
+
+    dof: int = _f(3, choices=(2, 3), doc="2: views only; 3: a random object rotation first")
+    views: int = _f(25, lo=1, hi=10000, doc="views per object")
+    elevation_range: tuple[float, float] = _f((-50.0, 50.0), lo=-90.0, hi=90.0)
+    azimuth_range: tuple[float, float] = _f((0.0, 360.0), lo=-360.0, hi=720.0)
+    rotation: str = _f("uniform", choices=("uniform", "original"),
+                       doc="3-DOF object rotation: uniform over SO(3), or the original's "
+                           "azimuth [0,360) about +y then elevation [-90,90] about +x")
+
+
+# --------------------------------------------------------------------------- geometry
+@dataclass(frozen=True)
+class GeometryConfig:
+    """Watertight surface and the samples taken from it (issue 3)."""
+
+    watertight: str = _f("udf", choices=("udf", "alpha_wrap", "none"),
+                         doc="udf: offset surface of the unsigned distance; alpha_wrap: "
+                             "pymeshlab's alpha wrap; none: use the mesh as is (must be closed)")
+    offset: float = _f(0.003, lo=0.0005, hi=0.05, doc="offset of the watertight surface")
+    grid_resolution: int = _f(256, lo=32, hi=1024, doc="marching-cubes cells along the box")
+    face_budget: int = _f(100_000, lo=1000, hi=10_000_000, doc="simplify above this many faces")
+    sdf_points: int = _f(100_000, lo=1, hi=100_000_000)
+    sdf_layout: str = _f("paper", choices=("paper", "sdfnet-code"),
+                         doc="paper: 50% |sdf|<0.03, 30% <0.1, 20% uniform; sdfnet-code: the "
+                             "original code's 256^3 grid bins")
+    surface_points: int = _f(100_000, lo=1, hi=100_000_000)
+    iou_points: int = _f(100_000, lo=1, hi=100_000_000)
+
+
+# --------------------------------------------------------------------------- scenes
+@dataclass(frozen=True)
+class MaterialConfig:
+    """How surfaces look. 'lambertian' replaces every material; 'original' keeps the model's."""
+
+    mode: str = _f("original", choices=("lambertian", "original"))
+    color: tuple[float, float, float] = _f((0.8, 0.8, 0.8), lo=0.0, hi=1.0,
+                                           doc="base colour of the lambertian material")
+    specular_ior_level_range: tuple[float, float] = _f((0.5, 0.5), lo=0.0, hi=1.0,
+                                                       doc="Principled 'Specular IOR Level', "
+                                                           "drawn per object")
+    roughness_range: tuple[float, float] = _f((0.5, 0.5), lo=0.0, hi=1.0,
+                                              doc="Principled roughness, drawn per object")
+
+
+@dataclass(frozen=True)
+class LightConfig:
+    """Lights, placed in the camera rig frame (z up, camera at (0, -distance, 0) looking along
+    +y); the rig turns with each view, so lights keep their place relative to the camera, as in
+    the original, which turned the object in front of a fixed camera and lights.
+
+    Per view one light type is drawn from ``types``; only that light is on for the view.
+    """
+
+    types: tuple[str, ...] = _f(("AREA",), choices=("AREA", "POINT"))
+    area_location: tuple[float, float, float] = _f((0.0, 0.0, 5.0), lo=-100.0, hi=100.0)
+    area_size: float = _f(10.0, lo=0.01, hi=100.0)
+    area_strength_range: tuple[float, float] = _f((400.0, 400.0), lo=0.0, hi=1e6,
+                                                  doc="watts, drawn per view")
+    point_locations: tuple[tuple[float, float, float], ...] = _f(
+        ((2.5, 2.5, 3.0), (-2.5, 2.5, 3.0), (2.5, -2.5, 3.0), (-2.5, -2.5, 3.0)),
+        lo=-100.0, hi=100.0, doc="one corner is drawn per view")
+    point_jitter: float = _f(0.5, lo=0.0, hi=10.0, doc="uniform jitter of the point light")
+    point_strength_range: tuple[float, float] = _f((150.0, 300.0), lo=0.0, hi=1e6)
+    point_size_range: tuple[float, float] = _f((0.05, 0.1), lo=0.0, hi=10.0,
+                                               doc="soft-shadow radius of the point light")
+    temperature_range: tuple[float, float] = _f((6000.0, 6000.0), lo=1000.0, hi=20000.0,
+                                                doc="colour temperature (K), drawn per view")
+
+
+@dataclass(frozen=True)
+class BackgroundConfig:
+    """What lies behind the object: a flat colour, or random crops of photos (SUN-style)."""
+
+    mode: str = _f("color", choices=("color", "photos"))
+    color: tuple[float, float, float] = _f((1.0, 1.0, 1.0), lo=0.0, hi=1.0)
+    directory: str = _f("", doc="folder of photos; empty: --backgrounds, else the bundled ones")
+    min_crop: float = _f(0.5, lo=0.05, hi=1.0, doc="smallest crop side, as a share of the "
+                                                   "photo's shorter side")
+
+
+@dataclass(frozen=True)
+class CyclesConfig:
+    """Cycles settings (original: 25 samples, 2 bounces, denoising on, transparent film)."""
+
+    samples: int = _f(25, lo=1, hi=100_000)
+    max_bounces: int = _f(2, lo=0, hi=1024)
+    diffuse_bounces: int = _f(2, lo=0, hi=1024)
+    glossy_bounces: int = _f(2, lo=0, hi=1024)
+    transmission_bounces: int = _f(2, lo=0, hi=1024)
+    transparent_max_bounces: int = _f(2, lo=0, hi=1024)
+    denoise: bool = _f(True)
+    denoiser_quality: str = _f("FAST", choices=("HIGH", "BALANCED", "FAST"),
+                               doc="OIDN quality; FAST costs a fraction of HIGH on the CPU")
+    denoise_prefilter: str = _f("FAST", choices=("NONE", "FAST", "ACCURATE"))
+    adaptive_threshold: float = _f(0.0, lo=0.0, hi=1.0, doc="0 turns adaptive sampling off")
+    pixel_filter_width: float = _f(1.5, lo=0.01, hi=10.0)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """A render condition (Basic, LRBg, or a user's own), as in ``blender_scenes/*.toml``."""
+
+    name: str = _f("custom", hash=False)
+    description: str = _f("", hash=False)
+    material: MaterialConfig = field(default_factory=MaterialConfig, metadata={"hash": True})
+    lights: LightConfig = field(default_factory=LightConfig, metadata={"hash": True})
+    background: BackgroundConfig = field(default_factory=BackgroundConfig,
+                                         metadata={"hash": True})
+    cycles: CyclesConfig = field(default_factory=CyclesConfig, metadata={"hash": True})
+    albedo: bool = _f(False, doc="also write the albedo (diffuse colour) pass")
+
+
+# --------------------------------------------------------------------------- the whole build
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything `shapegen build` needs beside the source tree."""
+
+    seed: int = _f(0, lo=0, hi=2**63 - 1)
+    geometry: GeometryConfig = field(default_factory=GeometryConfig, metadata={"hash": True})
+    camera: CameraConfig = field(default_factory=CameraConfig, metadata={"hash": True})
+    poses: PoseConfig = field(default_factory=PoseConfig, metadata={"hash": True})
+    shard_size: int = _f(128, lo=1, hi=1_000_000, hash=False)
+    workers: int = _f(0, lo=0, hi=4096, hash=False, doc="0: one per core")
+    device: str = _f("auto", choices=("auto", "cpu", "gpu"), hash=False)
+
+
+# --------------------------------------------------------------------------- hashing
+def to_dict(obj: Any) -> Any:
+    """Plain JSON-able form of a config dataclass (tuples become lists)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def _hash_view(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _hash_view(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if f.metadata.get("hash", True)}
+    if isinstance(obj, (tuple, list)):
+        return [_hash_view(v) for v in obj]
+    if isinstance(obj, float) and obj.is_integer():
+        return int(obj)  # 2.2 vs 2.20 vs 400 vs 400.0 hash the same
+    return obj
+
+
+def stable_hash(*parts: Any) -> str:
+    """A 16-hex-digit hash of config dataclasses and plain values, stable across machines.
+
+    Fields marked ``hash=False`` are left out, so the hash changes exactly when a value that
+    affects the output changes.
+    """
+    blob = json.dumps([_hash_view(p) for p in parts], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def geometry_key(cfg: BuildConfig) -> str:
+    """Hash of what the geometry stage's output depends on (besides the source bytes)."""
+    return stable_hash("geometry", CODE_VERSIONS["geometry"], cfg.seed, cfg.geometry)
+
+
+def render_key(cfg: BuildConfig, scene: SceneConfig) -> str:
+    """Hash of what a render set depends on (besides the source bytes and backgrounds)."""
+    return stable_hash("render", CODE_VERSIONS["render"], cfg.seed, cfg.camera, cfg.poses,
+                       scene)
+
+
+# --------------------------------------------------------------------------- validation
+def _check_value(where: str, key: str, value: Any, tp: Any, meta: dict) -> Any:
+    """Coerce ``value`` to the field type ``tp`` and check range/choices; ConfigError if not."""
+
+    def bad(why: str) -> ConfigError:
+        return ConfigError(f"{where}: key '{key}' = {value!r}: {why}")
+
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise bad("expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = [_check_value(where, key, v, args[0], meta) for v in value]
+            if not items:
+                raise bad("expected a non-empty list")
+            return tuple(items)
+        if len(value) != len(args):
+            raise bad(f"expected a list of {len(args)} values")
+        items = tuple(_check_value(where, key, v, a, meta) for v, a in zip(value, args))
+        if len(items) == 2 and all(isinstance(i, (int, float)) for i in items) \
+                and key.endswith("_range") and items[0] > items[1]:
+            raise bad("a range's low end is above its high end")
+        return items
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise bad("expected true or false")
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad("expected a whole number")
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad("expected a number")
+        value = float(value)
+    elif tp is str:
+        if not isinstance(value, str):
+            raise bad("expected a string")
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        raise bad(f"expected one of {', '.join(map(str, choices))}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if value != value or (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise bad(f"out of range [{lo}, {hi}]")
+    return value
+
+
+def from_dict(cls: type, data: dict, where: str, prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from a dict, validating every key; unknown keys are errors."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: '{prefix.rstrip('.') or 'top level'}' must be a table")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{prefix}{unknown[0]}' "
+                          f"(known: {', '.join(sorted(fields))})")
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = from_dict(tp, value, where, f"{prefix}{name}.")
+        else:
+            kwargs[name] = _check_value(where, prefix + name, value, tp,
+                                        dict(fields[name].metadata))
+    return cls(**kwargs)
+
+
+def replace(obj: Any, **changes: Any) -> Any:
+    """dataclasses.replace with nested 'a.b' keys: replace(cfg, **{'geometry.offset': 0.01})."""
+    direct: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for k, v in changes.items():
+        head, _, rest = k.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = v
+        else:
+            direct[head] = v
+    for head, sub in nested.items():
+        direct[head] = replace(getattr(obj, head), **sub)
+    return dataclasses.replace(obj, **direct)
+
+
+# --------------------------------------------------------------------------- scene presets
+def scenes_dir() -> Path:
+    """Folder of the shipped scene presets (``blender_scenes/`` of the checkout)."""
+    env = os.environ.get("SHAPEGEN_SCENES_DIR")
+    if env:
+        return Path(env)
+    repo = Path(__file__).resolve().parents[1] / "blender_scenes"
+    if repo.is_dir():
+        return repo
+    return Path(__file__).resolve().parent / "presets"  # wheel install: copied in at build
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in scenes_dir().glob("*.toml"))
+
+
+def load_scene(name_or_path: str | os.PathLike) -> SceneConfig:
+    """A scene from a preset name (``basic``, ``lrbg``) or a TOML file of the same form.
+
+    Raises ConfigError naming the file, key and value for anything that does not validate.
+    """
+    s = str(name_or_path)
+    path = Path(s)
+    if not (s.endswith(".toml") or os.sep in s or path.exists()):
+        path = scenes_dir() / f"{s}.toml"
+        if not path.is_file():
+            raise ConfigError(f"{s}: no such scene preset (presets: "
+                              f"{', '.join(preset_names())}; or give a path to a .toml file)")
+    if not path.is_file():
+        raise ConfigError(f"{path}: scene file not found")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read scene file: {e}") from e
+    data.setdefault("name", path.stem)
+    return from_dict(SceneConfig, data, str(path))
+
+
+def scene_to_toml(scene: SceneConfig) -> str:
+    import tomli_w
+    return tomli_w.dumps(to_dict(scene))
+
+
+__all__ = [
+    "CODE_VERSIONS", "CameraConfig", "PoseConfig", "GeometryConfig", "MaterialConfig",
+    "LightConfig", "BackgroundConfig", "CyclesConfig", "SceneConfig", "BuildConfig",
+    "stable_hash", "geometry_key", "render_key", "to_dict", "from_dict", "replace",
+    "load_scene", "scene_to_toml", "scenes_dir", "preset_names",
+]
+

@@ -1,0 +1,1 @@
+"""Metrics (CD, NC, F-score, IoU) and the sampling-floor analysis (numpy only)."""

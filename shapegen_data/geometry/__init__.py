@@ -1,0 +1,1 @@
+"""Normalize, watertight, SDF samples, surface and IoU points (numpy only)."""

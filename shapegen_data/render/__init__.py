@@ -1,0 +1,1 @@
+"""The only place that imports bpy: scene building and the persistent render worker."""

@@ -1,0 +1,1 @@
+"""The bundled SDFNet trainer: the only place that imports torch."""

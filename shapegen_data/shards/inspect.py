@@ -1,0 +1,5 @@
+from ..errors import NotAvailableError
+
+
+def inspect_dataset(out, **kw):
+    raise NotAvailableError("shapegen inspect is not available in this version of shapegen yet")

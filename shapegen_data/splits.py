@@ -1,0 +1,188 @@
+"""Split presets and split files.
+
+Presets:
+- ``shapenet-13-42``: the 13 seen synsets (the paper's training classes) are split into
+  train/val/test per synset, 70/10/20; the 42 unseen synsets go entirely to test.
+- ``abc-30k``: 30,000 models, 20,000 train, 2,500 val, 7,500 test (the paper's ABC split);
+  a smaller set is split in the same proportions; a larger one keeps the first 30,000.
+
+Assignment depends on the model ids alone: each id is ranked by a hash of the preset name and
+the id, and the ranks are cut by exact counts (largest remainder). The same ids give the same
+split on any machine, in any listing order.
+
+Split files use the original project's JSON form: ``{"train": {category: [ids]}, "val": ...,
+"test": ...}``; a subset may also be a flat list of ids.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections import defaultdict
+from pathlib import Path
+from typing import Iterable
+
+from .errors import InputError
+from .sources import Record
+
+log = logging.getLogger(__name__)
+
+SUBSETS = ("train", "val", "test")
+
+#: The 13 seen (training) and 42 unseen (test) ShapeNetCore.v2 synsets, as the original code
+#: lists them (reference/shapenet_classes.json).
+SHAPENET_SEEN_13 = (
+    "02691156", "02828884", "02933112", "02958343", "03001627", "03211117", "03636649",
+    "03691459", "04090263", "04256520", "04379243", "04401088", "04530566",
+)
+SHAPENET_UNSEEN_42 = (
+    "02747177", "02773838", "02801938", "02808440", "02818832", "02843684", "02871439",
+    "02876657", "02880940", "02924116", "02942699", "02946921", "02954340", "02992529",
+    "03046257", "03085013", "03207941", "03261776", "03325088", "03337140", "03467517",
+    "03513137", "03593526", "03624134", "03642806", "03710193", "03759954", "03761084",
+    "03790512", "03797390", "03928116", "03938244", "03948459", "03991062", "04004475",
+    "04074963", "04099429", "04225987", "04330267", "04460130", "04468005", "04554684",
+)
+SEEN_FRACTIONS = {"train": 0.7, "val": 0.1, "test": 0.2}
+ABC_COUNTS = {"train": 20_000, "val": 2_500, "test": 7_500}
+PRESETS = {"shapenet-13-42": "shapenet", "abc-30k": "abc"}
+DEFAULT_PRESET = {"shapenet": "shapenet-13-42", "abc": "abc-30k"}
+
+
+def _rank_key(preset: str, model_id: str) -> str:
+    return hashlib.sha256(f"{preset}\0{model_id}".encode()).hexdigest()
+
+
+def _counts(n: int, fractions: dict[str, float]) -> dict[str, int]:
+    """Exact counts summing to n, proportional to fractions (largest remainder)."""
+    raw = {k: n * f for k, f in fractions.items()}
+    out = {k: int(v) for k, v in raw.items()}
+    left = n - sum(out.values())
+    order = sorted(fractions, key=lambda k: (-(raw[k] - out[k]), SUBSETS.index(k)))
+    for k in order[:left]:
+        out[k] += 1
+    return out
+
+
+def _cut(ids: list[str], preset: str, counts: dict[str, int]) -> dict[str, list[str]]:
+    ranked = sorted(set(ids), key=lambda i: _rank_key(preset, i))
+    out, start = {}, 0
+    for subset in SUBSETS:
+        out[subset] = sorted(ranked[start:start + counts.get(subset, 0)])
+        start += counts.get(subset, 0)
+    return out
+
+
+def make_split(records: Iterable[Record], preset: str) -> dict[str, dict[str, list[str]]]:
+    """The split file (original JSON form) that ``preset`` gives for these records."""
+    if preset not in PRESETS:
+        raise InputError(f"unknown split preset '{preset}' (presets: {', '.join(PRESETS)})")
+    by_cat: dict[str, list[str]] = defaultdict(list)
+    for r in records:
+        by_cat[r.category].append(r.model_id)
+    split: dict[str, dict[str, list[str]]] = {s: {} for s in SUBSETS}
+    if preset == "shapenet-13-42":
+        for cat, ids in by_cat.items():
+            if cat in SHAPENET_SEEN_13:
+                parts = _cut(ids, preset, _counts(len(set(ids)), SEEN_FRACTIONS))
+            else:
+                if cat not in SHAPENET_UNSEEN_42:
+                    log.warning("synset %s is in neither the 13 seen nor the 42 unseen "
+                                "classes; its models go to test", cat)
+                parts = {"train": [], "val": [], "test": sorted(set(ids))}
+            for s in SUBSETS:
+                if parts[s]:
+                    split[s][cat] = parts[s]
+    else:  # abc-30k
+        ids = [i for cat_ids in by_cat.values() for i in cat_ids]
+        n = min(len(set(ids)), sum(ABC_COUNTS.values()))
+        total = sum(ABC_COUNTS.values())
+        counts = (dict(ABC_COUNTS) if n == total
+                  else _counts(n, {k: v / total for k, v in ABC_COUNTS.items()}))
+        parts = _cut(ids, preset, counts)
+        for s in SUBSETS:
+            if parts[s]:
+                split[s]["abc"] = parts[s]
+    return split
+
+
+def write_split(split: dict, path: str | Path) -> None:
+    """Write a split file deterministically (sorted keys and ids)."""
+    path = Path(path)
+    canon = {s: {c: sorted(ids) for c, ids in sorted(split.get(s, {}).items())}
+             for s in SUBSETS}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(canon, indent=1, sort_keys=True) + "\n")
+    tmp.replace(path)
+
+
+def load_split(path: str | Path) -> dict[str, dict[str, list[str]] | list[str]]:
+    """Read a split file (ours or the original project's). InputError names the file."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise InputError(f"{path}: split file not found") from e
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: unreadable split file ({type(e).__name__}: {e})") from e
+    if not isinstance(data, dict) or not any(s in data for s in SUBSETS):
+        raise InputError(f"{path}: not a split file (expected keys train/val/test, each "
+                         f"{{category: [model ids]}} or a list of ids)")
+    for s, v in data.items():
+        ok = isinstance(v, list) or (isinstance(v, dict) and all(
+            isinstance(ids, list) for ids in v.values()))
+        if not ok:
+            raise InputError(f"{path}: subset '{s}' must be {{category: [ids]}} or [ids]")
+    return data
+
+
+def assign(records: Iterable[Record], split: dict, *, where: str = "split") -> dict[str, str]:
+    """uid -> subset for every record the split names; warns (with counts) about ids in the
+    split that are not on disk. Records the split does not name are left out."""
+    records = list(records)
+    by_key = {(r.category, r.model_id): r for r in records}
+    by_id: dict[str, list[Record]] = defaultdict(list)
+    for r in records:
+        by_id[r.model_id].append(r)
+    out: dict[str, str] = {}
+    missing = 0
+    for subset, entry in split.items():
+        pairs = ([(cat, i) for cat, ids in entry.items() for i in ids]
+                 if isinstance(entry, dict) else [(None, i) for i in entry])
+        for cat, mid in pairs:
+            hits = [by_key[(cat, mid)]] if (cat, mid) in by_key else (
+                by_id.get(mid, []) if cat is None else [])
+            if not hits:
+                missing += 1
+            for r in hits:
+                out.setdefault(r.uid, subset)
+    if missing:
+        log.warning("%s names %d model(s) that are not on disk; %d of %d on disk are in it",
+                    where, missing, len(out), len(records))
+    return out
+
+
+def resolve_split(records: list[Record], source: str, split: str | None) -> dict[str, str]:
+    """uid -> subset for a build: a split file, a preset name, or the source's preset
+    (a folder source puts everything in train)."""
+    if split is None:
+        if source == "folder":
+            return {r.uid: "train" for r in records}
+        return assign(records, make_split(records, DEFAULT_PRESET[source]),
+                      where=DEFAULT_PRESET[source])
+    if split in PRESETS:
+        return assign(records, make_split(records, split), where=split)
+    return assign(records, load_split(split), where=str(split))
+
+
+def select(records: list[Record], subsets: dict[str, str], subset: str) -> list[Record]:
+    """The records of ``subset`` ('train', 'val', 'test' or 'all')."""
+    if subset == "all":
+        return list(records)
+    return [r for r in records if subsets.get(r.uid) == subset]
+
+
+__all__ = ["SUBSETS", "PRESETS", "DEFAULT_PRESET", "SHAPENET_SEEN_13", "SHAPENET_UNSEEN_42",
+           "make_split", "write_split", "load_split", "assign", "resolve_split", "select"]
