@@ -1,0 +1,194 @@
+"""Training data from a shapegen dataset (geometry shards + one render set) as torch Datasets.
+
+Items are addressed by keys ``(object index, draw)``: every random choice of an item (its
+view, its SDF points) comes from ``numpy.random.default_rng((seed, stream, draw))``, so an
+item depends on its key alone, never on the worker that loads it or on what was loaded
+before. :class:`ViewStream` hands out the keys of training step ``s`` from the epochs of
+shuffled objects; that is what makes a resumed run continue exactly (CONTRACT: one random
+view per object per epoch).
+
+The reader (``shapegen_data.shards.open_dataset``) is opened lazily, once per process, so a
+dataset can be handed to DataLoader worker processes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from ..errors import InputError
+from .frames import frame_rotation, to_frame
+from .inputs import input_channels, rgb_input, sketch_input, sketch_target
+
+TRAIN_STREAM, VAL_STREAM, EVAL_STREAM = 0, 1, 2
+TASKS = ("sdfnet", "estimator")
+
+
+def open_reader(source: Any):
+    """A dataset reader from a path (``open_dataset``) or a reader object (returned as is)."""
+    if isinstance(source, (str, Path)):
+        from ..shards import open_dataset
+        return open_dataset(source)
+    return source
+
+
+def object_table(reader) -> dict[str, dict]:
+    """uid -> its index.json entry (category, split, renders, ...)."""
+    objects = getattr(reader, "objects", None)
+    if isinstance(objects, dict):
+        return objects
+    index = getattr(reader, "index", None)
+    if isinstance(index, dict) and "objects" in index:
+        return index["objects"]
+    root = getattr(reader, "root", None) or getattr(reader, "path", None)
+    if root is not None:
+        return json.loads((Path(root) / "index.json").read_text())["objects"]
+    return {uid: {} for uid in reader.uids}
+
+
+def select_uids(reader, subset: str, renders: str | None) -> list[str]:
+    """Sorted uids of ``subset`` (train/val/test/all) that have the render set ``renders``."""
+    table = object_table(reader)
+    out = []
+    for uid in reader.uids:
+        entry = table.get(uid, {})
+        if subset != "all" and entry.get("split", "train") != subset:
+            continue
+        if renders is not None and "renders" in entry and renders not in entry["renders"]:
+            continue
+        out.append(uid)
+    return sorted(out)
+
+
+def num_views(reader, uid: str, renders: str) -> int:
+    """How many views object ``uid`` has in the render set ``renders``."""
+    for name in ("num_views", "n_views", "views"):
+        fn = getattr(reader, name, None)
+        if callable(fn):
+            return int(fn(uid, renders))
+    cfg = getattr(reader, "config", None)
+    if cfg is None:
+        root = getattr(reader, "root", None) or getattr(reader, "path", None)
+        cfg = json.loads((Path(root) / "index.json").read_text()).get("config", {})
+    return int(cfg["poses"]["views"])
+
+
+class ViewStream(Sampler):
+    """Batches of keys ``(object index, draw)`` for training steps ``start .. end - 1``.
+
+    The stream concatenates epochs; epoch e is a permutation of the objects drawn from
+    (seed, e), and the item at stream position p has draw p. Step s holds positions
+    s * batch_size .. (s + 1) * batch_size - 1, so every batch is full even when there are
+    fewer objects than the batch size, and the batches of a step never depend on earlier ones.
+    """
+
+    def __init__(self, n_objects: int, batch_size: int, seed: int, start: int, end: int):
+        if n_objects <= 0:
+            raise InputError("no objects to train on")
+        self.n, self.b, self.seed, self.start, self.end = n_objects, batch_size, seed, start, end
+        self._perm_epoch, self._perm = -1, None
+
+    def object_at(self, position: int) -> int:
+        epoch, j = divmod(position, self.n)
+        if epoch != self._perm_epoch:
+            rng = np.random.default_rng((self.seed, 3, epoch))
+            self._perm, self._perm_epoch = rng.permutation(self.n), epoch
+        return int(self._perm[j])
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        for step in range(self.start, self.end):
+            yield [(self.object_at(p), p) for p in range(step * self.b, (step + 1) * self.b)]
+
+    def __len__(self) -> int:
+        return max(0, self.end - self.start)
+
+
+class ViewDataset(Dataset):
+    """One rendered view of an object and, for ``task="sdfnet"``, SDF samples around it.
+
+    ``dataset[(i, draw)]`` -> dict of numpy arrays (collated to tensors by DataLoader):
+    - ``inputs`` (C, S, S) float32: for input ``img`` and ``est`` the RGB image resized to
+      S = ``image_size`` and ImageNet-normalized; for ``gt`` depth + normals
+      (:func:`~shapegen_data.sdfnet.inputs.sketch_input`).
+    - ``mask`` (1, S, S) float32: the silhouette (the ``est`` input keeps the estimate there).
+    - sdfnet: ``points`` (T, 3) float32 and ``values`` (T,) float32 signed distances, T =
+      ``n_points``, in the frame of ``coords`` (see :mod:`~shapegen_data.sdfnet.frames`).
+    - estimator: ``target`` (4, S, S) float32, depth and camera-frame normals, 0 off the mask.
+    - ``index`` (object index) and ``view`` (the view drawn).
+    """
+
+    def __init__(self, source: Any, uids: list[str], renders: str, *, task: str = "sdfnet",
+                 input_kind: str = "gt", coords: str = "3dof", n_points: int = 2048,
+                 image_size: int = 224, seed: int = 0, stream: int = TRAIN_STREAM):
+        if task not in TASKS:
+            raise ValueError(f"task must be one of {TASKS}, not {task!r}")
+        input_channels(input_kind)  # validates
+        frame_rotation(np.eye(4), coords)  # validates
+        self.source = source if isinstance(source, (str, Path)) else None
+        self._reader = None if self.source is not None else source
+        self.uids, self.renders, self.task = list(uids), renders, task
+        self.input_kind, self.coords, self.n_points = input_kind, coords, n_points
+        self.image_size, self.seed, self.stream = image_size, seed, stream
+        self._views: dict[str, int] = {}
+
+    # the reader is opened on first use in each process (workers included)
+    @property
+    def reader(self):
+        if self._reader is None:
+            self._reader = open_reader(self.source)
+        return self._reader
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        if self.source is not None:
+            state["_reader"] = None
+        return state
+
+    def __len__(self) -> int:
+        return len(self.uids)
+
+    def views_of(self, uid: str) -> int:
+        if uid not in self._views:
+            self._views[uid] = num_views(self.reader, uid, self.renders)
+        return self._views[uid]
+
+    def __getitem__(self, key) -> dict[str, np.ndarray]:
+        if isinstance(key, (tuple, list)):
+            index, draw = int(key[0]), int(key[1])
+        else:  # a plain index: a fixed draw per object
+            index, draw = int(key), int(key)
+        rng = np.random.default_rng((self.seed, self.stream, draw))
+        uid = self.uids[index]
+        v = int(rng.integers(self.views_of(uid)))
+        return self.item(uid, v, rng, index=index)
+
+    def item(self, uid: str, v: int, rng: np.random.Generator | None = None, *,
+             index: int = -1) -> dict[str, np.ndarray]:
+        view = self.reader.view(uid, self.renders, v)
+        s = self.image_size
+        out: dict[str, np.ndarray] = {"index": np.int64(index), "view": np.int64(v)}
+        target, mask = sketch_target(view["depth"], view["normal"], view["mask"], s)
+        out["mask"] = mask
+        if self.task == "estimator" or self.input_kind in ("img", "est"):
+            out["inputs"] = rgb_input(view["rgb"], s)
+        else:
+            out["inputs"] = sketch_input(view["depth"], view["normal"], view["mask"], s)
+        if self.task == "estimator":
+            out["target"] = target
+            return out
+        if rng is None:
+            rng = np.random.default_rng((self.seed, self.stream, index))
+        points, values = self.reader.sdf(uid, self.n_points, rng)
+        rot = frame_rotation(view["world_to_camera"], self.coords)
+        out["points"] = to_frame(points, rot)
+        out["values"] = np.asarray(values, dtype=np.float32)
+        return out
+
+
+__all__ = ["ViewDataset", "ViewStream", "open_reader", "object_table", "select_uids",
+           "num_views", "TRAIN_STREAM", "VAL_STREAM", "EVAL_STREAM"]

@@ -1,0 +1,51 @@
+"""Training losses (the original SDFNet/utils.py and train.py)."""
+
+from __future__ import annotations
+
+import torch
+from torch.nn import functional as F
+
+#: The isovalue of the surface: the ground-truth mesh is the 0.003 level set (the original's
+#: ``iso``); occupancy targets are sdf <= ISO and meshes are extracted there.
+ISO = 0.003
+NEAR_SURFACE = 0.01
+NEAR_WEIGHT = 4.0
+#: OccNet extracts meshes at this occupancy probability.
+OCC_THRESHOLD = 0.2
+REPS = ("sdf", "occ")
+
+
+def sdf_loss(pred: torch.Tensor, sdf: torch.Tensor, near: float = NEAR_SURFACE,
+             weight: float = NEAR_WEIGHT) -> torch.Tensor:
+    """L1 between predicted and true SDF (B, T), points with |sdf| < ``near`` weighted by
+    ``weight``; summed over the points, averaged over the batch (the original's LpLoss)."""
+    w = torch.where(sdf.abs() < near, torch.full_like(sdf, weight), torch.ones_like(sdf))
+    return ((pred.float() - sdf).abs() * w).sum(dim=-1).mean()
+
+
+def occupancy_targets(sdf: torch.Tensor, iso: float = ISO) -> torch.Tensor:
+    """1 inside (sdf <= iso), 0 outside, float."""
+    return (sdf <= iso).to(torch.float32)
+
+
+def occ_loss(logits: torch.Tensor, sdf: torch.Tensor, iso: float = ISO) -> torch.Tensor:
+    """Binary cross-entropy of occupancy logits (B, T) against sdf <= iso (mean)."""
+    return F.binary_cross_entropy_with_logits(logits.float(), occupancy_targets(sdf, iso))
+
+
+def shape_loss(rep: str, pred: torch.Tensor, sdf: torch.Tensor) -> torch.Tensor:
+    if rep == "sdf":
+        return sdf_loss(pred, sdf)
+    if rep == "occ":
+        return occ_loss(pred, sdf)
+    raise ValueError(f"rep must be one of {REPS}, not {rep!r}")
+
+
+def sketch_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """MSE of depth and normals (B, 4, H, W) over the silhouette (B, 1, H, W)."""
+    err = (pred.float() - target) ** 2 * mask
+    return err.sum() / (mask.sum() * pred.shape[1]).clamp_min(1.0)
+
+
+__all__ = ["ISO", "NEAR_SURFACE", "NEAR_WEIGHT", "OCC_THRESHOLD", "REPS", "sdf_loss",
+           "occ_loss", "occupancy_targets", "shape_loss", "sketch_loss"]

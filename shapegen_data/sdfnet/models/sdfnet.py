@@ -1,0 +1,93 @@
+"""SDFNet: a ResNet-18 shape encoder and an Occupancy-Networks-style decoder with conditional
+batch norm (the original SDFNet/model.py). The same network, predicting occupancy logits, is
+the paper's OccNet VC baseline (``--rep occ``)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .resnet import ResNet18
+
+
+class ShapeEncoder(nn.Module):
+    """ResNet-18 with its first convolution taking ``in_channels`` (3 for RGB, 4 for depth and
+    normals), then a linear layer to the shape code: (B, C, H, W) -> (B, latent_dim)."""
+
+    def __init__(self, in_channels: int = 3, latent_dim: int = 256):
+        super().__init__()
+        self.features = ResNet18(in_channels=in_channels, num_classes=None)
+        self.fc = nn.Linear(512, latent_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.features(x))
+
+
+class CBatchNorm(nn.Module):
+    """Batch norm over (B, C, T) features (no affine of its own) whose scale and shift are
+    1x1 convolutions of the code c (B, latent_dim); initialized to the identity map."""
+
+    def __init__(self, latent_dim: int, channels: int):
+        super().__init__()
+        self.conv_gamma = nn.Conv1d(latent_dim, channels, 1)
+        self.conv_beta = nn.Conv1d(latent_dim, channels, 1)
+        self.bn = nn.BatchNorm1d(channels, affine=False)
+        nn.init.zeros_(self.conv_gamma.weight)
+        nn.init.zeros_(self.conv_beta.weight)
+        nn.init.ones_(self.conv_gamma.bias)
+        nn.init.zeros_(self.conv_beta.bias)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        c = c.unsqueeze(2)
+        return self.conv_gamma(c) * self.bn(x) + self.conv_beta(c)
+
+
+class CResnetBlock(nn.Module):
+    """CBN-ReLU-conv1x1-CBN-ReLU-conv1x1 with a residual connection; the last conv starts at
+    zero so every block starts as the identity."""
+
+    def __init__(self, latent_dim: int, width: int):
+        super().__init__()
+        self.bn_0 = CBatchNorm(latent_dim, width)
+        self.bn_1 = CBatchNorm(latent_dim, width)
+        self.fc_0 = nn.Conv1d(width, width, 1)
+        self.fc_1 = nn.Conv1d(width, width, 1)
+        self.actvn = nn.ReLU()
+        nn.init.zeros_(self.fc_1.weight)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        net = self.fc_0(self.actvn(self.bn_0(x, c)))
+        return x + self.fc_1(self.actvn(self.bn_1(net, c)))
+
+
+class SDFDecoder(nn.Module):
+    """Query points (B, T, 3) and codes (B, latent_dim) -> one value per point (B, T): a 1x1
+    conv lifts xyz to ``width``, five conditional ResNet blocks, a final CBN, ReLU, and a 1x1
+    conv to one value (SDF, or occupancy logit)."""
+
+    def __init__(self, point_dim: int = 3, latent_dim: int = 256, width: int = 256,
+                 blocks: int = 5):
+        super().__init__()
+        self.fc_p = nn.Conv1d(point_dim, width, 1)
+        self.blocks = nn.ModuleList(CResnetBlock(latent_dim, width) for _ in range(blocks))
+        self.bn = CBatchNorm(latent_dim, width)
+        self.actvn = nn.ReLU()
+        self.fc_out = nn.Conv1d(width, 1, 1)
+
+    def forward(self, points: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        net = self.fc_p(points.transpose(1, 2))
+        for block in self.blocks:
+            net = block(net, code)
+        return self.fc_out(self.actvn(self.bn(net, code))).squeeze(1)
+
+
+class SDFNet(nn.Module):
+    """Image-like input (B, C, H, W) and query points (B, T, 3) -> (B, T) values."""
+
+    def __init__(self, in_channels: int = 4, latent_dim: int = 256, width: int = 256):
+        super().__init__()
+        self.encoder = ShapeEncoder(in_channels, latent_dim)
+        self.decoder = SDFDecoder(3, latent_dim, width)
+
+    def forward(self, inputs: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return self.decoder(points, self.encoder(inputs))
