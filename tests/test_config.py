@@ -1,0 +1,84 @@
+from pathlib import Path
+
+import pytest
+
+from shapegen_data import config as c
+from shapegen_data.errors import ConfigError
+
+
+def test_paper_defaults():
+    cfg = c.BuildConfig()
+    assert cfg.camera.distance == 2.2
+    assert cfg.camera.focal_length_mm == 50.0 and cfg.camera.sensor_mm == 32.0
+    assert cfg.camera.resolution == 256
+    assert cfg.poses.views == 25 and cfg.poses.dof == 3
+    assert cfg.poses.elevation_range == (-50.0, 50.0)
+    assert cfg.poses.azimuth_range == (0.0, 360.0)
+    assert cfg.geometry.offset == 0.003 and cfg.geometry.sdf_points == 100_000
+
+
+def test_presets_load_and_follow_reference():
+    basic, lrbg = c.load_scene("basic"), c.load_scene("lrbg")
+    assert basic.name == "basic" and basic.material.mode == "lambertian"
+    assert basic.background.mode == "color" and basic.background.color == (1.0, 1.0, 1.0)
+    assert basic.lights.types == ("AREA",)
+    assert lrbg.material.mode == "original"
+    assert lrbg.material.specular_ior_level_range == (0.6, 0.9)
+    assert lrbg.material.roughness_range == (0.1, 0.25)
+    assert lrbg.lights.temperature_range == (5000.0, 7000.0)
+    assert set(lrbg.lights.types) == {"AREA", "POINT"}
+    assert lrbg.background.mode == "photos"
+    assert lrbg.cycles.samples == 25 and lrbg.cycles.max_bounces == 2
+
+
+@pytest.mark.parametrize("body, key", [
+    ('[lights]\nbogus = 1\n', "lights.bogus"),
+    ('[material]\nroughness_range = [0.5, 2.0]\n', "material.roughness_range"),
+    ('[cycles]\nsamples = 0\n', "cycles.samples"),
+    ('[background]\nmode = "sky"\n', "background.mode"),
+    ('[cycles]\ndenoise = "yes"\n', "cycles.denoise"),
+    ('[material]\nroughness_range = [0.3, 0.1]\n', "material.roughness_range"),
+])
+def test_invalid_scene_names_file_key_value(tmp_path: Path, body, key):
+    p = tmp_path / "mine.toml"
+    p.write_text(body)
+    with pytest.raises(ConfigError) as e:
+        c.load_scene(p)
+    msg = str(e.value)
+    assert str(p) in msg and key in msg
+
+
+def test_unreadable_scene_and_unknown_preset(tmp_path: Path):
+    p = tmp_path / "broken.toml"
+    p.write_text("[cycles\nsamples = 3")
+    with pytest.raises(ConfigError, match="broken.toml"):
+        c.load_scene(p)
+    with pytest.raises(ConfigError, match="no such scene preset"):
+        c.load_scene("nonexistent")
+
+
+def test_user_copy_of_preset_round_trips(tmp_path: Path):
+    lrbg = c.load_scene("lrbg")
+    p = tmp_path / "my_light.toml"
+    p.write_text(c.scene_to_toml(c.replace(lrbg, **{"lights.area_strength_range": (10.0, 20.0)})))
+    mine = c.load_scene(p)
+    assert mine.lights.area_strength_range == (10.0, 20.0)
+    assert mine.material == lrbg.material
+
+
+def test_hash_changes_exactly_with_output_affecting_values():
+    cfg = c.BuildConfig()
+    scene = c.load_scene("lrbg")
+    base_g, base_r = c.geometry_key(cfg), c.render_key(cfg, scene)
+    # Not affecting output: names, workers, devices, shard size.
+    assert c.render_key(cfg, c.replace(scene, name="other", description="x")) == base_r
+    assert c.geometry_key(c.replace(cfg, workers=7, device="cpu", shard_size=3)) == base_g
+    assert c.stable_hash(c.replace(cfg.camera, distance=2.2)) == c.stable_hash(cfg.camera)
+    # Affecting output.
+    assert c.geometry_key(c.replace(cfg, **{"geometry.offset": 0.004})) != base_g
+    assert c.geometry_key(c.replace(cfg, seed=1)) != base_g
+    assert c.render_key(cfg, c.replace(scene, **{"cycles.samples": 26})) != base_r
+    assert c.render_key(c.replace(cfg, **{"poses.dof": 2}), scene) != base_r
+    # Geometry does not depend on render settings and vice versa.
+    assert c.geometry_key(c.replace(cfg, **{"camera.resolution": 64})) == base_g
+    assert c.render_key(c.replace(cfg, **{"geometry.sdf_points": 5}), scene) == base_r

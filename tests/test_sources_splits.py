@@ -1,0 +1,174 @@
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from conftest import ABC, BROKEN, SHAPENET
+from shapegen_data import splits
+from shapegen_data.errors import InputError
+from shapegen_data.sources import discover
+
+
+def test_shapenet_records():
+    recs = discover(SHAPENET, "shapenet")
+    assert len(recs) == 10
+    by_cat = {r.category: r for r in recs}
+    car = by_cat["02958343"]
+    assert car.uid == "02958343_2cbe6850de4fa5a34a6a7ab072f22d7d"
+    assert car.category_name == "car"
+    assert car.rel_path == "02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
+    assert car.path.is_file()
+    assert len({r.uid for r in recs}) == len(recs)
+
+
+def test_shapenet_without_taxonomy_warns(tmp_path: Path, caplog):
+    dst = tmp_path / "sn"
+    m = "03797390/f7fe99a57f62e816c4f5edb6ec6503e9"
+    shutil.copytree(SHAPENET / m, dst / m)
+    recs = discover(dst, "shapenet")
+    assert recs[0].category_name == "03797390"
+    assert "taxonomy.json" in caplog.text
+
+
+def test_unreadable_taxonomy_names_file(tmp_path: Path):
+    dst = tmp_path / "sn"
+    m = "03797390/f7fe99a57f62e816c4f5edb6ec6503e9"
+    shutil.copytree(SHAPENET / m, dst / m)
+    (dst / "taxonomy.json").write_text("{not json")
+    with pytest.raises(InputError, match="taxonomy.json"):
+        discover(dst, "shapenet")
+
+
+def test_abc_and_folder_records():
+    abc = discover(ABC, "abc")
+    assert [r.model_id for r in abc] == ["00000003", "00000005", "00000655", "00004494"]
+    assert all(r.uid.startswith("abc_") and r.category == "abc" for r in abc)
+    folder = discover(BROKEN, "folder")
+    assert len(folder) == 12
+    sub = [r for r in folder if r.category == "missing_files_obj"]
+    assert len(sub) == 2
+    assert all("/" not in r.uid and "." not in r.uid for r in folder)
+
+
+@pytest.mark.parametrize("source", ["shapenet", "abc", "folder"])
+def test_bad_roots_name_path_and_layout(tmp_path: Path, source):
+    with pytest.raises(InputError, match=str(tmp_path / "nope")):
+        discover(tmp_path / "nope", source)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="empty"):
+        discover(tmp_path / "empty", source)
+
+
+def test_wrong_layout_message():
+    with pytest.raises(InputError, match="not a ShapeNetCore.v2 tree"):
+        discover(ABC, "shapenet")
+    with pytest.raises(InputError, match="not an ABC tree"):
+        discover(SHAPENET, "abc")
+
+
+def test_uids_stable_across_copies_and_order(tmp_path: Path):
+    # Copy the tree in reverse order under another root: same uids, same records.
+    dst = tmp_path / "copy"
+    dirs = sorted(p for p in SHAPENET.rglob("*") if p.is_file())
+    for p in reversed(dirs):
+        q = dst / p.relative_to(SHAPENET)
+        q.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(p, q)
+    a = [(r.uid, r.rel_path) for r in discover(SHAPENET, "shapenet")]
+    b = [(r.uid, r.rel_path) for r in discover(dst, "shapenet")]
+    assert a == b
+
+
+def _subset_of(split: dict) -> dict[str, str]:
+    out = {}
+    for s, cats in split.items():
+        for cat, ids in cats.items():
+            for i in ids:
+                assert (cat, i) not in out, f"{cat}/{i} in two subsets"
+                out[(cat, i)] = s
+    return out
+
+
+def test_shapenet_preset_every_model_once_unseen_in_test():
+    recs = discover(SHAPENET, "shapenet")
+    sp = splits.make_split(recs, "shapenet-13-42")
+    assigned = _subset_of(sp)
+    assert set(assigned) == {(r.category, r.model_id) for r in recs}
+    for (cat, _), s in assigned.items():
+        if cat in splits.SHAPENET_UNSEEN_42:
+            assert s == "test"
+    assert set(splits.SHAPENET_SEEN_13).isdisjoint(splits.SHAPENET_UNSEEN_42)
+    assert len(splits.SHAPENET_SEEN_13) == 13 and len(splits.SHAPENET_UNSEEN_42) == 42
+
+
+def test_split_cli_same_file_for_copy_in_other_order(tmp_path: Path):
+    from click.testing import CliRunner
+    from shapegen_data.cli import main
+
+    dst = tmp_path / "copy"
+    for p in sorted((p for p in SHAPENET.rglob("*") if p.is_file()), reverse=True):
+        q = dst / p.relative_to(SHAPENET)
+        q.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(p, q)
+    r = CliRunner()
+    a = r.invoke(main, ["split", str(SHAPENET), "--source", "shapenet", "--preset",
+                        "shapenet-13-42", "--out", str(tmp_path / "a.json")])
+    b = r.invoke(main, ["split", str(dst), "--source", "shapenet", "--preset",
+                        "shapenet-13-42", "--out", str(tmp_path / "b.json")])
+    assert a.exit_code == 0 and b.exit_code == 0, a.output + b.output
+    assert (tmp_path / "a.json").read_bytes() == (tmp_path / "b.json").read_bytes()
+    data = json.loads((tmp_path / "a.json").read_text())
+    assert set(data) == {"train", "val", "test"}
+
+
+def _fake_records(n_per_cat: dict[str, int], dataset="shapenet"):
+    from shapegen_data.sources import Record
+    out = []
+    for cat, n in n_per_cat.items():
+        for i in range(n):
+            mid = f"m{cat}{i:05d}"
+            out.append(Record(uid=f"{cat}_{mid}", dataset=dataset, category=cat, model_id=mid,
+                              path=Path("/x"), rel_path="x"))
+    return out
+
+
+def test_seen_classes_split_per_synset_with_exact_fractions():
+    recs = _fake_records({"02691156": 100, "03001627": 37, "03797390": 20})
+    sp = splits.make_split(recs, "shapenet-13-42")
+    assert len(sp["train"]["02691156"]) == 70
+    assert len(sp["val"]["02691156"]) == 10
+    assert len(sp["test"]["02691156"]) == 20
+    assert sum(len(sp[s].get("03001627", [])) for s in splits.SUBSETS) == 37
+    assert "03797390" not in sp["train"] and len(sp["test"]["03797390"]) == 20
+
+
+def test_abc_preset_counts_and_order_independence():
+    recs = _fake_records({"abc": 30_500}, dataset="abc")
+    sp = splits.make_split(recs, "abc-30k")
+    counts = {s: len(sp[s]["abc"]) for s in splits.SUBSETS}
+    assert counts == {"train": 20_000, "val": 2_500, "test": 7_500}
+    small = splits.make_split(recs[:120], "abc-30k")
+    assert {s: len(small[s]["abc"]) for s in splits.SUBSETS} == {"train": 80, "val": 10,
+                                                                   "test": 30}
+    again = splits.make_split(list(reversed(recs[:120])), "abc-30k")
+    assert again == small
+
+
+def test_split_file_forms_and_missing_models(tmp_path: Path, caplog):
+    recs = discover(SHAPENET, "shapenet")
+    car = next(r for r in recs if r.category == "02958343")
+    p = tmp_path / "orig.json"
+    p.write_text(json.dumps({"train": {"02958343": [car.model_id, "not_on_disk"]},
+                             "test": [next(r for r in recs if r.category == "03797390").model_id]}))
+    assigned = splits.assign(recs, splits.load_split(p), where=str(p))
+    assert assigned[car.uid] == "train"
+    assert list(assigned.values()).count("test") == 1
+    assert "1 model(s) that are not on disk" in caplog.text
+    sel = splits.select(recs, assigned, "train")
+    assert [r.uid for r in sel] == [car.uid]
+    (tmp_path / "bad.json").write_text("[1, 2]")
+    with pytest.raises(InputError, match="bad.json"):
+        splits.load_split(tmp_path / "bad.json")
+    with pytest.raises(InputError, match="missing.json"):
+        splits.load_split(tmp_path / "missing.json")
