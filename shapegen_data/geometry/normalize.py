@@ -8,22 +8,13 @@ stage take the frame from here, so their coordinates agree.
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
 from ..errors import MeshError
-
-
-def file_sha256(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+from ..fileio import file_sha256
 
 
 def load_mesh(path: str | Path) -> trimesh.Trimesh:

@@ -1,0 +1,72 @@
+"""The shard schema ``shapegen/1`` (CONTRACT.md): the one definition of every dataset's
+shape and dtype, used by the writer, the reader and verify."""
+
+from __future__ import annotations
+
+import numpy as np
+
+SCHEMA = "shapegen/1"
+INDEX = "index.json"
+FAILURES = "failures.jsonl"
+GEOMETRY_DIR = "geometry"
+RENDERS_DIR = "renders"
+
+#: name -> (trailing shape, allowed dtypes); a leading None is the per-object length.
+GEOMETRY = {
+    "sdf_points": ((None, 3), (np.float32,)),
+    "sdf_values": ((None,), (np.float32,)),
+    "surface_points": ((None, 3), (np.float32,)),
+    "surface_normals": ((None, 3), (np.float32,)),
+    "iou_points": ((None, 3), (np.float32,)),
+    "iou_occupancy": ((None,), (np.bool_,)),
+    "mesh_vertices": ((None, 3), (np.float32,)),
+    "mesh_faces": ((None, 3), (np.int32,)),
+}
+GEOMETRY_ATTRS = ("dataset", "category", "source_path", "source_sha256", "norm_center",
+                  "norm_scale")
+
+#: Per-view datasets (leading V); "H", "W" stand for the image size.
+RENDER_VIEWS = {
+    "rgb": (("V", "H", "W", 3), (np.uint8,)),
+    "depth": (("V", "H", "W"), (np.float32,)),
+    "normal": (("V", "H", "W", 3), (np.float32, np.float16)),
+    "mask": (("V", "H", "W"), (np.bool_,)),
+    "albedo": (("V", "H", "W", 3), (np.uint8, np.float16, np.float32)),
+}
+RENDER_OTHER = {
+    "K": ((3, 3), (np.float32,)),
+    "world_to_camera": (("V", 4, 4), (np.float32,)),
+    "azimuth": (("V",), (np.float32,)),
+    "elevation": (("V",), (np.float32,)),
+    "object_rotation": ((3, 3), (np.float32,)),
+}
+RENDER_REQUIRED = ("rgb", "depth", "normal", "mask", "K", "world_to_camera", "azimuth",
+                   "elevation", "object_rotation")
+
+
+def shard_name(number: int) -> str:
+    return f"shard-{number:05d}.h5"
+
+
+def object_group(uid: str) -> str:
+    return f"objects/{uid}"
+
+
+def check_shape(name: str, arr_shape: tuple, arr_dtype, spec: tuple, dims: dict) -> str | None:
+    """None if (shape, dtype) fits the spec, else a short description of the mismatch.
+
+    ``dims`` binds the symbolic sizes (V, H, W) across one object's datasets."""
+    want, dtypes = spec
+    if np.dtype(arr_dtype) not in [np.dtype(d) for d in dtypes]:
+        return f"{name}: dtype {np.dtype(arr_dtype)}, expected {'/'.join(np.dtype(d).name for d in dtypes)}"
+    if len(arr_shape) != len(want):
+        return f"{name}: shape {arr_shape}, expected {len(want)} dimensions"
+    for got, w in zip(arr_shape, want):
+        if w is None:
+            continue
+        if isinstance(w, str):
+            if dims.setdefault(w, got) != got:
+                return f"{name}: {w} = {got}, elsewhere {dims[w]}"
+        elif got != w:
+            return f"{name}: shape {arr_shape}, expected {want}"
+    return None

@@ -1,0 +1,126 @@
+"""Write shards: one HDF5 file per work unit, written under a temporary name and renamed
+into place when complete, so a shard on disk under its final name is always whole.
+
+Views are chunked one per chunk (reading one view reads about one view's bytes); arrays are
+compressed with gzip (shuffled), which every HDF5 reader decodes. Files carry no timestamps,
+so the same objects give byte-identical shards.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from ..errors import ShardError
+from ..fileio import file_sha256
+from .schema import SCHEMA, object_group
+
+COMPRESSION = "gzip"
+COMPRESSION_LEVEL = 3
+
+
+def _attr_value(v: Any) -> Any:
+    if isinstance(v, (dict, list, tuple)) and not (
+            isinstance(v, (list, tuple)) and v and all(isinstance(x, (int, float)) for x in v)):
+        return json.dumps(v, sort_keys=True)
+    if v is None:
+        return ""
+    return v
+
+
+def _chunks(name: str, arr: np.ndarray, per_view: bool) -> tuple | None:
+    if arr.ndim == 0 or arr.size == 0:
+        return None
+    if per_view and arr.ndim >= 3:
+        return (1,) + arr.shape[1:]  # one view per chunk
+    # 1-D / 2-D point arrays: chunks of about 256 KiB.
+    row = max(1, int(np.prod(arr.shape[1:])) * arr.dtype.itemsize)
+    rows = max(1, min(arr.shape[0], (256 << 10) // row))
+    return (rows,) + arr.shape[1:]
+
+
+class ShardWriter:
+    """Append objects to a shard; ``close()`` renames it into place and returns its entry.
+
+    >>> with ShardWriter(out / "geometry/shard-00000.h5", kind="geometry", key=k) as w:
+    ...     w.add(uid, arrays, attrs)
+    """
+
+    def __init__(self, path: str | Path, *, kind: str, key: str, scene: str | None = None,
+                 per_view: bool = False):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self.kind, self.key, self.scene, self.per_view = kind, key, scene, per_view
+        self.uids: list[str] = []
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.file = h5py.File(self.tmp, "w", libver=("earliest", "v110"),
+                                  track_order=False)
+        except OSError as e:
+            raise ShardError(f"{self.tmp}: cannot create shard ({e})") from e
+        self.file.attrs["schema"] = SCHEMA
+        self.file.attrs["kind"] = kind
+        self.file.attrs["key"] = key
+        if scene is not None:
+            self.file.attrs["scene"] = scene
+        self.file.create_group("objects")
+
+    def add(self, uid: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+        try:
+            g = self.file.create_group(object_group(uid))
+            for name in sorted(arrays):
+                arr = np.ascontiguousarray(arrays[name])
+                chunks = _chunks(name, arr, self.per_view)
+                kw = {}
+                if chunks is not None:
+                    kw = dict(chunks=chunks, compression=COMPRESSION,
+                              compression_opts=COMPRESSION_LEVEL,
+                              shuffle=arr.dtype.itemsize > 1)
+                g.create_dataset(name, data=arr, track_times=False, **kw)
+            for k in sorted(attrs):
+                g.attrs[k] = _attr_value(attrs[k])
+        except OSError as e:
+            self.abort()
+            if getattr(e, "errno", None) == errno.ENOSPC or "No space" in str(e):
+                raise ShardError(f"{self.path}: disk full while writing object {uid}; "
+                                 f"finished shards are intact") from e
+            raise ShardError(f"{self.path}: cannot write object {uid} ({e})") from e
+        self.uids.append(uid)
+
+    def close(self) -> dict:
+        """Finish the file, fsync, rename into place; -> the index entry of the shard."""
+        try:
+            self.file.attrs["uids"] = json.dumps(self.uids)
+            self.file.close()
+            with open(self.tmp, "rb") as f:
+                os.fsync(f.fileno())
+            os.replace(self.tmp, self.path)
+        except OSError as e:
+            self.abort()
+            if getattr(e, "errno", None) == errno.ENOSPC:
+                raise ShardError(f"{self.path}: disk full; finished shards are intact") from e
+            raise ShardError(f"{self.path}: cannot finish shard ({e})") from e
+        return {"sha256": file_sha256(self.path), "bytes": self.path.stat().st_size,
+                "objects": len(self.uids)}
+
+    def abort(self) -> None:
+        try:
+            if self.file.id.valid:
+                self.file.close()
+        except Exception:  # noqa: BLE001 - best effort cleanup on an error path
+            pass
+        self.tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> "ShardWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
+
