@@ -236,6 +236,17 @@ _common_train = [
     click.option("--workers", type=int, default=0, show_default=True,
                  help="DataLoader worker processes."),
     click.option("--seed", type=int, default=0, show_default=True),
+    click.option("--image-size", type=int, default=224, show_default=True,
+                 help="Side the input image is resized to (px)."),
+    click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate."),
+    click.option("--log-every", type=int, default=10, show_default=True,
+                 help="Write a log.jsonl line every N steps."),
+    click.option("--val-every", type=int, default=500, show_default=True,
+                 help="Validate on the val subset every N steps (0: never)."),
+    click.option("--val-objects", type=int, default=64, show_default=True,
+                 help="At most N val objects per validation."),
+    click.option("--checkpoint-every", type=int, default=500, show_default=True,
+                 help="Write checkpoint.pt every N steps (and at the end)."),
 ]
 
 
@@ -265,6 +276,8 @@ def train_estimator(out, **opts):
 @click.option("--rep", type=click.Choice(["sdf", "occ"]), default="sdf", show_default=True)
 @click.option("--estimator", type=click.Path(path_type=Path), default=None,
               help="Run directory of a trained estimator (for --input est).")
+@click.option("--points", type=int, default=2048, show_default=True,
+              help="SDF points per object per step.")
 @_run
 def train_sdfnet(out, **opts):
     """Train SDFNet (or the OccNet VC baseline with --rep occ)."""
@@ -284,6 +297,8 @@ def train_sdfnet(out, **opts):
 @click.option("--write-meshes", type=click.Path(path_type=Path), default=None,
               help="Folder for predicted meshes and side-by-side PNGs.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--report", type=click.Path(path_type=Path), default=None,
+              help="Also write a JSON file with the means per category and seen/unseen class.")
 @click.option("--json", "as_json", is_flag=True)
 @_run
 def eval_(out, as_json, **opts):

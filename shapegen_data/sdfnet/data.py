@@ -168,7 +168,11 @@ class ViewDataset(Dataset):
         return self.item(uid, v, rng, index=index)
 
     def item(self, uid: str, v: int, rng: np.random.Generator | None = None, *,
-             index: int = -1) -> dict[str, np.ndarray]:
+             index: int = -1, with_sdf: bool = True) -> dict[str, np.ndarray]:
+        """The item of view ``v`` of ``uid`` (SDF points drawn from ``rng``); with
+        ``with_sdf=False`` only the image-side arrays, plus ``rotation`` (3, 3), the rotation
+        from the object frame to the frame of ``coords``, ``camera_rotation`` (3, 3), that of
+        ``world_to_camera``, and ``rgb``, the view as stored."""
         view = self.reader.view(uid, self.renders, v)
         s = self.image_size
         out: dict[str, np.ndarray] = {"index": np.int64(index), "view": np.int64(v)}
@@ -181,10 +185,15 @@ class ViewDataset(Dataset):
         if self.task == "estimator":
             out["target"] = target
             return out
+        rot = frame_rotation(view["world_to_camera"], self.coords)
+        if not with_sdf:
+            out["rotation"] = rot
+            out["camera_rotation"] = np.asarray(view["world_to_camera"], np.float32)[:3, :3]
+            out["rgb"] = np.asarray(view["rgb"])
+            return out
         if rng is None:
             rng = np.random.default_rng((self.seed, self.stream, index))
         points, values = self.reader.sdf(uid, self.n_points, rng)
-        rot = frame_rotation(view["world_to_camera"], self.coords)
         out["points"] = to_frame(points, rot)
         out["values"] = np.asarray(values, dtype=np.float32)
         return out

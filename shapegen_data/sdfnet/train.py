@@ -106,6 +106,16 @@ def load_estimator(run: str | Path) -> tuple[SketchEstimator, dict]:
     return model.eval(), ckpt["config"]
 
 
+def seed_everything(seed: int) -> None:
+    """Seed torch (CPU and CUDA), numpy's and python's global generators."""
+    import random
+
+    import numpy as np
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
 def _worker_init(_: int) -> None:
     torch.set_num_threads(1)  # workers decode and resize; the main process computes
 
@@ -131,6 +141,7 @@ class Trainer:
                              f"set '{cfg.renders}'")
         self.val_uids = select_uids(self.reader, "val", cfg.renders) if cfg.val_every else []
         self.val_uids = self.val_uids[:cfg.val_objects]
+        seed_everything(cfg.seed)  # the initial weights; a resume restores the RNG states
         self.model = build_model(cfg).to(self.device)
         self.adapter: nn.Module | None = None
         self.estimator_state = None

@@ -1,0 +1,102 @@
+"""The trainer's networks and losses (small tensors, CPU)."""
+
+from __future__ import annotations
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from shapegen_data.sdfnet.losses import occ_loss, occupancy_targets, sdf_loss, sketch_loss  # noqa: E402
+from shapegen_data.sdfnet.models import (CBatchNorm, ResNet18, SDFNet, SketchEstimator,  # noqa: E402
+                                         ShapeEncoder)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+
+
+def n_params(m):
+    return sum(p.numel() for p in m.parameters())
+
+
+def test_resnet18_is_torchvisions_layout():
+    # torchvision.models.resnet18() has exactly this many parameters
+    assert n_params(ResNet18()) == 11_689_512
+    names = set(ResNet18().state_dict())
+    assert {"conv1.weight", "bn1.running_mean", "layer4.1.conv2.weight",
+            "layer2.0.downsample.0.weight", "fc.weight"} <= names
+
+
+def test_shape_encoder_takes_the_input_channels_and_gives_a_256_code():
+    enc = ShapeEncoder(in_channels=4)
+    assert enc.features.conv1.weight.shape == (64, 4, 7, 7)
+    assert enc(torch.randn(2, 4, 64, 64)).shape == (2, 256)
+    with pytest.raises(RuntimeError):
+        enc(torch.randn(2, 3, 64, 64))
+
+
+def test_estimator_predicts_depth_and_unit_normals_at_the_input_size():
+    est = SketchEstimator().eval()
+    out = est(torch.randn(1, 3, 48, 48))
+    assert out.shape == (1, 4, 48, 48)
+    norms = out[:, 1:].norm(dim=1)
+    assert torch.allclose(norms, torch.ones_like(norms), atol=1e-4)
+
+
+def test_sdfnet_values_per_point_and_the_decoder_layout():
+    net = SDFNet(in_channels=3)
+    y = net(torch.randn(2, 3, 64, 64), torch.randn(2, 100, 3))
+    assert y.shape == (2, 100)
+    dec = net.decoder
+    assert dec.fc_p.in_channels == 3 and dec.fc_p.out_channels == 256
+    assert len(dec.blocks) == 5 and dec.fc_out.out_channels == 1
+
+
+def test_cbn_starts_as_plain_batch_norm_and_is_driven_by_the_code():
+    cbn = CBatchNorm(8, 16).train()
+    x = torch.randn(3, 16, 50)
+    plain = torch.nn.functional.batch_norm(x, None, None, training=True)
+    assert torch.allclose(cbn(x, torch.randn(3, 8)), plain, atol=1e-5)
+    torch.nn.init.normal_(cbn.conv_gamma.weight)
+    c1, c2 = torch.randn(3, 8), torch.randn(3, 8)
+    assert not torch.allclose(cbn(x, c1), cbn(x, c2))
+
+
+def test_decoder_output_depends_on_the_code():
+    net = SDFNet(in_channels=3).eval()
+    for p in net.decoder.parameters():  # move away from the identity initialisation
+        torch.nn.init.normal_(p, std=0.1)
+    pts = torch.randn(1, 20, 3)
+    a = net.decoder(pts, torch.randn(1, 256))
+    b = net.decoder(pts, torch.randn(1, 256))
+    assert not torch.allclose(a, b)
+
+
+def test_sdf_loss_weights_near_surface_points_by_four():
+    sdf = torch.tensor([[0.005, -0.009, 0.2, -0.3]])
+    pred = sdf + torch.tensor([[0.1, 0.1, 0.1, 0.1]])
+    # two near-surface points (|sdf| < 0.01) count 4x: (4 + 4 + 1 + 1) * 0.1
+    assert sdf_loss(pred, sdf).item() == pytest.approx(1.0, rel=1e-5)
+    # summed over points, averaged over the batch
+    assert sdf_loss(pred.repeat(3, 1), sdf.repeat(3, 1)).item() == pytest.approx(1.0, rel=1e-5)
+
+
+def test_occupancy_is_sdf_at_most_0003_and_bce():
+    sdf = torch.tensor([[-0.1, 0.0, 0.003, 0.0031, 0.5]])
+    assert occupancy_targets(sdf).tolist() == [[1.0, 1.0, 1.0, 0.0, 0.0]]
+    confident = torch.tensor([[20.0, 20.0, 20.0, -20.0, -20.0]])
+    assert occ_loss(confident, sdf).item() < 1e-6
+    assert occ_loss(-confident, sdf).item() > 10
+
+
+def test_sketch_loss_ignores_the_background():
+    target = torch.zeros(1, 4, 8, 8)
+    mask = torch.zeros(1, 1, 8, 8)
+    mask[..., :4, :] = 1
+    pred = torch.zeros(1, 4, 8, 8)
+    pred[..., 4:, :] = 100.0  # wrong only off the silhouette
+    assert sketch_loss(pred, target, mask).item() == 0.0
+    pred[..., :4, :] = 2.0
+    assert sketch_loss(pred, target, mask).item() == pytest.approx(4.0)

@@ -1,0 +1,129 @@
+"""The training loop: loss goes down, resume is exact, run directories, est input, devices."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from shapegen_data.errors import InputError  # noqa: E402
+from shapegen_data.sdfnet.checkpoint import load_checkpoint, read_log  # noqa: E402
+from shapegen_data.sdfnet.data import TRAIN_STREAM, ViewStream  # noqa: E402
+from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
+from shapegen_data.sdfnet.train import (TrainConfig, Trainer, read_losses,  # noqa: E402
+                                        resolve_device, train)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def boxes():
+    return SyntheticDataset(4, views=2, resolution=32, splits=("train", "train", "train", "val"))
+
+
+def small(**kw) -> TrainConfig:
+    base = dict(task="sdfnet", renders="basic", steps=6, batch_size=2, input_kind="gt",
+                coords="3dof", image_size=32, points=128, lr=1e-3, log_every=1, val_every=0,
+                checkpoint_every=1000)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def fixed_batch_loss(trainer: Trainer) -> float:
+    """The loss of the first training batch (train-mode forward, no update)."""
+    ds = trainer._dataset(trainer.uids, TRAIN_STREAM)
+    keys = next(iter(ViewStream(len(trainer.uids), 4, seed=99, start=0, end=1)))
+    batch = torch.utils.data.default_collate([ds[k] for k in keys])
+    with torch.no_grad():
+        return float(trainer.loss(trainer._to_device(batch)))
+
+
+@pytest.mark.parametrize("kw,factor", [
+    (dict(task="sdfnet", input_kind="gt", rep="sdf"), 0.7),
+    # BCE starts near ln 2 and falls slowly on near-surface points
+    (dict(task="sdfnet", input_kind="img", rep="occ", coords="oc"), 0.95),
+    (dict(task="estimator"), 0.7),
+], ids=["sdf-gt-3dof", "occ-img-oc", "estimator"])
+def test_a_few_steps_lower_the_loss(kw, factor, boxes, tmp_path):
+    trainer = Trainer(small(steps=10, lr=3e-4, **kw), tmp_path / "run", echo=lambda *_: None,
+                      progress=False, reader=boxes)
+    before = fixed_batch_loss(trainer)
+    trainer.fit()
+    after = fixed_batch_loss(trainer)
+    assert after < factor * before, (before, after)
+
+
+def test_a_resumed_run_continues_with_the_same_losses(boxes, tmp_path):
+    straight = train(small(steps=6), tmp_path / "a", echo=lambda *_: None, progress=False,
+                     reader=boxes)["losses"]
+    first = train(small(steps=3), tmp_path / "b", echo=lambda *_: None, progress=False,
+                  reader=boxes)
+    assert first["step"] == 3 and load_checkpoint(tmp_path / "b")["step"] == 3
+    second = train(small(steps=6), tmp_path / "b", echo=lambda *_: None, progress=False,
+                   reader=boxes)
+    assert second["resumed_from"] == 3
+    np.testing.assert_allclose(first["losses"] + second["losses"], straight, rtol=1e-6)
+    # the log holds each step once, with step, loss and lr
+    log = read_log(tmp_path / "b")
+    assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6]
+    assert all({"step", "loss", "lr"} <= set(r) for r in log)
+    assert list(read_losses(tmp_path / "b").values()) == pytest.approx(straight, rel=1e-6)
+    a = load_checkpoint(tmp_path / "a")
+    b = load_checkpoint(tmp_path / "b")
+    for k, v in a["model"].items():
+        assert torch.allclose(v.float(), b["model"][k].float(), rtol=1e-5, atol=1e-7), k
+    assert b["optimizer"]["state"] and b["rng"]["torch"].numel() > 0
+
+
+def test_resume_after_a_crash_drops_log_lines_past_the_checkpoint(boxes, tmp_path):
+    run = tmp_path / "run"
+    train(small(steps=2), run, echo=lambda *_: None, progress=False, reader=boxes)
+    with open(run / "log.jsonl", "a") as f:  # a line written after the last checkpoint
+        f.write(json.dumps({"step": 3, "loss": 1.0, "lr": 1e-3}) + "\n")
+    train(small(steps=3), run, echo=lambda *_: None, progress=False, reader=boxes)
+    assert [r["step"] for r in read_log(run)] == [1, 2, 3]
+    assert read_log(run)[-1]["loss"] != 1.0
+
+
+def test_resume_refuses_changed_options(boxes, tmp_path):
+    train(small(steps=1), tmp_path / "r", echo=lambda *_: None, progress=False, reader=boxes)
+    with pytest.raises(InputError, match="coords"):
+        train(small(steps=2, coords="oc"), tmp_path / "r", echo=lambda *_: None,
+              progress=False, reader=boxes)
+
+
+def test_validation_is_logged_at_intervals(boxes, tmp_path):
+    train(small(steps=4, val_every=2), tmp_path / "v", echo=lambda *_: None, progress=False,
+          reader=boxes)
+    log = read_log(tmp_path / "v")
+    assert [r["step"] for r in log if "val_loss" in r] == [2, 4]
+    assert all(np.isfinite(r["val_loss"]) for r in log if "val_loss" in r)
+
+
+def test_est_input_uses_a_trained_estimator_and_keeps_it(boxes, tmp_path):
+    train(small(task="estimator", steps=2), tmp_path / "est", echo=lambda *_: None,
+          progress=False, reader=boxes)
+    with pytest.raises(InputError, match="estimator"):
+        Trainer(small(input_kind="est"), tmp_path / "x", reader=boxes)
+    train(small(input_kind="est", estimator=str(tmp_path / "est"), steps=2), tmp_path / "sdf",
+          echo=lambda *_: None, progress=False, reader=boxes)
+    est = load_checkpoint(tmp_path / "est")["model"]
+    kept = load_checkpoint(tmp_path / "sdf")["estimator"]
+    assert kept is not None and all(torch.equal(est[k], kept[k]) for k in est)
+    with pytest.raises(InputError, match="not an estimator"):
+        train(small(input_kind="est", estimator=str(tmp_path / "sdf"), steps=1),
+              tmp_path / "y", echo=lambda *_: None, progress=False, reader=boxes)
+
+
+def test_device_auto_picks_cuda_only_when_present():
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert resolve_device("cpu").type == "cpu"
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="CUDA"):
+            resolve_device("cuda")
