@@ -1,14 +1,5 @@
 """Stages over work units, caching, and the local / Ray / SLURM executors."""
 
-from __future__ import annotations
+from .build import build_dataset, render_dataset
 
-from ..errors import NotAvailableError
-
-
-def build_dataset(root, out, **opts):
-    raise NotAvailableError("shapegen build is not available in this version of shapegen yet "
-                            "(the geometry, render and shard stages land in later issues)")
-
-
-def render_dataset(out, **opts):
-    raise NotAvailableError("shapegen render is not available in this version of shapegen yet")
+__all__ = ["build_dataset", "render_dataset"]

@@ -1,5 +1,133 @@
-from ..errors import NotAvailableError
+"""`shapegen inspect OUT`: counts per split and category, sizes, failures, and a preview
+contact sheet (RGB, depth as a colour map, normals, mask) a person can look at."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .reader import open_dataset
 
 
-def inspect_dataset(out, **kw):
-    raise NotAvailableError("shapegen inspect is not available in this version of shapegen yet")
+def summary(out: str | Path) -> dict:
+    """Counts per split and category, bytes per kind of shard, failures per stage."""
+    ds = open_dataset(out)
+    idx = ds.index
+    per_split: Counter = Counter()
+    per_cat: dict[str, Counter] = defaultdict(Counter)
+    for uid, o in ds.objects.items():
+        per_split[o.get("split") or "none"] += 1
+        per_cat[o.get("category", "?")][o.get("split") or "none"] += 1
+    bytes_by: Counter = Counter()
+    for s in idx.get("shards", []):
+        bytes_by[s["path"].rsplit("/", 1)[0]] += s["bytes"]
+    fails: Counter = Counter()
+    for uid, stages in idx.get("failures", {}).items():
+        for st in stages:
+            fails[st] += 1
+    return {
+        "objects": len(ds.objects),
+        "splits": dict(per_split),
+        "categories": {c: dict(v) for c, v in sorted(per_cat.items())},
+        "render_sets": {n: sum(1 for o in ds.objects.values() if n in o.get("renders", {}))
+                        for n in ds.scenes},
+        "shards": len(idx.get("shards", [])),
+        "bytes": dict(bytes_by),
+        "failures": dict(fails),
+        "config_hash": idx.get("config_hash"),
+        "versions": idx.get("versions", {}),
+    }
+
+
+def object_detail(out: str | Path, uid: str) -> dict:
+    ds = open_dataset(out)
+    info = dict(ds.info(uid))
+    g = ds.geometry(uid) if info.get("geometry") else None
+    detail = {"uid": uid, "index": info}
+    if g is not None:
+        detail["geometry"] = {k: list(v.shape) for k, v in g.items() if k != "attrs"}
+        detail["geometry_attrs"] = g["attrs"]
+    detail["renders"] = {}
+    for scene in info.get("renders", {}):
+        r = ds.renders(uid, scene)
+        detail["renders"][scene] = {k: list(v.shape) for k, v in r.items() if k != "attrs"}
+    detail["failures"] = ds.index.get("failures", {}).get(uid, {})
+    return detail
+
+
+def _depth_colors(depth: np.ndarray) -> np.ndarray:
+    from matplotlib import colormaps
+    on = depth > 0
+    img = np.ones(depth.shape + (3,))
+    if on.any():
+        lo, hi = depth[on].min(), depth[on].max()
+        t = (depth - lo) / max(hi - lo, 1e-9)
+        img[on] = colormaps["viridis"](1 - t[on])[:, :3]
+    return (img * 255).astype(np.uint8)
+
+
+def write_preview(out: str | Path, path: str | Path, objects: int = 4, views: int = 3,
+                  scene: str | None = None) -> Path:
+    """A PNG grid: one row per (object, view), columns RGB | depth | normals | mask."""
+    from PIL import Image, ImageDraw
+    ds = open_dataset(out)
+    scenes = [scene] if scene else ds.scenes
+    rows = []
+    labels = []
+    for sc in scenes:
+        uids = [u for u in ds.uids if sc in ds.info(u).get("renders", {})][:objects]
+        for uid in uids:
+            n = ds.num_views(uid, sc)
+            for i in np.linspace(0, n - 1, min(views, n)).astype(int):
+                v = ds.view(uid, sc, int(i))
+                normal = v["normal"].astype(np.float32)
+                nimg = np.where(v["mask"][..., None], (normal * [1, -1, -1] + 1) / 2, 1.0)
+                tiles = [v["rgb"], _depth_colors(v["depth"]), (nimg * 255).astype(np.uint8),
+                         np.repeat((~v["mask"][..., None]) * 255, 3, axis=2).astype(np.uint8)]
+                rows.append(np.concatenate(tiles, axis=1))
+                labels.append(f"{sc} {uid} view {i}")
+    if not rows:
+        raise ValueError(f"{out}: no rendered views to preview")
+    h = max(r.shape[0] for r in rows)
+    w = max(r.shape[1] for r in rows)
+    pad = 14
+    sheet = Image.new("RGB", (w, (h + pad) * len(rows)), "white")
+    draw = ImageDraw.Draw(sheet)
+    for k, (r, lab) in enumerate(zip(rows, labels)):
+        y = k * (h + pad)
+        draw.text((2, y + 1), lab, fill=(0, 0, 0))
+        sheet.paste(Image.fromarray(r), (0, y + pad))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(path)
+    return path
+
+
+def inspect_dataset(out, *, uid=None, preview=None, as_json=False,
+                    echo: Callable[[str], None] = print) -> int:
+    result = object_detail(out, uid) if uid else summary(out)
+    if preview:
+        result["preview"] = str(write_preview(out, preview))
+    if as_json:
+        echo(json.dumps(result, sort_keys=True, default=str))
+        return 0
+    if uid:
+        echo(json.dumps(result, indent=1, sort_keys=True, default=str))
+        return 0
+    echo(f"{out}: {result['objects']} objects in {result['shards']} shards")
+    echo("splits: " + ", ".join(f"{k} {v}" for k, v in sorted(result["splits"].items())))
+    for cat, counts in result["categories"].items():
+        echo(f"  {cat}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    for name, n in result["render_sets"].items():
+        echo(f"render set {name}: {n} objects")
+    for kind, b in sorted(result["bytes"].items()):
+        echo(f"{kind}: {b / 1e6:.2f} MB")
+    if result["failures"]:
+        echo("failures: " + ", ".join(f"{k} {v}" for k, v in result["failures"].items()))
+    if preview:
+        echo(f"preview: {result['preview']}")
+    return 0

@@ -1,0 +1,406 @@
+"""`shapegen build` and `shapegen render`: sources -> split -> stages -> shards -> index.
+
+Each stage's output is keyed per object by (source sha256, the stage's configuration hash,
+the stage's code version): a rerun skips what is done, a changed scene re-renders only that
+scene, changed SDF settings recompute only geometry. Work is cut into units of one shard
+each; a unit's shard is renamed into place when whole and the index is rewritten right after,
+so a build killed at any moment resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata as md
+import logging
+import os
+import platform
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from .. import __version__
+from ..config import (BuildConfig, CameraConfig, GeometryConfig, PoseConfig, SceneConfig,
+                      from_dict, geometry_key, load_scene, render_key, replace, stable_hash,
+                      to_dict)
+from ..errors import InputError
+from ..fileio import file_sha256
+from ..shards.index import DatasetState
+from ..shards.schema import GEOMETRY_DIR, RENDERS_DIR, shard_name
+from ..sources import Record, discover, safe_name
+from ..splits import resolve_split, select
+from .units import ObjectSpec, UnitResult, UnitSpec
+
+log = logging.getLogger(__name__)
+
+SAMPLES = Path(__file__).resolve().parents[1] / "samples"
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+STAGES = ("geometry", "render")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a build: geometry, or the render set of one scene."""
+
+    kind: str                   # "geometry" | "render"
+    name: str                   # "geometry" or the render set's name
+    directory: str              # "geometry" or "renders/<name>"
+    key: str                    # configuration hash of the stage
+    scene: SceneConfig | None = None
+    backgrounds: tuple[str, ...] = ()
+
+    @property
+    def plan_name(self) -> str:
+        return "geometry" if self.kind == "geometry" else f"render:{self.name}"
+
+    def object_key(self, source_sha256: str) -> str:
+        return stable_hash(self.key, source_sha256)
+
+    def is_done(self, entry: dict, key: str) -> bool:
+        if self.kind == "geometry":
+            return bool(entry.get("geometry")) and entry.get("geometry_key") == key
+        return bool(entry.get("renders", {}).get(self.name)) and \
+            entry.get("render_keys", {}).get(self.name) == key
+
+
+@dataclass
+class StageReport:
+    name: str
+    done: int = 0
+    skipped: int = 0
+    failed: int = 0
+    seconds: float = 0.0
+    reasons: Counter | None = None
+
+
+# --------------------------------------------------------------------------- helpers
+def versions() -> dict[str, str]:
+    out = {"shapegen": __version__, "python": platform.python_version()}
+    for pkg in ("bpy", "numpy", "h5py", "trimesh", "manifold3d", "pymeshlab", "libigl",
+                "scikit-image", "OpenEXR"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def list_backgrounds(directory: str | Path | None) -> tuple[str, ...]:
+    """Image files under ``directory`` (SUN397-style nested folders), sorted; the bundled
+    photos when None."""
+    d = Path(directory) if directory else SAMPLES / "backgrounds"
+    if not d.is_dir():
+        raise InputError(f"{d}: background folder not found")
+    files = sorted(str(p) for p in d.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES
+                   and p.is_file())
+    if not files:
+        raise InputError(f"{d}: no background photos ({' '.join(IMAGE_SUFFIXES)}) found")
+    return tuple(files)
+
+
+def _backgrounds_fingerprint(files: tuple[str, ...]) -> list:
+    # Names and sizes: cheap for 100K photos, and a changed photo almost always changes size.
+    return [[Path(f).name, os.path.getsize(f)] for f in files]
+
+
+def make_stage_geometry(cfg: BuildConfig) -> Stage:
+    return Stage("geometry", "geometry", GEOMETRY_DIR, geometry_key(cfg))
+
+
+def make_stage_render(cfg: BuildConfig, scene: SceneConfig, name: str,
+                      backgrounds_dir: str | Path | None) -> Stage:
+    bgs: tuple[str, ...] = ()
+    key = render_key(cfg, scene)
+    if scene.background.mode == "photos":
+        bgs = list_backgrounds(scene.background.directory or backgrounds_dir)
+        key = stable_hash(key, _backgrounds_fingerprint(bgs))
+    return Stage("render", name, f"{RENDERS_DIR}/{name}", key, scene, bgs)
+
+
+def _source_sha(state: DatasetState, rec: Record) -> str:
+    """sha256 of the source file, reused from the index while size and mtime match."""
+    st = rec.path.stat()
+    entry = state.objects.get(rec.uid, {})
+    stat = [st.st_size, st.st_mtime_ns]
+    if entry.get("source_stat") == stat and entry.get("source_sha256"):
+        return entry["source_sha256"]
+    sha = file_sha256(rec.path)
+    entry["source_stat"] = stat
+    return sha
+
+
+def _progress(total: int, desc: str):
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, unit="obj", dynamic_ncols=True, disable=None,
+                file=sys.stderr, smoothing=0.1)
+
+
+# --------------------------------------------------------------------------- planning
+def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec], shard_size: int,
+               cfg: BuildConfig, root: str) -> list[UnitSpec]:
+    """Cut the pending objects into units of one shard each, reusing the plan a killed run
+    left (so a resumed build has the same shards as an uninterrupted one)."""
+    by_uid = {o.uid: o for o in pending}
+    plan = state.index["plans"].get(stage.plan_name)
+    units: list[tuple[str, list[str]]] = []
+    if plan and plan.get("key") == stage.key:
+        planned = {u for unit in plan["units"] for u in unit["uids"]}
+        for unit in plan["units"]:
+            uids = [u for u in unit["uids"] if u in by_uid]
+            if uids:
+                units.append((unit["path"], uids))
+        rest = [o.uid for o in pending if o.uid not in planned]
+    else:
+        rest = [o.uid for o in pending]
+    if rest:
+        state.index["plans"].pop(stage.plan_name, None)
+        start = state.next_shard_number(stage.directory)
+        rest.sort()
+        for i in range(0, len(rest), shard_size):
+            units.append((f"{stage.directory}/{shard_name(start + i // shard_size)}",
+                          rest[i:i + shard_size]))
+    state.index["plans"][stage.plan_name] = {
+        "key": stage.key, "units": [{"path": p, "uids": u} for p, u in units]}
+    state.save()
+    return [UnitSpec(stage=stage.kind, out=str(state.out), shard_path=p, stage_key=stage.key,
+                     objects=tuple(by_uid[u] for u in uids), config=cfg, root=root,
+                     scene=stage.scene, scene_name=stage.name if stage.kind == "render"
+                     else None, backgrounds=stage.backgrounds)
+            for p, uids in units]
+
+
+def merge_unit(state: DatasetState, stage: Stage, spec: UnitSpec, res: UnitResult) -> None:
+    """Record a finished unit in the index (the same merge for every executor) and save."""
+    keys = {o.uid: o.key for o in spec.objects}
+    for uid, summary in res.done.items():
+        entry = state.objects[uid]
+        if stage.kind == "geometry":
+            entry["geometry"] = res.shard_path
+            entry["geometry_key"] = keys[uid]
+            entry["norm_center"] = summary["norm_center"]
+            entry["norm_scale"] = summary["norm_scale"]
+        else:
+            entry.setdefault("renders", {})[stage.name] = res.shard_path
+            entry.setdefault("render_keys", {})[stage.name] = keys[uid]
+        state.clear_failure(uid, stage.plan_name)
+    for uid, error in res.failed.items():
+        state.record_failure(uid, stage.plan_name, error, keys[uid])
+    if res.entry is not None:
+        state.add_shard(res.entry)
+    plan = state.index["plans"].get(stage.plan_name)
+    if plan:
+        plan["units"] = [u for u in plan["units"] if u["path"] != spec.shard_path]
+        if not plan["units"]:
+            del state.index["plans"][stage.plan_name]
+    state.save()
+
+
+# --------------------------------------------------------------------------- running
+def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: BuildConfig,
+              root: str, executor, echo: Callable[[str], None]) -> StageReport:
+    report = StageReport(stage.name if stage.kind == "render" else "geometry",
+                         reasons=Counter())
+    t0 = time.perf_counter()
+    pending: list[ObjectSpec] = []
+    for rec in records:
+        entry = state.objects[rec.uid]
+        key = stage.object_key(entry["source_sha256"])
+        if stage.is_done(entry, key):
+            report.skipped += 1
+            continue
+        known = state.failure(rec.uid, stage.plan_name)
+        if known and known.get("key") == key:
+            report.failed += 1  # the same input failed before: not retried
+            report.reasons[known["error"].split(":")[-1].strip()[:80]] += 1
+            continue
+        norm = (None, None)
+        if entry.get("norm_center") is not None and entry.get("geometry_key") == \
+                stable_hash(geometry_key(cfg), entry["source_sha256"]):
+            norm = (tuple(entry["norm_center"]), entry["norm_scale"])
+        pending.append(ObjectSpec(uid=rec.uid, dataset=rec.dataset, category=rec.category,
+                                  path=str(rec.path), rel_path=rec.rel_path,
+                                  source_sha256=entry["source_sha256"], key=key,
+                                  norm_center=norm[0], norm_scale=norm[1]))
+    if not pending:
+        report.seconds = time.perf_counter() - t0
+        return report
+    units = plan_units(state, stage, pending, cfg.shard_size, cfg, root)
+    label = "geometry" if stage.kind == "geometry" else f"render {stage.name}"
+    bar = _progress(len(pending), label)
+
+    def on_object(uid: str, ok: bool) -> None:
+        bar.update(1)
+
+    def on_unit(spec: UnitSpec, res: UnitResult) -> None:
+        merge_unit(state, stage, spec, res)
+        report.done += len(res.done)
+        report.failed += len(res.failed)
+        for err in res.failed.values():
+            report.reasons[err.split(": ", 1)[-1][:80]] += 1
+
+    try:
+        executor.run(stage, units, on_object, on_unit)
+    finally:
+        bar.close()
+    state.collect_garbage()
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def _make_executor(name: str, cfg: BuildConfig, **kw):
+    from .executors import make_executor
+    return make_executor(name, cfg, **kw)
+
+
+def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[str, str]
+                     ) -> None:
+    for rec in records:
+        entry = state.objects.setdefault(rec.uid, {})
+        entry.update(dataset=rec.dataset, category=rec.category,
+                     category_name=rec.category_name, model_id=rec.model_id,
+                     split=subsets.get(rec.uid, ""), source_path=rec.rel_path)
+        entry["source_sha256"] = _source_sha(state, rec)
+        entry.setdefault("renders", {})
+
+
+def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
+               echo: Callable[[str], None]) -> int:
+    total_bytes = sum(s["bytes"] for s in state.index["shards"])
+    failed_any = False
+    for r in reports:
+        line = (f"{r.name}: {r.done} built, {r.skipped} already done, {r.failed} failed "
+                f"({r.seconds:.1f} s)")
+        echo(line)
+        if r.failed:
+            failed_any = True
+            for reason, n in (r.reasons or Counter()).most_common(5):
+                echo(f"  {n} x {reason}")
+    echo(f"dataset: {len(state.objects)} objects, {len(state.index['shards'])} shards, "
+         f"{total_bytes / 1e6:.1f} MB, {seconds:.1f} s; failures in "
+         f"{state.out / 'failures.jsonl'}")
+    return 1 if failed_any else 0
+
+
+def _parse_stages(stages: str) -> set[str]:
+    out = {s.strip() for s in stages.split(",") if s.strip()}
+    bad = out - set(STAGES)
+    if bad or not out:
+        raise InputError(f"--stages {stages!r}: expected a comma-separated list of "
+                         f"{', '.join(STAGES)}")
+    return out
+
+
+def build_dataset(root, out, *, source="shapenet", split=None, subset="all", scenes=(),
+                  dof="3", views=25, resolution=256, samples=None, backgrounds=None,
+                  sdf_points=100_000, surface_points=100_000, iou_points=100_000,
+                  grid_resolution=256, shard_size=128, workers=0, executor="local",
+                  limit=None, seed=0, stages="geometry,render", device="auto",
+                  ray_address=None, merge_only=False, echo: Callable[[str], None] | None = None,
+                  geometry_overrides: dict | None = None, executor_options: dict | None = None
+                  ) -> int:
+    """Build (or resume) the dataset at ``out`` from the tree at ``root``; -> exit status."""
+    echo = echo or (lambda s: print(s, file=sys.stderr))
+    t0 = time.perf_counter()
+    todo = _parse_stages(stages)
+    try:
+        geometry = replace(GeometryConfig(), sdf_points=sdf_points,
+                           surface_points=surface_points, iou_points=iou_points,
+                           grid_resolution=grid_resolution, **(geometry_overrides or {}))
+        cfg = BuildConfig(seed=seed, geometry=geometry,
+                          camera=replace(CameraConfig(), resolution=resolution),
+                          poses=replace(PoseConfig(), dof=int(dof), views=views),
+                          shard_size=shard_size, workers=workers, device=device)
+        cfg = from_dict(BuildConfig, to_dict(cfg), "command line")  # validate every value
+    except TypeError as e:
+        raise InputError(f"bad option: {e}") from e
+    scene_cfgs = [load_scene(s) for s in (scenes or ("basic", "lrbg"))]
+    if samples is not None:
+        scene_cfgs = [replace(s, **{"cycles.samples": samples}) for s in scene_cfgs]
+    names = [safe_name(s.name) for s in scene_cfgs]
+    if len(set(names)) != len(names):
+        raise InputError(f"--scene: two scenes share the name {names}")
+    records = discover(root, source)
+    subsets = resolve_split(records, source, split)
+    chosen = select(records, subsets, subset)
+    if limit is not None:
+        chosen = chosen[:limit]
+    if not chosen:
+        raise InputError(f"{root}: no objects in subset '{subset}' of the split")
+    root_s = str(Path(root).resolve())
+    with DatasetState(out) as state:
+        state.remove_stale_temporaries()
+        if merge_only:
+            from .executors import merge_pending
+            merge_pending(state)
+            return 0
+        prev_root = state.index.get("root")
+        if prev_root and prev_root != root_s:
+            log.warning("%s was built from %s; now building from %s", out, prev_root, root_s)
+        state.index.update(root=root_s, source=source, config=to_dict(cfg),
+                           config_hash=stable_hash(cfg), versions=versions())
+        _prepare_objects(state, chosen, subsets)
+        stage_list: list[Stage] = []
+        if "geometry" in todo:
+            stage_list.append(make_stage_geometry(cfg))
+        if "render" in todo:
+            for scene, name in zip(scene_cfgs, names):
+                st = make_stage_render(cfg, scene, name, backgrounds)
+                stage_list.append(st)
+                state.index["renders"][name] = {
+                    "scene": to_dict(scene), "scene_hash": stable_hash(scene), "key": st.key,
+                    "camera": to_dict(cfg.camera), "poses": to_dict(cfg.poses),
+                    "backgrounds": len(st.backgrounds)}
+        state.save()
+        reports = []
+        with _make_executor(executor, cfg, ray_address=ray_address,
+                            **(executor_options or {})) as ex:
+            for st in stage_list:
+                reports.append(run_stage(state, st, chosen, cfg, root_s, ex, echo))
+        return _summarize(reports, state, time.perf_counter() - t0, echo)
+
+
+def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgrounds=None,
+                   workers=0, device="auto", executor="local", ray_address=None,
+                   echo: Callable[[str], None] | None = None,
+                   executor_options: dict | None = None) -> int:
+    """Render the objects of an existing dataset with ``scene`` into ``renders/<name>``,
+    with the dataset's poses (paired with its other render sets); geometry is untouched."""
+    echo = echo or (lambda s: print(s, file=sys.stderr))
+    t0 = time.perf_counter()
+    scene_cfg = load_scene(scene)
+    if samples is not None:
+        scene_cfg = replace(scene_cfg, **{"cycles.samples": samples})
+    name = safe_name(name or scene_cfg.name)
+    with DatasetState(out, create=False) as state:
+        state.remove_stale_temporaries()
+        index = state.index
+        cfg = from_dict(BuildConfig, index["config"], f"{Path(out) / 'index.json'}")
+        cfg = replace(cfg, workers=workers, device=device)
+        root = Path(index["root"])
+        uids = sorted(u for u, o in state.objects.items()
+                      if subset == "all" or o.get("split") == subset)
+        if not uids:
+            raise InputError(f"{out}: no objects in subset '{subset}'")
+        recs = []
+        for u in uids:
+            o = state.objects[u]
+            path = root / o["source_path"]
+            if not path.is_file():
+                state.record_failure(u, f"render:{name}", f"{path}: source mesh not found",
+                                     "")
+                continue
+            recs.append(Record(uid=u, dataset=o["dataset"], category=o["category"],
+                               model_id=o.get("model_id", u), path=path,
+                               rel_path=o["source_path"],
+                               category_name=o.get("category_name", o["category"])))
+        st = make_stage_render(cfg, scene_cfg, name, backgrounds)
+        index["renders"][name] = {"scene": to_dict(scene_cfg),
+                                  "scene_hash": stable_hash(scene_cfg), "key": st.key,
+                                  "camera": to_dict(cfg.camera), "poses": to_dict(cfg.poses),
+                                  "backgrounds": len(st.backgrounds)}
+        state.save()
+        with _make_executor(executor, cfg, ray_address=ray_address,
+                            **(executor_options or {})) as ex:
+            rep = run_stage(state, st, recs, cfg, str(root), ex, echo)
+        return _summarize([rep], state, time.perf_counter() - t0, echo)

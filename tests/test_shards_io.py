@@ -1,0 +1,151 @@
+"""Shard writer and reader round trips on real HDF5 files."""
+
+import multiprocessing as mp
+import pickle
+
+import h5py
+import numpy as np
+import pytest
+
+from shapegen_data.shards import open_dataset
+from shapegen_data.shards.index import DatasetState
+from shapegen_data.shards.writer import ShardWriter
+
+
+def _geometry(rng, n=5000):
+    return {
+        "sdf_points": rng.uniform(-0.6, 0.6, (n, 3)).astype(np.float32),
+        "sdf_values": rng.normal(0, 0.1, n).astype(np.float32),
+        "surface_points": rng.normal(size=(100, 3)).astype(np.float32),
+        "surface_normals": np.tile(np.float32([0, 0, 1]), (100, 1)),
+        "iou_points": rng.uniform(-0.6, 0.6, (200, 3)).astype(np.float32),
+        "iou_occupancy": rng.random(200) < 0.3,
+        "mesh_vertices": rng.normal(size=(10, 3)).astype(np.float32),
+        "mesh_faces": rng.integers(0, 10, (12, 3)).astype(np.int32),
+    }
+
+
+def _render(rng, v=4, h=16):
+    depth = np.where(rng.random((v, h, h)) < 0.5, 2.0, 0.0).astype(np.float32)
+    return {
+        "rgb": rng.integers(0, 255, (v, h, h, 3), dtype=np.uint8),
+        "depth": depth,
+        "normal": np.where(depth[..., None] > 0, np.float16([0, 0, -1]), 0).astype(np.float16),
+        "mask": depth > 0,
+        "K": np.eye(3, dtype=np.float32),
+        "world_to_camera": np.tile(np.eye(4, dtype=np.float32), (v, 1, 1)),
+        "azimuth": np.arange(v, dtype=np.float32),
+        "elevation": np.zeros(v, np.float32),
+        "object_rotation": np.eye(3, dtype=np.float32),
+    }
+
+
+@pytest.fixture()
+def dataset(tmp_path):
+    rng = np.random.default_rng(0)
+    out = tmp_path / "ds"
+    geo = {u: _geometry(rng) for u in ("a", "b")}
+    ren = {u: _render(rng) for u in ("a", "b")}
+    with DatasetState(out) as st:
+        for kind, data, rel in [("geometry", geo, "geometry/shard-00000.h5"),
+                                ("render", ren, "renders/basic/shard-00000.h5")]:
+            w = ShardWriter(out / rel, kind=kind, key="k", per_view=kind == "render")
+            for uid, arrays in data.items():
+                w.add(uid, arrays, {"dataset": "x", "category": "c", "note": {"a": 1}})
+            entry = w.close()
+            entry["path"] = rel
+            st.add_shard(entry)
+        for uid in geo:
+            st.objects[uid] = {"split": "train" if uid == "a" else "test",
+                               "geometry": "geometry/shard-00000.h5",
+                               "renders": {"basic": "renders/basic/shard-00000.h5"}}
+        st.index["renders"]["basic"] = {"scene": {}, "scene_hash": ""}
+        st.save()
+    return out, geo, ren
+
+
+def test_round_trip(dataset):
+    out, geo, ren = dataset
+    ds = open_dataset(out)
+    assert ds.uids == ["a", "b"] and ds.scenes == ["basic"]
+    assert ds.subset("train") == ["a"]
+    g = ds.geometry("b")
+    for k, v in geo["b"].items():
+        assert g[k].dtype == v.dtype and np.array_equal(g[k], v)
+    assert g["attrs"]["note"] == {"a": 1}
+    v = ds.view("a", "basic", 2)
+    assert np.array_equal(v["rgb"], ren["a"]["rgb"][2])
+    assert np.array_equal(v["depth"], ren["a"]["depth"][2])
+    assert v["K"].shape == (3, 3) and v["world_to_camera"].shape == (4, 4)
+    with pytest.raises(IndexError):
+        ds.view("a", "basic", 4)
+    with pytest.raises(KeyError):
+        ds.view("zzz", "basic", 0)
+
+
+def test_views_are_chunked_one_per_chunk(dataset):
+    out, _, _ = dataset
+    with h5py.File(out / "renders/basic/shard-00000.h5") as f:
+        for name in ("rgb", "depth", "normal", "mask"):
+            d = f["objects/a"][name]
+            assert d.chunks == (1,) + d.shape[1:]
+            assert d.compression == "gzip"
+
+
+def test_sdf_samples_come_from_the_stored_arrays(dataset):
+    out, geo, _ = dataset
+    ds = open_dataset(out)
+    p, d = ds.sdf("a", 2048, np.random.default_rng(1))
+    assert p.shape == (2048, 3) and d.shape == (2048,)
+    table = {tuple(x): y for x, y in zip(geo["a"]["sdf_points"], geo["a"]["sdf_values"])}
+    assert all(table[tuple(x)] == y for x, y in zip(p, d))
+    assert len({tuple(x) for x in p}) == 2048  # without replacement
+    p2, _ = ds.sdf("a", 2048, np.random.default_rng(1))
+    assert np.array_equal(p, p2)
+
+
+def _read_in_child(ds, q):
+    q.put(ds.view("b", "basic", 1)["rgb"].sum())
+
+
+def test_dataset_pickles_into_spawned_workers(dataset):
+    out, _, ren = dataset
+    ds = open_dataset(out)
+    ds.view("a", "basic", 0)  # open handles in the parent first
+    clone = pickle.loads(pickle.dumps(ds))
+    assert clone._files == {} or len(clone._files) == 0
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_read_in_child, args=(ds, q))
+    p.start()
+    got = q.get(timeout=60)
+    p.join()
+    assert got == ren["b"]["rgb"][1].sum()
+
+
+def test_identical_content_gives_identical_bytes(tmp_path):
+    rng = np.random.default_rng(3)
+    arrays = _geometry(rng)
+    paths = []
+    for i in range(2):
+        w = ShardWriter(tmp_path / f"s{i}.h5", kind="geometry", key="k")
+        w.add("u", arrays, {"x": 1})
+        w.close()
+        paths.append(tmp_path / f"s{i}.h5")
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+
+
+def test_aborted_shard_leaves_nothing_under_its_name(tmp_path):
+    rng = np.random.default_rng(4)
+    w = ShardWriter(tmp_path / "shard-00000.h5", kind="geometry", key="k")
+    w.add("u", _geometry(rng), {})
+    w.abort()
+    assert not (tmp_path / "shard-00000.h5").exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_second_writer_is_refused(tmp_path):
+    from shapegen_data.errors import InputError
+    with DatasetState(tmp_path / "ds"):
+        with pytest.raises(InputError, match="another shapegen process"):
+            DatasetState(tmp_path / "ds")
