@@ -170,27 +170,26 @@ def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec], sha
             for p, uids in units]
 
 
-def merge_unit(state: DatasetState, stage: Stage, spec: UnitSpec, res: UnitResult) -> None:
+def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
     """Record a finished unit in the index (the same merge for every executor) and save."""
-    keys = {o.uid: o.key for o in spec.objects}
     for uid, summary in res.done.items():
         entry = state.objects[uid]
         if stage.kind == "geometry":
             entry["geometry"] = res.shard_path
-            entry["geometry_key"] = keys[uid]
+            entry["geometry_key"] = res.keys[uid]
             entry["norm_center"] = summary["norm_center"]
             entry["norm_scale"] = summary["norm_scale"]
         else:
             entry.setdefault("renders", {})[stage.name] = res.shard_path
-            entry.setdefault("render_keys", {})[stage.name] = keys[uid]
+            entry.setdefault("render_keys", {})[stage.name] = res.keys[uid]
         state.clear_failure(uid, stage.plan_name)
     for uid, error in res.failed.items():
-        state.record_failure(uid, stage.plan_name, error, keys[uid])
+        state.record_failure(uid, stage.plan_name, error, res.keys.get(uid, ""))
     if res.entry is not None:
         state.add_shard(res.entry)
     plan = state.index["plans"].get(stage.plan_name)
     if plan:
-        plan["units"] = [u for u in plan["units"] if u["path"] != spec.shard_path]
+        plan["units"] = [u for u in plan["units"] if u["path"] != res.shard_path]
         if not plan["units"]:
             del state.index["plans"][stage.plan_name]
     state.save()
@@ -233,7 +232,7 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
         bar.update(1)
 
     def on_unit(spec: UnitSpec, res: UnitResult) -> None:
-        merge_unit(state, stage, spec, res)
+        merge_unit(state, stage, res)
         report.done += len(res.done)
         report.failed += len(res.failed)
         for err in res.failed.values():

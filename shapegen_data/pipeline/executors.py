@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from ..config import BuildConfig
-from ..errors import InputError, MeshError, NotAvailableError
+from ..errors import InputError, MeshError
 from .units import (ObjectResult, ObjectSpec, UnitResult, UnitSpec, geometry_object,
                     geometry_results, render_results, run_unit)
 
@@ -136,17 +136,18 @@ class LocalExecutor:
 
 
 def make_executor(name: str, cfg: BuildConfig, ray_address: str | None = None, **kw: Any):
+    """The executor called ``name`` ('local', 'ray' or 'slurm'); ``kw`` are its options."""
     if name == "local":
         return LocalExecutor(cfg, **kw)
     if name == "ray":
-        raise NotAvailableError("--executor ray is not available in this version of "
-                                "shapegen yet")
+        from .ray_executor import RayExecutor
+        return RayExecutor(cfg, ray_address=ray_address, **kw)
     if name == "slurm":
-        raise NotAvailableError("--executor slurm is not available in this version of "
-                                "shapegen yet")
+        from .slurm_executor import SlurmExecutor
+        return SlurmExecutor(cfg, **kw)
     raise InputError(f"unknown executor '{name}' (expected local, ray or slurm)")
 
 
-def merge_pending(state) -> None:
-    raise NotAvailableError("--merge-only merges the shards of a SLURM build; the SLURM "
-                            "executor is not available in this version of shapegen yet")
+def merge_pending(state) -> int:
+    from .slurm_executor import merge_pending as merge
+    return merge(state)

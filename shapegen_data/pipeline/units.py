@@ -56,10 +56,14 @@ class UnitSpec:
 
 @dataclass
 class UnitResult:
+    """What the merge needs of a finished unit (plain data: it travels back from Ray tasks
+    and SLURM jobs, and is saved beside the shard for `build --merge-only`)."""
+
     shard_path: str
     entry: dict | None                          # index entry of the written shard, or None
     done: dict[str, dict] = field(default_factory=dict)      # uid -> per-object summary
     failed: dict[str, str] = field(default_factory=dict)     # uid -> error
+    keys: dict[str, str] = field(default_factory=dict)       # uid -> the object's stage key
     seconds: float = 0.0
 
 
@@ -140,7 +144,8 @@ def run_unit(spec: UnitSpec, results: Iterable[ObjectResult],
 
     t0 = time.perf_counter()
     out = Path(spec.out)
-    res = UnitResult(shard_path=spec.shard_path, entry=None)
+    res = UnitResult(shard_path=spec.shard_path, entry=None,
+                     keys={o.uid: o.key for o in spec.objects})
     writer = None
     try:
         for uid, arrays, attrs in results:
