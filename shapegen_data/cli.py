@@ -101,7 +101,23 @@ def main(verbose: int) -> None:
 @click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto",
               show_default=True, help="Render device.")
 @click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
-@click.option("--merge-only", is_flag=True, help="Only merge finished shards into index.json.")
+@click.option("--merge-only", is_flag=True,
+              help="Only merge the shards of finished SLURM tasks into index.json.")
+@click.option("--slurm-partition", default=None, help="SLURM partition (--executor slurm).")
+@click.option("--slurm-gpus", type=int, default=0, show_default=True,
+              help="GPUs per SLURM array task.")
+@click.option("--slurm-cpus", type=int, default=8, show_default=True,
+              help="CPUs per SLURM array task.")
+@click.option("--slurm-mem-gb", type=int, default=32, show_default=True,
+              help="Memory per SLURM array task (GB).")
+@click.option("--slurm-time-min", type=int, default=240, show_default=True,
+              help="Time limit per SLURM array task (minutes).")
+@click.option("--slurm-array-parallelism", type=int, default=256, show_default=True,
+              help="At most this many array tasks run at once.")
+@click.option("--slurm-cluster", type=click.Choice(["auto", "slurm", "local"]), default="auto",
+              show_default=True,
+              help="local: run the array tasks as processes on this machine (to try a "
+                   "SLURM set-up without a cluster).")
 @_run
 def build(root, out, **opts):
     """Build a dataset from the meshes under ROOT into OUT (geometry, renders, shards).
@@ -111,7 +127,11 @@ def build(root, out, **opts):
     the build goes on; a rerun resumes and skips what is done.
     """
     from .pipeline import build_dataset
-    return build_dataset(root, out, **opts)
+    slurm = {k: opts.pop(k) for k in list(opts) if k.startswith("slurm_")}
+    cluster = slurm.pop("slurm_cluster")
+    slurm["cluster"] = None if cluster == "auto" else cluster
+    return build_dataset(root, out, executor_options=slurm if opts["executor"] == "slurm"
+                         else None, echo=click.echo, **opts)
 
 
 @main.command()

@@ -30,3 +30,47 @@ SAMPLES = REPO / "shapegen_data" / "samples"
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
     return FIXTURES
+
+
+# --------------------------------------------------------------------------- tiny datasets
+#: A build small enough for tests: real geometry, real Cycles renders, real shards.
+TINY_MODELS = ("03797390/f7fe99a57f62e816c4f5edb6ec6503e9",   # mug (unseen class: test)
+               "04379243/120a3539deb2490aed22a3276032af87",   # textured table (train)
+               "04256520/756f665c27b349f705d26c901a1a5fe2")   # textured sofa (train)
+TINY_BUILD = dict(source="shapenet", views=2, resolution=32, samples=2, sdf_points=4000,
+                  surface_points=2000, iou_points=2000, grid_resolution=64, shard_size=2,
+                  workers=2, seed=0, dof="3")
+
+
+def make_tree(dst: Path, models=TINY_MODELS, root: Path = SHAPENET) -> Path:
+    """Copy ShapeNet-layout models (with their textures) and taxonomy.json to ``dst``."""
+    import shutil
+    for m in models:
+        shutil.copytree(root / m, dst / m, dirs_exist_ok=True)
+    if (root / "taxonomy.json").exists():
+        shutil.copy(root / "taxonomy.json", dst / "taxonomy.json")
+    return dst
+
+
+def _shared_tmp(tmp_path_factory, worker_id: str) -> Path:
+    base = tmp_path_factory.getbasetemp()
+    return base if worker_id == "master" else base.parent
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, worker_id) -> Path:
+    """A dataset of TINY_MODELS (geometry, basic and lrbg renders), built once per test run
+    and shared by every xdist worker. Treat it as read-only: copy it before changing it."""
+    from filelock import FileLock
+
+    from shapegen_data.pipeline import build_dataset
+
+    shared = _shared_tmp(tmp_path_factory, worker_id)
+    out = shared / "tiny_dataset"
+    with FileLock(str(shared / "tiny_dataset.lock")):
+        if not (out / ".complete").exists():
+            tree = make_tree(shared / "tiny_tree")
+            code = build_dataset(tree, out, echo=lambda s: None, **TINY_BUILD)
+            assert code == 0, f"tiny build failed: {(out / 'failures.jsonl').read_text()}"
+            (out / ".complete").write_text("")
+    return out

@@ -328,11 +328,14 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
         raise InputError(f"{root}: no objects in subset '{subset}' of the split")
     root_s = str(Path(root).resolve())
     with DatasetState(out) as state:
-        state.remove_stale_temporaries()
-        if merge_only:
+        if merge_only:  # SLURM tasks may still be writing: leave their temporaries alone
             from .executors import merge_pending
-            merge_pending(state)
+            n = merge_pending(state)
+            echo(f"merged {n} finished unit(s) into {state.out / 'index.json'}; "
+                 f"{sum(len(p['units']) for p in state.index['plans'].values())} still "
+                 f"pending")
             return 0
+        state.remove_stale_temporaries()
         prev_root = state.index.get("root")
         if prev_root and prev_root != root_s:
             log.warning("%s was built from %s; now building from %s", out, prev_root, root_s)

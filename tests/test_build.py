@@ -1,0 +1,272 @@
+"""The whole build: shards and index, verify, inspect, resume after kill -9, incremental
+reruns, re-rendering with a new scene. Real geometry, real Cycles, real HDF5."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import BROKEN, REPO, TINY_BUILD, TINY_MODELS, make_tree
+from shapegen_data.cli import main
+from shapegen_data.fileio import file_sha256
+from shapegen_data.pipeline import build_dataset, render_dataset
+from shapegen_data.shards import open_dataset
+from shapegen_data.shards.verify import verify_dataset
+
+
+def _all_arrays(out: Path) -> dict[tuple, np.ndarray]:
+    """Every array of every object, keyed by (kind, scene, uid, name), via the index."""
+    ds = open_dataset(out)
+    arrays = {}
+    for uid in ds.uids:
+        info = ds.info(uid)
+        if info.get("geometry"):
+            for k, v in ds.geometry(uid).items():
+                if k != "attrs":
+                    arrays[("geometry", "", uid, k)] = v
+        for scene in info.get("renders", {}):
+            for k, v in ds.renders(uid, scene).items():
+                if k != "attrs":
+                    arrays[("render", scene, uid, k)] = v
+    return arrays
+
+
+def _assert_same_arrays(a: Path, b: Path) -> None:
+    x, y = _all_arrays(a), _all_arrays(b)
+    assert sorted(x) == sorted(y)
+    for k in x:
+        assert x[k].dtype == y[k].dtype and np.array_equal(x[k], y[k]), k
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".lock"))
+    return dst
+
+
+def test_index_lists_everything(tiny_dataset):
+    idx = json.loads((tiny_dataset / "index.json").read_text())
+    assert idx["schema"] == "shapegen/1" and idx["config_hash"]
+    assert idx["config"]["camera"]["distance"] == 2.2
+    assert {"bpy", "numpy", "h5py", "shapegen"} <= set(idx["versions"])
+    assert set(idx["renders"]) == {"basic", "lrbg"}
+    assert len(idx["objects"]) == len(TINY_MODELS)
+    for s in idx["shards"]:
+        p = tiny_dataset / s["path"]
+        assert p.stat().st_size == s["bytes"] and file_sha256(p) == s["sha256"]
+        with h5py.File(p) as f:
+            assert len(f["objects"]) == s["objects"]
+    # shard size 2, three objects: two geometry shards and two per render set
+    kinds = sorted(s["path"].rsplit("/", 1)[0] for s in idx["shards"])
+    assert kinds == ["geometry"] * 2 + ["renders/basic"] * 2 + ["renders/lrbg"] * 2
+    splits = {o["category"]: o["split"] for o in idx["objects"].values()}
+    assert splits["03797390"] == "test" and splits["04379243"] == "train"
+    for o in idx["objects"].values():
+        assert o["geometry"].startswith("geometry/shard-")
+        assert set(o["renders"]) == {"basic", "lrbg"}
+    assert (tiny_dataset / "failures.jsonl").read_text() == ""
+
+
+def test_reader_gives_contract_shapes(tiny_dataset):
+    ds = open_dataset(tiny_dataset)
+    uid = ds.uids[0]
+    g = ds.geometry(uid)
+    assert g["sdf_points"].shape == (TINY_BUILD["sdf_points"], 3)
+    assert g["sdf_values"].dtype == np.float32 and g["mesh_faces"].dtype == np.int32
+    assert set(g["attrs"]) >= {"dataset", "category", "source_path", "source_sha256",
+                               "norm_center", "norm_scale"}
+    v = ds.view(uid, "lrbg", 1)
+    r = TINY_BUILD["resolution"]
+    assert v["rgb"].shape == (r, r, 3) and v["rgb"].dtype == np.uint8
+    assert v["depth"].shape == (r, r) and v["mask"].dtype == bool
+    assert np.array_equal(v["mask"], v["depth"] > 0)
+    p, d = ds.sdf(uid, 512, np.random.default_rng(0))
+    assert p.shape == (512, 3) and d.shape == (512,)
+
+
+def test_verify_passes_then_catches_a_flipped_byte(tiny_dataset, tmp_path):
+    assert verify_dataset(tiny_dataset) == []
+    r = CliRunner().invoke(main, ["verify", str(tiny_dataset)])
+    assert r.exit_code == 0, r.output
+    bad = _copy(tiny_dataset, tmp_path / "bad")
+    shard = json.loads((bad / "index.json").read_text())["shards"][3]["path"]
+    data = bytearray((bad / shard).read_bytes())
+    data[len(data) // 2] ^= 0x40
+    (bad / shard).write_bytes(bytes(data))
+    r = CliRunner().invoke(main, ["verify", str(bad)])
+    assert r.exit_code == 1
+    assert shard in r.output and "sha256" in r.output
+
+
+def test_verify_names_shard_and_object_for_inconsistent_arrays(tiny_dataset, tmp_path):
+    bad = _copy(tiny_dataset, tmp_path / "bad2")
+    idx = json.loads((bad / "index.json").read_text())
+    uid = sorted(idx["objects"])[0]
+    rel = idx["objects"][uid]["renders"]["basic"]
+    with h5py.File(bad / rel, "r+") as f:
+        d = f[f"objects/{uid}/depth"]
+        arr = d[()]
+        arr[arr > 0] += 0.3  # depth no longer lands on the mesh
+        d[...] = arr
+    # Re-list the shard's checksum so only the content check can catch it.
+    for s in idx["shards"]:
+        if s["path"] == rel:
+            s["sha256"], s["bytes"] = file_sha256(bad / rel), (bad / rel).stat().st_size
+    (bad / "index.json").write_text(json.dumps(idx))
+    problems = verify_dataset(bad)
+    assert any(rel in p and uid in p and "back-projected" in p for p in problems), problems
+
+
+def test_inspect_counts_and_preview(tiny_dataset, tmp_path):
+    png = tmp_path / "sheet.png"
+    r = CliRunner().invoke(main, ["inspect", str(tiny_dataset), "--json", "--preview", str(png)])
+    assert r.exit_code == 0, r.output
+    info = json.loads(r.output)
+    assert info["objects"] == 3 and info["splits"] == {"train": 2, "test": 1}
+    assert info["render_sets"] == {"basic": 3, "lrbg": 3}
+    from PIL import Image
+    im = np.asarray(Image.open(png))
+    assert im.shape[0] > 32 and im.shape[1] == 4 * TINY_BUILD["resolution"]
+    assert im.std() > 10  # not a blank sheet
+
+
+def test_rerun_does_nothing_and_changes_nothing(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path / "again")
+    before = {p: file_sha256(p) for p in ds.rglob("*.h5")}
+    lines = []
+    tree = Path(json.loads((ds / "index.json").read_text())["root"])
+    assert build_dataset(tree, ds, echo=lines.append, **TINY_BUILD) == 0
+    assert any(l.startswith("geometry: 0 built, 3 already done") for l in lines), lines
+    assert any(l.startswith("lrbg: 0 built, 3 already done") for l in lines), lines
+    assert {p: file_sha256(p) for p in ds.rglob("*.h5")} == before
+
+
+def test_changed_scene_rerenders_only_that_scene(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path / "scene")
+    tree = Path(json.loads((ds / "index.json").read_text())["root"])
+    geo_before = {p: file_sha256(p) for p in (ds / "geometry").glob("*.h5")}
+    basic_before = {p: file_sha256(p) for p in (ds / "renders/basic").glob("*.h5")}
+    text = (REPO / "blender_scenes/lrbg.toml").read_text()
+    mine = tmp_path / "lrbg.toml"  # same name, brighter area light
+    mine.write_text(text.replace("area_strength_range = [300.0, 650.0]",
+                                 "area_strength_range = [700.0, 900.0]"))
+    lines = []
+    code = build_dataset(tree, ds, echo=lines.append, **{**TINY_BUILD, "scenes": ("basic",
+                                                                                   str(mine))})
+    assert code == 0
+    assert any(l.startswith("geometry: 0 built") for l in lines), lines
+    assert any(l.startswith("basic: 0 built") for l in lines), lines
+    assert any(l.startswith("lrbg: 3 built") for l in lines), lines
+    assert {p: file_sha256(p) for p in (ds / "geometry").glob("*.h5")} == geo_before
+    assert {p: file_sha256(p) for p in (ds / "renders/basic").glob("*.h5")} == basic_before
+    assert verify_dataset(ds) == []
+    # The stale lrbg shards are gone from disk and index; the new ones are listed.
+    idx = json.loads((ds / "index.json").read_text())
+    listed = {s["path"] for s in idx["shards"]}
+    on_disk = {str(p.relative_to(ds)) for p in ds.rglob("*.h5")}
+    assert listed == on_disk
+
+
+def test_changed_sdf_settings_recompute_only_geometry(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path / "sdf")
+    tree = Path(json.loads((ds / "index.json").read_text())["root"])
+    renders_before = {p: file_sha256(p) for p in (ds / "renders").rglob("*.h5")}
+    lines = []
+    code = build_dataset(tree, ds, echo=lines.append, **{**TINY_BUILD, "sdf_points": 3000})
+    assert code == 0
+    assert any(l.startswith("geometry: 3 built") for l in lines), lines
+    assert any(l.startswith("basic: 0 built") for l in lines), lines
+    assert {p: file_sha256(p) for p in (ds / "renders").rglob("*.h5")} == renders_before
+    g = open_dataset(ds).geometry(open_dataset(ds).uids[0])
+    assert g["sdf_points"].shape == (3000, 3)
+
+
+def test_render_command_adds_a_paired_render_set(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path / "rr")
+    geo_before = {p: p.read_bytes() for p in (ds / "geometry").glob("*.h5")}
+    scene = tmp_path / "dusk.toml"
+    scene.write_text((REPO / "blender_scenes/lrbg.toml").read_text()
+                     .replace("temperature_range = [5000.0, 7000.0]",
+                              "temperature_range = [3000.0, 3500.0]"))
+    r = CliRunner().invoke(main, ["render", str(ds), "--scene", str(scene), "--name", "dusk",
+                                  "--samples", "2"])
+    assert r.exit_code == 0, r.output
+    assert {p: p.read_bytes() for p in (ds / "geometry").glob("*.h5")} == geo_before
+    d = open_dataset(ds)
+    assert d.scenes == ["basic", "dusk", "lrbg"]
+    for uid in d.uids:
+        a, b = d.renders(uid, "lrbg"), d.renders(uid, "dusk")
+        assert np.array_equal(a["world_to_camera"], b["world_to_camera"])  # paired poses
+        assert np.array_equal(a["mask"], b["mask"])
+    assert verify_dataset(ds) == []
+
+
+def test_broken_mesh_is_reported_and_the_rest_is_built(tmp_path):
+    tree = make_tree(tmp_path / "tree", TINY_MODELS[:1])
+    bad = tree / "04379243" / "deadbeef" / "models"
+    bad.mkdir(parents=True)
+    shutil.copy(BROKEN / "obj_empty.obj", bad / "model_normalized.obj")
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["build", str(tree), "--out", str(out), "--stages", "geometry",
+                                  "--grid-resolution", "48", "--sdf-points", "1000",
+                                  "--surface-points", "500", "--iou-points", "500",
+                                  "--workers", "1"])
+    assert r.exit_code == 1, r.output
+    fails = [json.loads(l) for l in (out / "failures.jsonl").read_text().splitlines()]
+    assert len(fails) == 1 and fails[0]["uid"] == "04379243_deadbeef"
+    assert fails[0]["stage"] == "geometry"
+    assert "deadbeef/models/model_normalized.obj" in fails[0]["error"]
+    assert open_dataset(out).info("03797390_f7fe99a57f62e816c4f5edb6ec6503e9")["geometry"]
+    assert verify_dataset(out) == []
+
+
+def test_bad_inputs_exit_2(tmp_path):
+    r = CliRunner().invoke(main, ["build", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "nope" in r.output
+    r = CliRunner().invoke(main, ["render", str(tmp_path / "none"), "--scene", "basic"])
+    assert r.exit_code == 2 and "not a shapegen dataset" in r.output
+    r = CliRunner().invoke(main, ["verify", str(tmp_path / "none")])
+    assert r.exit_code == 1 and "index.json" in r.output
+
+
+def _cli_build(tree: Path, out: Path) -> list[str]:
+    args = [sys.executable, "-m", "shapegen_data.cli", "build", str(tree), "--out", str(out),
+            "--scene", "basic", "--views", "2", "--resolution", "32", "--samples", "2",
+            "--sdf-points", "4000", "--surface-points", "2000", "--iou-points", "2000",
+            "--grid-resolution", "64", "--shard-size", "1", "--workers", "2"]
+    return args
+
+
+def test_killed_build_resumes_to_identical_arrays(tmp_path):
+    tree = make_tree(tmp_path / "tree")
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    t0 = time.perf_counter()
+    subprocess.run(_cli_build(tree, ref), check=True, env=env, capture_output=True)
+    full = time.perf_counter() - t0
+    rng = np.random.default_rng(7)
+    kills = 0
+    for frac in sorted(rng.uniform(0.15, 0.9, 3)):
+        p = subprocess.Popen(_cli_build(tree, out), env=env, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL, start_new_session=True)
+        time.sleep(frac * full)
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)  # kill -9 the build and its workers
+            kills += 1
+        p.wait()
+    assert kills >= 1
+    subprocess.run(_cli_build(tree, out), check=True, env=env, capture_output=True)
+    _assert_same_arrays(ref, out)
+    assert verify_dataset(out) == []
+    leftovers = [p for p in out.rglob("*") if ".tmp-" in p.name]
+    assert leftovers == []

@@ -1,0 +1,138 @@
+"""The same build through the local executor, a local Ray cluster and submitit's local
+executor gives identical arrays; a Ray worker killed mid-build does not change the result."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import make_tree
+from shapegen_data.pipeline import build_dataset
+from shapegen_data.shards import open_dataset
+from shapegen_data.shards.verify import verify_dataset
+from test_build import _assert_same_arrays
+
+SMALL = dict(source="shapenet", scenes=("basic",), views=2, resolution=32, samples=2,
+             sdf_points=3000, surface_points=1000, iou_points=1000, grid_resolution=64,
+             shard_size=1, workers=2, seed=3, dof="3")
+
+
+@pytest.fixture(scope="module")
+def local_reference(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("scaleout")
+    tree = make_tree(tmp / "tree")
+    out = tmp / "local"
+    assert build_dataset(tree, out, echo=lambda s: None, **SMALL) == 0
+    return tree, out
+
+
+def test_slurm_local_executor_matches_local(local_reference, tmp_path):
+    tree, ref = local_reference
+    out = tmp_path / "slurm"
+    code = build_dataset(tree, out, executor="slurm", echo=lambda s: None,
+                         executor_options={"cluster": "local", "poll_s": 0.5}, **SMALL)
+    assert code == 0
+    _assert_same_arrays(ref, out)
+    assert verify_dataset(out) == []
+    assert not list((out / ".units").glob("*.json"))  # every result merged
+
+
+def test_slurm_driver_killed_then_merge_only_then_resume(local_reference, tmp_path):
+    """Array tasks outlive their driver; `--merge-only` merges what they wrote, and a rerun
+    submits only what is missing."""
+    tree, ref = local_reference
+    out = tmp_path / "merge"
+    cmd = [sys.executable, "-m", "shapegen_data.cli", "build", str(tree), "--out", str(out),
+           "--executor", "slurm", "--slurm-cluster", "local", "--scene", "basic",
+           "--views", "2", "--resolution", "32", "--samples", "2", "--sdf-points", "3000",
+           "--surface-points", "1000", "--iou-points", "1000", "--grid-resolution", "64",
+           "--shard-size", "1", "--workers", "2", "--seed", "3"]
+    driver = subprocess.Popen(cmd + ["--stages", "geometry"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    jobs = out / "logs" / "slurm"
+    deadline = time.time() + 120
+    while len(list(jobs.glob("*"))) < 3 and time.time() < deadline:
+        time.sleep(0.05)
+    driver.kill()  # the driver dies right after submitting; its array tasks go on
+    driver.wait()
+    deadline = time.time() + 240
+    while len(list(jobs.glob("*/*_result.pkl"))) < 3 and time.time() < deadline:
+        time.sleep(0.2)
+    assert len(list(jobs.glob("*/*_result.pkl"))) == 3
+    saved = len(list((out / ".units").glob("*.json")))
+    assert saved >= 1
+    r = subprocess.run(cmd + ["--merge-only"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert f"merged {saved} finished unit(s)" in r.stdout + r.stderr
+    ds = open_dataset(out)
+    assert all(ds.info(u).get("geometry") for u in ds.uids)
+    r = subprocess.run(cmd, capture_output=True, text=True)  # renders only: geometry is done
+    assert r.returncode == 0, r.stderr
+    assert "geometry: 0 built, 3 already done" in r.stdout + r.stderr
+    _assert_same_arrays(ref, out)
+
+
+def _ray_build_cmd(tree: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "shapegen_data.cli", "build", str(tree), "--out", str(out),
+            "--executor", "ray", "--scene", "basic", "--views", "2", "--resolution", "32",
+            "--samples", "2", "--sdf-points", "3000", "--surface-points", "1000",
+            "--iou-points", "1000", "--grid-resolution", "64", "--shard-size", "1",
+            "--workers", "2", "--seed", "3"]
+
+
+def _ray_worker_pids(task_name: str) -> list[int]:
+    out = subprocess.run(["ps", "-eo", "pid=,args="], capture_output=True, text=True).stdout
+    pids = []
+    for line in out.splitlines():
+        pid, _, args = line.strip().partition(" ")
+        if f"ray::{task_name}" in args:
+            pids.append(int(pid))
+    return pids
+
+
+def test_ray_matches_local_even_when_a_worker_is_killed(local_reference, tmp_path):
+    pytest.importorskip("ray")
+    tree, ref = local_reference
+    out = tmp_path / "ray"
+    env = {**os.environ, "RAY_ADDRESS": "", "PYTHONUNBUFFERED": "1"}
+    env.pop("RAY_ADDRESS")
+    p = subprocess.Popen(_ray_build_cmd(tree, out), env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    killed: list[str] = []
+
+    def killer():
+        deadline = time.time() + 240
+        while p.poll() is None and time.time() < deadline and len(killed) < 2:
+            for name in ("geometry_unit_task", "RenderActorBody"):
+                if name in {k for k, _ in killed}:
+                    continue
+                pids = _ray_worker_pids(name)
+                if pids:
+                    time.sleep(0.3)  # let it get into the unit
+                    try:
+                        os.kill(pids[0], signal.SIGKILL)
+                        killed.append((name, pids[0]))
+                    except ProcessLookupError:
+                        pass
+            time.sleep(0.05)
+
+    t = threading.Thread(target=killer)
+    t.start()
+    try:
+        output, _ = p.communicate(timeout=600)
+    finally:
+        t.join()
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 0, output
+    assert killed, "no Ray worker was seen to kill"
+    _assert_same_arrays(ref, out)
+    assert verify_dataset(out) == []
