@@ -116,11 +116,49 @@ class SyntheticDataset:
             self._views[uid] = {"rgb": np.stack(rgb), "depth": np.stack(depth),
                                 "normal": np.stack(normal), "mask": np.stack(mask),
                                 "K": v.K.astype(np.float32),
-                                "world_to_camera": v.world_to_camera.astype(np.float32)}
+                                "world_to_camera": v.world_to_camera.astype(np.float32),
+                                "azimuth": v.azimuth.astype(np.float32),
+                                "elevation": v.elevation.astype(np.float32),
+                                "object_rotation": v.object_rotation.astype(np.float32)}
             self.objects[uid] = {"dataset": "synthetic",
                                  "category": categories[i % len(categories)],
                                  "split": splits[i % len(splits)],
                                  "renders": {scene: "memory"}}
+
+    def write(self, out) -> "Path":
+        """Write the boxes as a dataset folder (schema shapegen/1: index.json, geometry and
+        render shards) through the shard writer; ``open_dataset(out)`` then reads them."""
+        import json
+        from pathlib import Path
+
+        from ..shards.schema import SCHEMA, shard_name
+        from ..shards.writer import ShardWriter
+        out = Path(out)
+        scene = self.scenes[0]
+        geo_rel = f"geometry/{shard_name(0)}"
+        ren_rel = f"renders/{scene}/{shard_name(0)}"
+        shards = []
+        with ShardWriter(out / geo_rel, kind="geometry", key="synthetic") as w:
+            for uid in self.uids:
+                g = dict(self._geometry[uid])
+                attrs = g.pop("attrs")
+                w.add(uid, g, {"dataset": "synthetic", "category": attrs["category"],
+                               "source_path": "", "source_sha256": "",
+                               "norm_center": [0.0, 0.0, 0.0], "norm_scale": 1.0,
+                               "half_extents": [float(x) for x in attrs["half_extents"]]})
+            shards.append({"path": geo_rel, **w.close()})
+        with ShardWriter(out / ren_rel, kind="render", key="synthetic", scene=scene,
+                         per_view=True) as w:
+            for uid in self.uids:
+                w.add(uid, self._views[uid], {})
+            shards.append({"path": ren_rel, **w.close()})
+        objects = {uid: {**o, "geometry": geo_rel, "renders": {scene: ren_rel}}
+                   for uid, o in self.objects.items()}
+        index = {"schema": SCHEMA, "config": self.config, "config_hash": "synthetic",
+                 "objects": objects, "shards": shards,
+                 "renders": {scene: {"scene": {"name": scene}, "scene_hash": "synthetic"}}}
+        (out / "index.json").write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
+        return out
 
     def num_views(self, uid: str, scene: str) -> int:
         return int(self._views[uid]["rgb"].shape[0])
