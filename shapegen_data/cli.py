@@ -192,7 +192,12 @@ def split(root, source, preset, out):
 @click.option("--thresholds", default=None,
               help="F-score thresholds in %% of the unit side, comma-separated.")
 @click.option("--convention", type=click.Choice(["paper", "occnet"]), default="paper",
-              show_default=True)
+              show_default=True,
+              help="paper: SDFNet's (CD without the 0.5 factor, near-surface IoU); occnet: "
+                   "Occupancy Networks' (CD-L1 with the 0.5 factor, uniform IoU).")
+@click.option("--normalize", is_flag=True,
+              help="Put both meshes in the ground truth's normalized frame first "
+                   "(bounding-box centre at the origin, longest side 1).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @_run

@@ -1,0 +1,273 @@
+"""Point-cloud shape metrics: Chamfer distance, normal consistency, F-score, precision, recall.
+
+Two conventions (``convention=``):
+
+- ``"paper"`` (SDFNet, from the original code): CD = mean(pred -> gt) + mean(gt -> pred),
+  Euclidean, not squared, no 0.5 factor; NC = 0.5 (mean |n . n_nn| both ways, the normal of
+  the nearest neighbour); F-score at d = 2PR / (P + R) with P, R the fractions of predicted /
+  ground-truth points whose nearest neighbour on the other cloud is strictly closer than d.
+- ``"occnet"`` (Occupancy Networks): CD-L1 = 0.5 (mean(pred -> gt) + mean(gt -> pred)), also
+  CD-L2 = 0.5 (mean squared both ways); NC and F-scores as above.
+
+Thresholds are fractions of the unit side of the normalized frame (0.01 == 1 %); the keys are
+in percent: ``fs@0.5``, ``fs@1``, ..., ``precision@1``, ``recall@1``.
+
+Speed: one KD-tree per direction and one query per direction, with every core; all
+thresholds are read from the same sorted distances (nothing is computed twice).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+#: The paper's F-score thresholds, fractions of the unit side (0.5, 1, 2, 5, 10, 20 %).
+DEFAULT_THRESHOLDS: tuple[float, ...] = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
+
+CONVENTIONS = ("paper", "occnet")
+
+#: Farthest two points of the unit cube can be: the original's score for a missing mesh.
+MAX_DISTANCE = math.sqrt(3.0)
+
+
+EMPTY_NOTE = ("scored as an empty prediction, as the original did (CD 2*sqrt(3), or sqrt(3) "
+              "as occnet's CD-L1; F-scores, NC and IoU 0)")
+
+
+class EmptyPredictionWarning(UserWarning):
+    """A prediction with no usable surface was scored as the original did (worst scores)."""
+
+
+def threshold_key(threshold: float, prefix: str = "fs") -> str:
+    """'fs@0.5' for 0.005: the threshold in percent of the unit side, shortest form."""
+    return f"{prefix}@{round(float(threshold) * 100.0, 6):g}"
+
+
+def parse_thresholds(text: str | None) -> tuple[float, ...]:
+    """'0.5,1,2' (percent of the unit side) -> (0.005, 0.01, 0.02); None or '' -> defaults.
+
+    Raises ValueError on a value that is not a positive finite number.
+    """
+    if text is None or not str(text).strip():
+        return DEFAULT_THRESHOLDS
+    out = []
+    for part in str(text).split(","):
+        part = part.strip().rstrip("%")
+        if not part:
+            continue
+        v = float(part)
+        if not math.isfinite(v) or v <= 0:
+            raise ValueError(f"threshold {part!r} is not a positive number of percent")
+        out.append(v / 100.0)
+    if not out:
+        raise ValueError(f"no thresholds in {text!r}")
+    return tuple(out)
+
+
+def _check_convention(convention: str) -> None:
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, not {convention!r}")
+
+
+def _unit(normals: np.ndarray) -> np.ndarray:
+    n = np.asarray(normals, dtype=np.float64)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    # zero normals stay zero (they count as |n . n| = 0, never as NaN)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+def nearest(source: np.ndarray, target: np.ndarray, workers: int = -1,
+            tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest target point of every source point.
+
+    source (N, 3), target (M, 3) float -> distances (N,) float64 Euclidean, indices (N,) int64
+    into target. ``tree`` may be a prebuilt cKDTree of target; ``workers=-1`` uses all cores.
+    """
+    if tree is None:
+        tree = cKDTree(np.asarray(target, dtype=np.float64))
+    d, i = tree.query(np.asarray(source, dtype=np.float64), k=1, workers=workers)
+    return np.asarray(d, dtype=np.float64), np.asarray(i, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class Matching:
+    """Nearest-neighbour correspondences between a predicted and a ground-truth cloud.
+
+    pred_to_gt (N,) float64: distance of each predicted point to the nearest GT point
+    (the original's 'accuracy' terms); pred_nearest (N,) int64: that GT point's index.
+    gt_to_pred (M,) float64, gt_nearest (M,) int64: the same from GT to prediction
+    ('completeness'). pred_normal_dot (N,), gt_normal_dot (M,) float64: |n . n_nn| in [0, 1],
+    or None when normals were not given.
+    """
+
+    pred_to_gt: np.ndarray
+    pred_nearest: np.ndarray
+    gt_to_pred: np.ndarray
+    gt_nearest: np.ndarray
+    pred_normal_dot: np.ndarray | None = None
+    gt_normal_dot: np.ndarray | None = None
+
+
+def match_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
+                       pred_normals: np.ndarray | None = None,
+                       gt_normals: np.ndarray | None = None,
+                       workers: int = -1) -> Matching:
+    """Both directions' nearest neighbours, one tree and one query each.
+
+    pred_points (N, 3), gt_points (M, 3) float; pred_normals (N, 3), gt_normals (M, 3) float
+    or None (any length: they are normalized here; a zero normal scores 0). N, M >= 1.
+    """
+    p = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
+    g = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0 or len(g) == 0:
+        raise ValueError("match_point_clouds needs at least one point on each side")
+    d_pg, i_pg = nearest(p, g, workers)
+    d_gp, i_gp = nearest(g, p, workers)
+    dot_p = dot_g = None
+    if pred_normals is not None and gt_normals is not None:
+        n_p = _unit(np.asarray(pred_normals).reshape(-1, 3))
+        n_g = _unit(np.asarray(gt_normals).reshape(-1, 3))
+        dot_p = np.abs(np.einsum("ij,ij->i", n_p, n_g[i_pg]))
+        dot_g = np.abs(np.einsum("ij,ij->i", n_g, n_p[i_gp]))
+    return Matching(d_pg, i_pg, d_gp, i_gp, dot_p, dot_g)
+
+
+def _fraction_below(distances: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """(T,) fraction of distances strictly below each threshold (one sort for all)."""
+    if len(distances) == 0:
+        return np.zeros(len(thresholds))
+    s = np.sort(distances)
+    return np.searchsorted(s, thresholds, side="left") / len(s)
+
+
+def fscore_curve(pred_to_gt: np.ndarray, gt_to_pred: np.ndarray,
+                 thresholds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """F-score, precision and recall (each (T,) float64) at each threshold, strict '<'.
+
+    pred_to_gt (N,), gt_to_pred (M,) float: nearest-neighbour distances each way.
+    Where precision + recall is 0 the F-score is 0.
+    """
+    t = np.asarray(thresholds, dtype=np.float64).reshape(-1)
+    precision = _fraction_below(np.asarray(pred_to_gt, dtype=np.float64), t)
+    recall = _fraction_below(np.asarray(gt_to_pred, dtype=np.float64), t)
+    denom = precision + recall
+    fs = np.divide(2 * precision * recall, denom, out=np.zeros_like(denom), where=denom > 0)
+    return fs, precision, recall
+
+
+def empty_scores(thresholds=DEFAULT_THRESHOLDS, convention: str = "paper") -> dict:
+    """The scores of a prediction with no surface, as the original gave them.
+
+    CD 2 sqrt(3) (paper) or sqrt(3) (occnet CD-L1; CD-L2 3), accuracy and completeness
+    sqrt(3), NC 0, every F-score, precision and recall 0.
+    """
+    _check_convention(convention)
+    out = {"accuracy": MAX_DISTANCE, "completeness": MAX_DISTANCE,
+           "normals_accuracy": 0.0, "normals_completeness": 0.0, "nc": 0.0}
+    if convention == "paper":
+        out["cd"] = 2 * MAX_DISTANCE
+    else:
+        out["cd"] = MAX_DISTANCE
+        out["cd_l2"] = 3.0
+    for t in thresholds:
+        out[threshold_key(t)] = 0.0
+        out[threshold_key(t, "precision")] = 0.0
+        out[threshold_key(t, "recall")] = 0.0
+    return out
+
+
+def warn_empty(what: str) -> None:
+    """Warn (EmptyPredictionWarning) that ``what`` is scored as an empty prediction."""
+    warnings.warn(f"{what}: {EMPTY_NOTE}", EmptyPredictionWarning, stacklevel=3)
+
+
+def scores_from_matching(m: Matching, thresholds=DEFAULT_THRESHOLDS,
+                         convention: str = "paper", pred_mask: np.ndarray | None = None,
+                         gt_mask: np.ndarray | None = None) -> dict:
+    """Metrics from precomputed correspondences, optionally over a part of each cloud.
+
+    pred_mask (N,) bool, gt_mask (M,) bool select the points that count (e.g. the visible
+    part); a predicted point keeps its distance to the whole GT cloud, which for a point whose
+    nearest GT point lies in the part equals its distance to the part. A part with no
+    predicted points scores as empty (no warning); one with no GT points gives NaN.
+    Returns a dict of floats: cd, nc, accuracy, completeness, normals_accuracy,
+    normals_completeness, fs@..., precision@..., recall@... (and cd_l2 for occnet).
+    """
+    _check_convention(convention)
+    d_pg, d_gp = m.pred_to_gt, m.gt_to_pred
+    dot_p, dot_g = m.pred_normal_dot, m.gt_normal_dot
+    if pred_mask is not None:
+        d_pg = d_pg[pred_mask]
+        dot_p = None if dot_p is None else dot_p[pred_mask]
+    if gt_mask is not None:
+        d_gp = d_gp[gt_mask]
+        dot_g = None if dot_g is None else dot_g[gt_mask]
+    if len(d_gp) == 0:
+        return {k: float("nan") for k in empty_scores(thresholds, convention)}
+    if len(d_pg) == 0:
+        return empty_scores(thresholds, convention)
+
+    acc, comp = float(d_pg.mean()), float(d_gp.mean())
+    out = {"accuracy": acc, "completeness": comp}
+    if convention == "paper":
+        out["cd"] = acc + comp
+    else:
+        out["cd"] = 0.5 * (acc + comp)
+        out["cd_l2"] = 0.5 * (float(np.mean(d_pg ** 2)) + float(np.mean(d_gp ** 2)))
+    if dot_p is not None and dot_g is not None:
+        out["normals_accuracy"] = float(dot_p.mean())
+        out["normals_completeness"] = float(dot_g.mean())
+        out["nc"] = 0.5 * (out["normals_accuracy"] + out["normals_completeness"])
+    fs, precision, recall = fscore_curve(d_pg, d_gp, thresholds)
+    for t, f, p, r in zip(thresholds, fs, precision, recall):
+        out[threshold_key(t)] = float(f)
+        out[threshold_key(t, "precision")] = float(p)
+        out[threshold_key(t, "recall")] = float(r)
+    return out
+
+
+def score_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
+                       pred_normals: np.ndarray | None = None,
+                       gt_normals: np.ndarray | None = None, *,
+                       thresholds=DEFAULT_THRESHOLDS, convention: str = "paper",
+                       workers: int = -1) -> dict:
+    """CD, NC, F-scores, precision and recall of a predicted cloud against a GT cloud.
+
+    pred_points (N, 3), gt_points (M, 3) float in the same frame (units of the unit side);
+    normals (N, 3) / (M, 3) or None (then no nc keys). An empty or non-finite prediction
+    scores as :func:`empty_scores` with an EmptyPredictionWarning. See
+    :func:`scores_from_matching` for the keys.
+    """
+    _check_convention(convention)
+    p = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
+    g = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
+    if len(g) == 0 or not np.isfinite(g).all():
+        raise ValueError("ground-truth points are empty or not finite")
+    if len(p) == 0 or not np.isfinite(p).all():
+        warn_empty("prediction point cloud is empty or not finite")
+        return empty_scores(thresholds, convention)
+    m = match_point_clouds(p, g, pred_normals, gt_normals, workers)
+    return scores_from_matching(m, thresholds, convention)
+
+
+def iou(occupancy_pred: np.ndarray, occupancy_gt: np.ndarray) -> float:
+    """|A and B| / |A or B| of two (K,) bool occupancies (0 where the union is empty, as the
+    original did)."""
+    a = np.asarray(occupancy_pred, dtype=bool).reshape(-1)
+    b = np.asarray(occupancy_gt, dtype=bool).reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"occupancies differ in length: {a.shape} vs {b.shape}")
+    union = np.count_nonzero(a | b)
+    if union == 0:
+        return 0.0
+    return float(np.count_nonzero(a & b) / union)
+
+
+__all__ = ["DEFAULT_THRESHOLDS", "CONVENTIONS", "MAX_DISTANCE", "EmptyPredictionWarning",
+           "threshold_key", "parse_thresholds", "nearest", "Matching", "match_point_clouds",
+           "fscore_curve", "empty_scores", "warn_empty", "scores_from_matching",
+           "score_point_clouds", "iou"]

@@ -1,0 +1,115 @@
+"""Visible and self-occluded parts of the ground truth for one view (the paper's
+cross-dataset table), from the render's depth map.
+
+A ground-truth surface point is visible when it projects inside the image and its camera z
+is at most the rendered depth of its pixel plus a tolerance, or when its pixel shows no
+object (a point on the silhouette's edge has nothing in front of it). Everything else is
+occluded. The predicted points are split by the part of their nearest ground-truth point, so
+the parts' precision and recall reuse the whole clouds' nearest-neighbour distances.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import project
+from ..geometry.surface import sample_surface
+from ..seeding import rng_for
+from .metrics import (DEFAULT_THRESHOLDS, empty_scores, match_point_clouds,
+                      scores_from_matching, warn_empty)
+from .volume import has_surface
+
+#: Default depth tolerance (units of the unit side): about two pixels' footprint at the
+#: paper's camera (distance 2.2, 256 px, 50 mm lens on a 32 mm sensor), so sloped surfaces
+#: whose depth changes across a pixel still count as visible.
+DEPTH_TOLERANCE = 0.01
+
+
+def visible_mask(points: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                 world_to_camera: np.ndarray, tolerance: float = DEPTH_TOLERANCE
+                 ) -> np.ndarray:
+    """(N,) bool: which of the (N, 3) object-frame points the view sees.
+
+    depth (H, W) float planar camera z, 0 where no object; K (3, 3) intrinsics (pixel (r, c)
+    centre at (c + .5, r + .5)); world_to_camera (4, 4) normalized object frame -> OpenCV
+    camera frame; tolerance in units of the unit side.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    h, w = depth.shape
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    xyz = project(pts, np.asarray(K, dtype=np.float64),
+                  np.asarray(world_to_camera, dtype=np.float64))
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    finite = np.isfinite(x) & np.isfinite(y)
+    c = np.floor(np.where(finite, x, -1)).astype(np.int64)
+    r = np.floor(np.where(finite, y, -1)).astype(np.int64)
+    inside = finite & (z > 0) & (c >= 0) & (c < w) & (r >= 0) & (r < h)
+    d = np.zeros(len(pts))
+    d[inside] = depth[r[inside], c[inside]]
+    return inside & ((d <= 0) | (z <= d + tolerance))
+
+
+def score_visible_occluded(pred_points: np.ndarray, pred_normals: np.ndarray | None,
+                           gt_points: np.ndarray, gt_normals: np.ndarray | None,
+                           gt_visible: np.ndarray, *, thresholds=DEFAULT_THRESHOLDS,
+                           convention: str = "paper", workers: int = -1) -> dict:
+    """Metrics for the visible part, the occluded part and the whole.
+
+    pred_points (N, 3), gt_points (M, 3), normals likewise or None, gt_visible (M,) bool
+    (from :func:`visible_mask`). Returns {"visible": {...}, "occluded": {...}, "all": {...}}
+    with the keys of :func:`.metrics.scores_from_matching`, plus "fraction" (of GT points in
+    the part). A part with no GT points scores NaN.
+    """
+    vis = np.asarray(gt_visible, dtype=bool).reshape(-1)
+    m = match_point_clouds(pred_points, gt_points, pred_normals, gt_normals, workers)
+    if len(vis) != len(m.gt_to_pred):
+        raise ValueError(f"gt_visible has {len(vis)} entries for {len(m.gt_to_pred)} points")
+    pred_vis = vis[m.pred_nearest]
+    out = {}
+    for name, gmask, pmask in (("visible", vis, pred_vis), ("occluded", ~vis, ~pred_vis),
+                               ("all", None, None)):
+        s = scores_from_matching(m, thresholds, convention, pred_mask=pmask, gt_mask=gmask)
+        s["fraction"] = 1.0 if gmask is None else float(gmask.mean())
+        out[name] = s
+    return out
+
+
+__all__ = ["DEPTH_TOLERANCE", "visible_mask", "score_visible_occluded"]
+
+
+def score_view_parts(pred_vertices: np.ndarray, pred_faces: np.ndarray, geometry,
+                     view, *, pred_points: int = 300_000, thresholds=DEFAULT_THRESHOLDS,
+                     convention: str = "paper", tolerance: float = DEPTH_TOLERANCE,
+                     object_to_pred: np.ndarray | None = None, seed: int = 0,
+                     uid: str = "", workers: int = -1) -> dict:
+    """Visible / occluded / all metrics of a predicted mesh for one view of a dataset object.
+
+    geometry: ``ds.geometry(uid)`` (surface_points (M, 3), surface_normals (M, 3)); view:
+    ``ds.view(uid, scene, i)`` (depth (H, W), K (3, 3), world_to_camera (4, 4)), both in
+    the object's normalized frame. ``object_to_pred`` (4, 4) maps that frame to the
+    prediction's (None: the same frame). An empty or broken prediction scores as empty in
+    every part, with one EmptyPredictionWarning. Returns the dict of
+    :func:`score_visible_occluded`.
+    """
+    g = np.asarray(geometry["surface_points"], dtype=np.float64).reshape(-1, 3)
+    gn = np.asarray(geometry["surface_normals"], dtype=np.float64).reshape(-1, 3)
+    vis = visible_mask(g, view["depth"], view["K"], view["world_to_camera"], tolerance)
+    if not has_surface(pred_vertices, pred_faces):
+        warn_empty(f"object {uid!r}: predicted mesh has no surface")
+        out = {}
+        for name, frac in (("visible", vis.mean()), ("occluded", 1 - vis.mean()),
+                           ("all", 1.0)):
+            out[name] = empty_scores(thresholds, convention) | {"fraction": float(frac)}
+        return out
+    p, pn = sample_surface(pred_vertices, pred_faces, pred_points,
+                           rng_for(seed, uid, "metrics", "pred_surface"))
+    if object_to_pred is not None:
+        # score in the object's frame, where the depth map's camera is defined
+        m = np.linalg.inv(np.asarray(object_to_pred, dtype=np.float64))
+        p = p @ m[:3, :3].T + m[:3, 3]
+        pn = pn @ np.linalg.inv(m[:3, :3])
+    return score_visible_occluded(p, pn, g, gn, vis, thresholds=thresholds,
+                                  convention=convention, workers=workers)
+
+
+__all__ += ["score_view_parts"]
