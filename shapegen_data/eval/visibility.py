@@ -2,9 +2,11 @@
 cross-dataset table), from the render's depth map.
 
 A ground-truth surface point is visible when it projects inside the image and its camera z
-is at most the rendered depth of its pixel plus a tolerance, or when its pixel shows no
-object (a point on the silhouette's edge has nothing in front of it). Everything else is
-occluded. The predicted points are split by the part of their nearest ground-truth point, so
+is at most the largest rendered depth of the four pixel centres around it plus a tolerance
+(on a sloped surface the point's depth lies between theirs), or when none of them shows the
+object (a point on the silhouette's edge has nothing in front of it). Given outward normals,
+a point must also face the camera, which settles the one-pixel band along the silhouette
+where the depth map is ambiguous. Everything else is occluded. The predicted points are split by the part of their nearest ground-truth point, so
 the parts' precision and recall reuse the whole clouds' nearest-neighbour distances.
 """
 
@@ -20,33 +22,52 @@ from .metrics import (DEFAULT_THRESHOLDS, empty_scores, match_point_clouds,
 from .volume import has_surface
 
 #: Default depth tolerance (units of the unit side): about two pixels' footprint at the
-#: paper's camera (distance 2.2, 256 px, 50 mm lens on a 32 mm sensor), so sloped surfaces
-#: whose depth changes across a pixel still count as visible.
+#: paper's camera (distance 2.2, 256 px, 50 mm lens on a 32 mm sensor), for depth maps
+#: rendered with anti-aliasing or stored at reduced precision.
 DEPTH_TOLERANCE = 0.01
 
 
 def visible_mask(points: np.ndarray, depth: np.ndarray, K: np.ndarray,
-                 world_to_camera: np.ndarray, tolerance: float = DEPTH_TOLERANCE
-                 ) -> np.ndarray:
+                 world_to_camera: np.ndarray, tolerance: float = DEPTH_TOLERANCE,
+                 normals: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: which of the (N, 3) object-frame points the view sees.
 
     depth (H, W) float planar camera z, 0 where no object; K (3, 3) intrinsics (pixel (r, c)
     centre at (c + .5, r + .5)); world_to_camera (4, 4) normalized object frame -> OpenCV
-    camera frame; tolerance in units of the unit side.
+    camera frame; tolerance in units of the unit side. normals (N, 3) outward surface
+    normals, optional: with them a point must also face the camera, which settles the
+    grazing band along the silhouette that a depth map cannot resolve.
     """
     depth = np.asarray(depth, dtype=np.float64)
     h, w = depth.shape
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    xyz = project(pts, np.asarray(K, dtype=np.float64),
-                  np.asarray(world_to_camera, dtype=np.float64))
+    w2c = np.asarray(world_to_camera, dtype=np.float64)
+    xyz = project(pts, np.asarray(K, dtype=np.float64), w2c)
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    finite = np.isfinite(x) & np.isfinite(y)
-    c = np.floor(np.where(finite, x, -1)).astype(np.int64)
-    r = np.floor(np.where(finite, y, -1)).astype(np.int64)
-    inside = finite & (z > 0) & (c >= 0) & (c < w) & (r >= 0) & (r < h)
-    d = np.zeros(len(pts))
-    d[inside] = depth[r[inside], c[inside]]
-    return inside & ((d <= 0) | (z <= d + tolerance))
+    finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+    x, y = np.where(finite, x, -1.0), np.where(finite, y, -1.0)
+    inside = finite & (z > 0) & (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    # The four pixel centres around the point: on a sloped surface the point's depth lies
+    # between theirs, so a visible point is never deeper than the farthest of them.
+    c0 = np.floor(x - 0.5).astype(np.int64)
+    r0 = np.floor(y - 0.5).astype(np.int64)
+    farthest = np.zeros(len(pts))
+    background = np.zeros(len(pts), dtype=bool)
+    for dr in (0, 1):
+        for dc in (0, 1):
+            d = depth[np.clip(r0 + dr, 0, h - 1), np.clip(c0 + dc, 0, w - 1)]
+            d = np.where(inside, d, 0.0)
+            farthest = np.maximum(farthest, d)
+            background |= d <= 0
+    in_front = z <= farthest + tolerance
+    if normals is None:
+        # no object at any of the four: nothing lies in front of the point
+        return inside & ((farthest <= 0) | in_front)
+    camera = np.linalg.inv(w2c)[:3, 3]
+    facing = np.einsum("ij,ij->i", np.asarray(normals, dtype=np.float64).reshape(-1, 3),
+                       camera - pts) > 0
+    # on the silhouette's edge the depth map is ambiguous and facing the camera decides
+    return inside & facing & (background | in_front)
 
 
 def score_visible_occluded(pred_points: np.ndarray, pred_normals: np.ndarray | None,
@@ -93,7 +114,7 @@ def score_view_parts(pred_vertices: np.ndarray, pred_faces: np.ndarray, geometry
     """
     g = np.asarray(geometry["surface_points"], dtype=np.float64).reshape(-1, 3)
     gn = np.asarray(geometry["surface_normals"], dtype=np.float64).reshape(-1, 3)
-    vis = visible_mask(g, view["depth"], view["K"], view["world_to_camera"], tolerance)
+    vis = visible_mask(g, view["depth"], view["K"], view["world_to_camera"], tolerance, gn)
     if not has_surface(pred_vertices, pred_faces):
         warn_empty(f"object {uid!r}: predicted mesh has no surface")
         out = {}
