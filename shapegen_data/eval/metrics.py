@@ -12,8 +12,9 @@ Two conventions (``convention=``):
 Thresholds are fractions of the unit side of the normalized frame (0.01 == 1 %); the keys are
 in percent: ``fs@0.5``, ``fs@1``, ..., ``precision@1``, ``recall@1``.
 
-Speed: one KD-tree per direction and one query per direction, with every core; all
-thresholds are read from the same sorted distances (nothing is computed twice).
+Speed: one KD-tree per direction and one query per direction, with every core (pykdtree when
+installed, else scipy's cKDTree); all thresholds are read from the same sorted distances
+(nothing is computed twice).
 """
 
 from __future__ import annotations
@@ -24,6 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+try:  # optional: faster exact queries on every core (OpenMP)
+    from pykdtree.kdtree import KDTree as _FastKDTree
+except ImportError:  # pragma: no cover - scipy alone is enough
+    _FastKDTree = None
 
 #: The paper's F-score thresholds, fractions of the unit side (0.5, 1, 2, 5, 10, 20 %).
 DEFAULT_THRESHOLDS: tuple[float, ...] = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
@@ -80,16 +86,21 @@ def _unit(normals: np.ndarray) -> np.ndarray:
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 
 
-def nearest(source: np.ndarray, target: np.ndarray, workers: int = -1,
-            tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest target point of every source point.
+def nearest(source: np.ndarray, target: np.ndarray, workers: int = -1
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest target point of every source point (exact, float64).
 
     source (N, 3), target (M, 3) float -> distances (N,) float64 Euclidean, indices (N,) int64
-    into target. ``tree`` may be a prebuilt cKDTree of target; ``workers=-1`` uses all cores.
+    into target. ``workers=-1`` uses every core: pykdtree's OpenMP queries when it is
+    installed (about 1.5x scipy's), else scipy's cKDTree; other values use cKDTree with that
+    many threads.
     """
-    if tree is None:
-        tree = cKDTree(np.asarray(target, dtype=np.float64))
-    d, i = tree.query(np.asarray(source, dtype=np.float64), k=1, workers=workers)
+    src = np.ascontiguousarray(source, dtype=np.float64).reshape(-1, 3)
+    tgt = np.ascontiguousarray(target, dtype=np.float64).reshape(-1, 3)
+    if workers == -1 and _FastKDTree is not None:
+        d, i = _FastKDTree(tgt).query(src, k=1)
+    else:
+        d, i = cKDTree(tgt).query(src, k=1, workers=workers)
     return np.asarray(d, dtype=np.float64), np.asarray(i, dtype=np.int64)
 
 
