@@ -139,17 +139,17 @@ def floor_command(out, *, as_json: bool = False, echo=print, samples="10000,1000
     ns = _parse_samples(samples)
     from ..shards import open_dataset
 
-    ds = open_dataset(out)
-    uids = list(ds.uids)
-    if limit is not None:
-        uids = uids[:max(int(limit), 0)]
+    with open_dataset(out) as ds:
+        uids = list(ds.uids)
+        if limit is not None:
+            uids = uids[:max(int(limit), 0)]
 
-    def meshes():
-        for uid in uids:
-            g = ds.geometry(uid)
-            yield uid, g["mesh_vertices"], g["mesh_faces"]
+        def meshes():
+            for uid in uids:
+                g = ds.geometry(uid, names=("mesh_vertices", "mesh_faces"))
+                yield uid, g["mesh_vertices"], g["mesh_faces"]
 
-    result = sampling_floor(meshes(), samples=ns, thresholds=FLOOR_THRESHOLDS, seed=seed)
+        result = sampling_floor(meshes(), samples=ns, thresholds=FLOOR_THRESHOLDS, seed=seed)
     if not result.uids:
         raise InputError(f"{out}: no object with a watertight mesh to measure")
     summary = floor_summary(result, DEFAULT_THRESHOLDS)
