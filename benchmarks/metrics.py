@@ -31,9 +31,10 @@ from shapegen_data.eval import (DEFAULT_THRESHOLDS, sampling_floor,  # noqa: E40
 from shapegen_data.geometry.normalize import load_normalized  # noqa: E402
 from shapegen_data.geometry.surface import sample_surface  # noqa: E402
 
-CAR = "shapenet/ShapeNetCore.v2/02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
+SHAPENET = "shapenet/ShapeNetCore.v2"
+CAR = f"{SHAPENET}/02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
+SHIP = f"{SHAPENET}/04530566/5ab59d297f4534876dad87cc54a5dfee/models/model_normalized.obj"
 ABC = "abc/abc_0000_obj_v00/00000005/00000005_d4fe04f0f5f84b52bd4f10e4_trimesh_000.obj"
-SHIP = "shapenet/ShapeNetCore.v2/04530566/5ab59d297f4534876dad87cc54a5dfee/models/model_normalized.obj"
 
 
 def fixtures_dir() -> Path:
@@ -167,7 +168,8 @@ def main(argv=None) -> int:
     print(f"metrics benchmark: {name} ({len(f)} faces), {args.pred_points} / {args.gt_points} "
           f"points, {os.cpu_count()} CPU(s), load average {load:.1f} at start, best of "
           f"{args.repeats} interleaved rounds")
-    print(f"  CD + NC + 6 F-scores, simple single-threaded : {s['simple_single_thread']:.3f} s/pair")
+    print(f"  CD + NC + 6 F-scores, simple single-threaded : "
+          f"{s['simple_single_thread']:.3f} s/pair")
     print(f"  CD + NC + 6 F-scores, ours on one thread     : {s['ours_one_thread']:.3f} s/pair")
     print(f"  CD + NC + 6 F-scores, ours (all cores)       : {s['ours']:.3f} s/pair "
           f"({s['speedup']:.1f}x the simple one)")

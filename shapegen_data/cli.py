@@ -215,6 +215,8 @@ def split(root, source, preset, out):
               show_default=True,
               help="paper: SDFNet's (CD without the 0.5 factor, near-surface IoU); occnet: "
                    "Occupancy Networks' (CD-L1 with the 0.5 factor, uniform IoU).")
+@click.option("--iou-points", type=int, default=100_000, show_default=True,
+              help="Points for each IoU (uniform in the cube, and near the surface).")
 @click.option("--normalize", is_flag=True,
               help="Put both meshes in the ground truth's normalized frame first "
                    "(bounding-box centre at the origin, longest side 1).")

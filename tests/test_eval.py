@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
+
+from conftest import ABC
 
 from shapegen_data.camera import look_at
 from shapegen_data.cli import main
@@ -25,26 +25,14 @@ from shapegen_data.geometry.normalize import load_normalized
 from shapegen_data.geometry.sdf import signed_distance
 from shapegen_data.geometry.surface import sample_surface
 
-REPO = Path(__file__).resolve().parents[1]
 SQRT3 = math.sqrt(3.0)
 FS_KEYS = ["fs@0.5", "fs@1", "fs@2", "fs@5", "fs@10", "fs@20"]
-
-
-def fixtures_dir() -> Path:
-    env = os.environ.get("SHAPEGEN_FIXTURES")
-    if env:
-        return Path(env)
-    local = REPO.parent / "shared" / "fixtures"
-    return local if local.exists() else Path("/work/shared/fixtures")
-
-
-ABC_PART = ("abc/abc_0000_obj_v00/00000005/"
-            "00000005_d4fe04f0f5f84b52bd4f10e4_trimesh_000.obj")
+ABC_PART = ABC / "abc_0000_obj_v00/00000005/00000005_d4fe04f0f5f84b52bd4f10e4_trimesh_000.obj"
 
 
 @pytest.fixture(scope="module")
 def abc_part():
-    path = fixtures_dir() / ABC_PART
+    path = ABC_PART
     if not path.is_file():
         pytest.skip(f"fixture {path} not found")
     mesh, _, _ = load_normalized(path)
@@ -337,8 +325,8 @@ def test_metrics_cli_json(tmp_path):
     assert out["iou_uniform"] == pytest.approx(0.9 ** 3, abs=0.02)
 
     r = CliRunner().invoke(main, ["metrics", str(pred), str(gt), "--pred-points", "5000",
-                                  "--gt-points", "5000", "--thresholds", "1,3",
-                                  "--convention", "occnet", "--json"])
+                                  "--gt-points", "5000", "--iou-points", "5000",
+                                  "--thresholds", "1,3", "--convention", "occnet", "--json"])
     out = json.loads(r.stdout)
     assert "fs@3" in out and "fs@0.5" not in out and out["convention"] == "occnet"
 

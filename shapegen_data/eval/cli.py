@@ -56,7 +56,7 @@ def _order(keys, thresholds) -> list[str]:
 def metrics_command(pred_mesh, gt_mesh, *, as_json: bool = False, echo=print,
                     pred_points: int = 300_000, gt_points: int = 100_000,
                     thresholds: str | None = None, convention: str = "paper", seed: int = 0,
-                    normalize: bool = False, **_ignored) -> int:
+                    normalize: bool = False, iou_points: int = 100_000, **_ignored) -> int:
     """Score PRED_MESH against GT_MESH and print the metrics (one JSON object with --json).
 
     A missing file is an InputError (exit 2), as is an unreadable ground truth; an unreadable
@@ -69,6 +69,7 @@ def metrics_command(pred_mesh, gt_mesh, *, as_json: bool = False, echo=print,
             raise InputError(f"{p}: {label} not found")
     pred_points = _positive("--pred-points", pred_points)
     gt_points = _positive("--gt-points", gt_points)
+    iou_points = _positive("--iou-points", iou_points)
     try:
         ts = parse_thresholds(thresholds)
     except ValueError as e:
@@ -100,7 +101,7 @@ def metrics_command(pred_mesh, gt_mesh, *, as_json: bool = False, echo=print,
                                   gt_points=gt_points, thresholds=ts, convention=convention,
                                   compute_iou=watertight["gt"] and (
                                       watertight["pred"] or len(pred_f) == 0),
-                                  seed=seed, uid=pred_mesh.name)
+                                  iou_points=iou_points, seed=seed, uid=pred_mesh.name)
         except MeshError as e:
             raise InputError(f"{gt_mesh}: {e}") from e
     scores.setdefault("iou", None)

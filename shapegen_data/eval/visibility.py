@@ -6,8 +6,10 @@ is at most the largest rendered depth of the four pixel centres around it plus a
 (on a sloped surface the point's depth lies between theirs), or when none of them shows the
 object (a point on the silhouette's edge has nothing in front of it). Given outward normals,
 a point must also face the camera, which settles the one-pixel band along the silhouette
-where the depth map is ambiguous. Everything else is occluded. The predicted points are split by the part of their nearest ground-truth point, so
-the parts' precision and recall reuse the whole clouds' nearest-neighbour distances.
+where the depth map is ambiguous. Everything else is occluded.
+
+The predicted points are split by the part of their nearest ground-truth point, so the parts'
+precision and recall reuse the whole clouds' nearest-neighbour distances.
 """
 
 from __future__ import annotations
