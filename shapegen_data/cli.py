@@ -324,6 +324,10 @@ def train_sdfnet(out, **opts):
 @click.option("--write-meshes", type=click.Path(path_type=Path), default=None,
               help="Folder for predicted meshes and side-by-side PNGs.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--pred-points", type=int, default=300_000, show_default=True,
+              help="Points sampled on each predicted mesh.")
+@click.option("--iou-points", type=int, default=100_000, show_default=True,
+              help="Points for IoU (when the predicted mesh is watertight).")
 @click.option("--report", type=click.Path(path_type=Path), default=None,
               help="Also write a JSON file with the means per category and seen/unseen class.")
 @click.option("--json", "as_json", is_flag=True)

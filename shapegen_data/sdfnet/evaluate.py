@@ -12,15 +12,17 @@ points. Per-object results, means overall, per category, and for seen/unseen cla
 from __future__ import annotations
 
 import math
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 
 from ..errors import InputError
+from ..eval import EmptyPredictionWarning, score_against_object
 from ..seeding import rng_for
 from ..splits import SHAPENET_SEEN_13
 from .checkpoint import checkpoint_path, load_checkpoint
@@ -118,13 +120,6 @@ def extract_mesh(volume: np.ndarray, axis: np.ndarray, level: float, inside_low:
     return verts.astype(np.float32), faces.astype(np.int32)
 
 
-def _score(vertices, faces, gt_points, gt_normals, occ_pred, occ_gt, rng) -> dict[str, float]:
-    """The metrics of the evaluation issue (shapegen_data.eval) of one predicted mesh."""
-    from .. import eval as metrics
-    return metrics.score_reconstruction(vertices, faces, gt_points, gt_normals,
-                                        occ_pred=occ_pred, occ_gt=occ_gt, rng=rng)
-
-
 def group_of(category: str) -> str:
     return "seen" if category in SHAPENET_SEEN_13 else "unseen"
 
@@ -144,9 +139,15 @@ def mean_of(rows: list[dict]) -> dict[str, float]:
 def evaluate(run: str | Path, dataset: Any, *, renders: str | None = None,
              subset: str = "test", resolution: int = 128, limit: int | None = None,
              device: str = "auto", seed: int = 0, write_meshes: str | Path | None = None,
-             chunk: int = 65536, score: Callable | None = None, progress: bool | None = None
+             pred_points: int = 300_000, gt_points: int | None = None,
+             iou_points: int = 100_000, chunk: int = 65536, progress: bool | None = None
              ) -> dict[str, Any]:
     """Reconstruct and score each object of ``subset``; ``dataset`` is a folder or a reader.
+
+    Scoring is :func:`shapegen_data.eval.score_against_object` (paper convention):
+    ``pred_points`` samples on the prediction against the stored surface points (all, or
+    ``gt_points`` of them) taken into the run's frame; IoU on ``iou_points`` points when the
+    predicted mesh is watertight.
 
     Returns ``{"mean": {metric: value}, "objects": {uid: {metric: value, "category",
     "view"}}, "groups": {"category/<c>" | "seen" | "unseen": {"n", metric: mean}}}``.
@@ -165,7 +166,6 @@ def evaluate(run: str | Path, dataset: Any, *, renders: str | None = None,
     ds = ViewDataset(reader, uids, renders, input_kind=cfg.input_kind, coords=cfg.coords,
                      image_size=cfg.image_size, seed=seed)
     axis, grid = grid_points(resolution)
-    score = score or _score
     out_dir = Path(write_meshes) if write_meshes else None
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -182,18 +182,20 @@ def evaluate(run: str | Path, dataset: Any, *, renders: str | None = None,
                                     inside_low=cfg.rep == "sdf")
         g = reader.geometry(uid)
         rot = item["rotation"]
-        gt_points = to_frame(g["surface_points"], rot)
-        gt_normals = to_frame(g["surface_normals"], rot)
-        iou_points = to_frame(g["iou_points"], rot)
-        iou_values = predict_values(loaded, inputs, mask, iou_points, chunk)
-        occ_pred = iou_values <= ISO if cfg.rep == "sdf" else iou_values >= OCC_THRESHOLD
-        m = dict(score(verts, faces, gt_points, gt_normals, occ_pred,
-                       np.asarray(g["iou_occupancy"], bool), rng_for(seed, uid, "eval_metrics")))
+        object_to_pred = np.eye(4)
+        object_to_pred[:3, :3] = rot
+        with warnings.catch_warnings():  # an empty prediction scores as the original's worst
+            warnings.simplefilter("ignore", EmptyPredictionWarning)
+            m = dict(score_against_object(verts, faces, g, object_to_pred=object_to_pred,
+                                          pred_points=pred_points, gt_points=gt_points,
+                                          iou_points=iou_points, seed=seed, uid=uid))
+        m["empty"] = len(faces) == 0
         category = str(table.get(uid, {}).get("category", g.get("attrs", {}).get("category", "")))
         m.update({"category": category, "view": v, "faces": int(len(faces))})
         objects[uid] = m
         if out_dir:
-            write_prediction(out_dir, uid, verts, faces, item, gt_points, rot)
+            write_prediction(out_dir, uid, verts, faces, item, to_frame(g["surface_points"], rot),
+                             rot)
     groups: dict[str, list[dict]] = defaultdict(list)
     for m in objects.values():
         groups[f"category/{m['category']}"].append(m)
