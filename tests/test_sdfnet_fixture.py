@@ -1,0 +1,60 @@
+"""The trainer on the shared tiny fixture dataset (real meshes, Cycles renders, shards)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("shapegen_data.render.worker", reason="the renderer is needed to build "
+                    "the tiny fixture dataset")
+
+from click.testing import CliRunner  # noqa: E402
+
+from shapegen_data.cli import main  # noqa: E402
+from shapegen_data.sdfnet.data import TRAIN_STREAM, ViewStream  # noqa: E402
+from shapegen_data.sdfnet.train import TrainConfig, Trainer  # noqa: E402
+from shapegen_data.shards import open_dataset  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+def batch_loss(trainer: Trainer) -> float:
+    ds = trainer._dataset(trainer.uids, TRAIN_STREAM)
+    keys = next(iter(ViewStream(len(trainer.uids), 4, seed=99, start=0, end=1)))
+    batch = torch.utils.data.default_collate([ds[k] for k in keys])
+    with torch.no_grad():
+        return float(trainer.loss(trainer._to_device(batch)))
+
+
+def test_a_few_steps_on_fixture_shards_lower_the_loss(tiny_dataset, tmp_path):
+    cfg = TrainConfig(task="sdfnet", dataset=str(tiny_dataset), renders="lrbg", steps=10,
+                      batch_size=2, input_kind="gt", coords="3dof", image_size=32, points=128,
+                      lr=3e-4, log_every=1, val_every=0, workers=2, device="cpu")
+    trainer = Trainer(cfg, tmp_path / "run", echo=lambda *_: None, progress=False)
+    assert trainer.uids == sorted(open_dataset(tiny_dataset).subset("train"))
+    before = batch_loss(trainer)
+    trainer.fit()
+    assert batch_loss(trainer) < 0.7 * before
+
+
+def test_eval_on_fixture_shards_scores_the_test_objects(tiny_dataset, tmp_path):
+    run = tmp_path / "run"
+    res = CliRunner().invoke(main, [
+        "train", "sdfnet", str(tiny_dataset), "--renders", "basic", "--out", str(run),
+        "--input", "img", "--steps", "2", "--batch-size", "2", "--image-size", "32",
+        "--points", "64", "--device", "cpu"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(main, [
+        "eval", str(tiny_dataset), "--checkpoint", str(run), "--renders", "lrbg",
+        "--resolution", "16", "--pred-points", "2000", "--iou-points", "500", "--json",
+        "--device", "cpu"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert set(out) == {"mean", "objects"}
+    assert sorted(out["objects"]) == sorted(open_dataset(tiny_dataset).subset("test"))
+    assert all(o["category"] == "03797390" for o in out["objects"].values())  # the mug
