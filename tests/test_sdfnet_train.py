@@ -127,3 +127,9 @@ def test_device_auto_picks_cuda_only_when_present():
     if not torch.cuda.is_available():
         with pytest.raises(InputError, match="CUDA"):
             resolve_device("cuda")
+
+
+def test_viewer_centred_coords_must_match_the_datasets_dof(boxes, tmp_path):
+    with pytest.raises(InputError, match="3-DOF"):
+        Trainer(small(coords="2dof"), tmp_path / "r", reader=boxes)
+    Trainer(small(coords="oc"), tmp_path / "r", reader=boxes)  # oc fits any data

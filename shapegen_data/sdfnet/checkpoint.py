@@ -52,7 +52,8 @@ def set_rng_state(state: dict[str, Any]) -> None:
                          n["has_gauss"], n["cached"]))
     random.setstate(_to_tuples(state["python"]))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        if len(state["cuda"]) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def save_checkpoint(run: str | Path, payload: dict[str, Any]) -> Path:

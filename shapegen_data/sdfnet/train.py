@@ -106,6 +106,17 @@ def load_estimator(run: str | Path) -> tuple[SketchEstimator, dict]:
     return model.eval(), ckpt["config"]
 
 
+def dataset_dof(reader) -> int | None:
+    """2 or 3: the rotational degrees of freedom of the dataset's views (None if unknown)."""
+    cfg = getattr(reader, "config", None)
+    if cfg is None:
+        cfg = (getattr(reader, "index", None) or {}).get("config", {})
+    try:
+        return int(cfg["poses"]["dof"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def seed_everything(seed: int) -> None:
     """Seed torch (CPU and CUDA), numpy's and python's global generators."""
     import random
@@ -139,6 +150,11 @@ class Trainer:
         if not self.uids:
             raise InputError(f"{cfg.dataset}: no objects in subset '{cfg.subset}' with render "
                              f"set '{cfg.renders}'")
+        dof = dataset_dof(self.reader)
+        if cfg.task == "sdfnet" and cfg.coords != "oc" and dof and int(cfg.coords[0]) != dof:
+            raise InputError(f"--coords {cfg.coords}: {cfg.dataset or 'the dataset'} has "
+                             f"{dof}-DOF views (build it with --dof {cfg.coords[0]}, or use "
+                             f"--coords {dof}dof)")
         self.val_uids = select_uids(self.reader, "val", cfg.renders) if cfg.val_every else []
         self.val_uids = self.val_uids[:cfg.val_objects]
         seed_everything(cfg.seed)  # the initial weights; a resume restores the RNG states
