@@ -10,9 +10,9 @@ torch = pytest.importorskip("torch")
 from shapegen_data.camera import back_project, random_rotation  # noqa: E402
 from shapegen_data.sdfnet.data import ViewDataset, ViewStream, select_uids  # noqa: E402
 from shapegen_data.sdfnet.frames import frame_rotation, to_frame  # noqa: E402
-from shapegen_data.sdfnet.inputs import (BACKGROUND_DEPTH, IMAGENET_MEAN, IMAGENET_STD,  # noqa: E402
-                                         compose_sketch, resize_nearest, rgb_input,
-                                         sketch_input)
+from shapegen_data.sdfnet.inputs import (  # noqa: E402
+    BACKGROUND_DEPTH, IMAGENET_MEAN, IMAGENET_STD, compose_sketch, resize_nearest, rgb_input,
+    sketch_input)
 from shapegen_data.sdfnet.synthetic import SyntheticDataset, box_sdf  # noqa: E402
 
 

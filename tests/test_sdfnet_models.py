@@ -6,9 +6,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from shapegen_data.sdfnet.losses import occ_loss, occupancy_targets, sdf_loss, sketch_loss  # noqa: E402
-from shapegen_data.sdfnet.models import (CBatchNorm, ResNet18, SDFNet, SketchEstimator,  # noqa: E402
-                                         ShapeEncoder)
+from shapegen_data.sdfnet.losses import (  # noqa: E402
+    occ_loss, occupancy_targets, sdf_loss, sketch_loss)
+from shapegen_data.sdfnet.models import (  # noqa: E402
+    CBatchNorm, ResNet18, SDFNet, ShapeEncoder, SketchEstimator)
 
 
 @pytest.fixture(autouse=True)

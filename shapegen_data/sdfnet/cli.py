@@ -66,6 +66,8 @@ def eval_command(out, *, checkpoint, as_json: bool = False, echo: Callable = pri
     from .evaluate import evaluate, format_table
     if not (Path(out) / "index.json").is_file():
         raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    if opts.get("resolution", 128) < 8:
+        raise InputError("--resolution must be at least 8")
     result = evaluate(checkpoint, Path(out), progress=False if as_json else None, **opts)
     if report is not None:
         Path(report).parent.mkdir(parents=True, exist_ok=True)

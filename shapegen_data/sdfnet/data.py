@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
-import torch
 from torch.utils.data import Dataset, Sampler
 
 from ..errors import InputError
