@@ -1,1 +1,182 @@
-"""Normalize, watertight, SDF samples, surface and IoU points (numpy only)."""
+"""Normalize, watertight, SDF samples, surface and IoU points (numpy only).
+
+``compute_geometry`` is the geometry stage for one object (issue 3): source mesh ->
+the CONTRACT geometry datasets. Steps, one module each:
+
+- normalize.py: load the soup, centre and scale it into the normalized frame
+- watertight.py: narrow-band offset surface of the unsigned distance (marching cubes)
+- validate.py: closed 2-manifold with positive volume (manifold3d), else MeshError
+- simplify.py: quadric simplification to the face budget where fidelity holds
+- sampling.py: SDF samples ("paper" or "sdfnet-code" layout) and IoU points
+- surface.py: area-uniform surface points with unit outward normals
+- distance.py, sdf.py: exact distances and signs
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import GeometryConfig
+from ..errors import MeshError
+from ..seeding import rng_for
+from .distance import MeshDistance
+from .normalize import file_sha256, load_normalized
+from .sampling import SDFNET_POINTS, sample_iou_points, sample_sdf
+from .simplify import simplify_to_budget
+from .surface import sample_surface
+from .validate import InvalidMesh, validate_closed_manifold
+from .watertight import GRID_HALF, offset_surface
+
+STAGE = "geometry"
+FIDELITY_SAMPLES = 20_000
+FIDELITY_DISTANCE = 0.01  # issue 3: >= 97 % of the watertight surface within this of the source
+
+
+def _merge_by_position(vertices: np.ndarray, faces: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices that share a position become one (OBJ splits them at UV and normal seams)."""
+    uniq, inverse = np.unique(np.asarray(vertices, dtype=np.float64), axis=0,
+                              return_inverse=True)
+    f = inverse.reshape(-1)[np.asarray(faces, dtype=np.int64)]
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
+    return uniq, f[keep]
+
+
+def _alpha_wrap(vertices, faces, offset: float, resolution: int):
+    """pymeshlab's alpha wrap (CGAL 3D Alpha Wrapping), alpha about two grid cells."""
+    import pymeshlab  # noqa: PLC0415
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, dtype=np.float64),
+                               np.asarray(faces, dtype=np.int32)))
+    alpha = 2 * (2 * GRID_HALF / resolution)
+    ms.generate_alpha_wrap(alpha=pymeshlab.PureValue(alpha), offset=pymeshlab.PureValue(offset))
+    m = ms.current_mesh()
+    return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(),
+                                                                        dtype=np.int64)
+
+
+def _compact(vertices, faces):
+    """Drop unreferenced vertices; faces reindexed."""
+    used, inverse = np.unique(np.asarray(faces).reshape(-1), return_inverse=True)
+    return np.asarray(vertices)[used], inverse.reshape(-1, 3)
+
+
+def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: str,
+                     timings: dict | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """The geometry group of one object (CONTRACT.md) -> (arrays, attrs).
+
+    arrays: sdf_points (N, 3) f32, sdf_values (N,) f32 (exact signed distance to the
+    watertight mesh, negative inside), surface_points (M, 3) f32, surface_normals (M, 3) f32
+    (unit, outward), iou_points (K, 3) f32, iou_occupancy (K,) bool, mesh_vertices (V, 3) f32,
+    mesh_faces (F, 3) int32, all in the normalized object frame. N = cfg.sdf_points for the
+    "paper" layout and 32,768 for "sdfnet-code" (the original's count).
+    attrs: norm_center (3,) f64, norm_scale float, source_sha256 str, and deterministic
+    diagnostics (JSON-able scalars). ``timings`` (if given) receives seconds per step: load,
+    watertight, validate, simplify, sdf, surface, iou, fidelity, total.
+    Randomness comes from rng_for(seed, uid, "geometry", step) only. Raises MeshError naming
+    the file and the cause (unreadable, no faces, NaN, zero area, invalid watertight result).
+    """
+    path = Path(path)
+    t = timings if timings is not None else {}
+    t_start = clock = time.perf_counter()
+
+    def lap(name):
+        nonlocal clock
+        now = time.perf_counter()
+        t[name] = now - clock
+        clock = now
+
+    mesh, center, scale = load_normalized(path)
+    sha = file_sha256(path)
+    src_v = np.asarray(mesh.vertices, dtype=np.float64)
+    src_f = np.asarray(mesh.faces, dtype=np.int64)
+    lap("load")
+
+    attrs: dict = {"norm_center": np.asarray(center, dtype=np.float64),
+                   "norm_scale": float(scale), "source_sha256": sha,
+                   "source_faces": int(len(src_f)), "watertight_method": cfg.watertight,
+                   "watertight_offset": float(cfg.offset),
+                   "grid_resolution": int(cfg.grid_resolution)}
+    stats: dict = {}
+    try:
+        if cfg.watertight == "udf":
+            wv, wf = offset_surface(src_v, src_f, cfg.offset, cfg.grid_resolution, stats=stats)
+        elif cfg.watertight == "alpha_wrap":
+            wv, wf = _alpha_wrap(src_v, src_f, cfg.offset, cfg.grid_resolution)
+        elif cfg.watertight == "none":
+            wv, wf = _merge_by_position(src_v, src_f)
+        else:
+            raise MeshError(f"{path}: unknown watertight method {cfg.watertight!r}")
+    except MemoryError as e:
+        raise MeshError(f"{path}: out of memory making the mesh watertight") from e
+    if len(wf) == 0:
+        raise MeshError(f"{path}: watertight surface is empty")
+    wv, wf = _compact(wv, wf)
+    attrs.update({k: v for k, v in stats.items()})
+    lap("watertight")
+
+    try:
+        wv, wf, rep = validate_closed_manifold(wv, wf)
+        wv = wv.astype(np.float64)
+    except InvalidMesh as e:
+        raise MeshError(f"{path}: watertight mesh fails validation: {e}") from e
+    lap("validate")
+
+    h = 2 * GRID_HALF / cfg.grid_resolution
+    # Simplified meshes are validated inside simplify_to_budget (manifold3d works in float32,
+    # so the report holds for the stored float32 mesh too).
+    wv, wf, info = simplify_to_budget(wv, wf, cfg.face_budget, tolerance=h,
+                                      rng=rng_for(seed, uid, STAGE, "simplify"))
+    rep = info.pop("report", rep)
+    attrs.update(info)
+    # The stored mesh is float32: every distance below is to exactly that mesh.
+    mesh_vertices = np.ascontiguousarray(wv, dtype=np.float32)
+    mesh_faces = np.ascontiguousarray(wf, dtype=np.int32)
+    attrs.update(mesh_faces=int(len(mesh_faces)), mesh_volume=rep["volume"],
+                 mesh_area=rep["area"], mesh_genus=rep["genus"])
+    lap("simplify")
+
+    v64 = mesh_vertices.astype(np.float64)
+    f64 = mesh_faces.astype(np.int64)
+    sdf = MeshDistance(v64, f64)
+    n_sdf = cfg.sdf_points if cfg.sdf_layout == "paper" else SDFNET_POINTS
+    sdf_points, sdf_values, sinfo = sample_sdf(cfg.sdf_layout, sdf, v64, f64, n_sdf,
+                                               rng_for(seed, uid, STAGE, "sdf"))
+    attrs["sdf_layout"] = cfg.sdf_layout
+    attrs.update(sinfo)
+    lap("sdf")
+
+    sp, sn = sample_surface(v64, f64, cfg.surface_points, rng_for(seed, uid, STAGE, "surface"))
+    lap("surface")
+
+    iou_points, iou_occupancy = sample_iou_points(cfg.sdf_layout, sdf, v64, f64,
+                                                  cfg.iou_points,
+                                                  rng_for(seed, uid, STAGE, "iou"))
+    lap("iou")
+
+    # Fidelity: how far the watertight surface strays from the source soup.
+    fp, _ = sample_surface(v64, f64, FIDELITY_SAMPLES, rng_for(seed, uid, STAGE, "fidelity"))
+    fd = MeshDistance(src_v, src_f).approx_unsigned(fp)
+    attrs.update(fidelity_within_0_01=float(np.mean(fd <= FIDELITY_DISTANCE)),
+                 fidelity_mean=float(fd.mean()), fidelity_p99=float(np.percentile(fd, 99)))
+    lap("fidelity")
+    t["total"] = time.perf_counter() - t_start
+
+    arrays = {
+        "sdf_points": np.ascontiguousarray(sdf_points, dtype=np.float32),
+        "sdf_values": np.ascontiguousarray(sdf_values, dtype=np.float32),
+        "surface_points": np.ascontiguousarray(sp, dtype=np.float32),
+        "surface_normals": np.ascontiguousarray(sn, dtype=np.float32),
+        "iou_points": np.ascontiguousarray(iou_points, dtype=np.float32),
+        "iou_occupancy": np.ascontiguousarray(iou_occupancy, dtype=bool),
+        "mesh_vertices": mesh_vertices,
+        "mesh_faces": mesh_faces,
+    }
+    return arrays, attrs
+
+
+__all__ = ["compute_geometry"]

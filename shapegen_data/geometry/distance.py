@@ -1,0 +1,207 @@
+"""Fast exact distances and signs to one triangle mesh, for many queries.
+
+A BVH (fcpw, float32, about six times faster than libigl's AABB tree here; libigl when fcpw is
+missing) finds each query's nearest triangle; the distance to that triangle is then recomputed
+in float64, so the values are exact to about 1e-7 whatever the BVH's precision. The sign
+comes from the angle-weighted pseudonormal of the nearest feature (face, edge or vertex;
+Baerentzen and Aanaes 2005), which is exact on a closed, outward-oriented 2-manifold and needs
+no winding-number or ray query. Negative inside (CONTRACT.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # optional accelerator; the fallback gives the same values, more slowly
+    import fcpw as _fcpw
+except ImportError:  # pragma: no cover - exercised only where fcpw is not installed
+    _fcpw = None
+
+# Regions of a triangle that hold the closest point (closest_point_on_triangles).
+FACE, VERTEX_A, VERTEX_B, VERTEX_C, EDGE_AB, EDGE_BC, EDGE_CA = range(7)
+
+
+def closest_point_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Closest point of each triangle (a, b, c) to p, all (N, 3) float64 -> (q (N, 3), region (N,)).
+
+    region is FACE, VERTEX_A/B/C or EDGE_AB/BC/CA (Ericson, Real-Time Collision Detection 5.1.5).
+    Degenerate triangles fall into a vertex or edge region, never divide by zero.
+    """
+    p, a, b, c = (np.asarray(x, dtype=np.float64) for x in (p, a, b, c))
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+
+    n = len(p)
+    region = np.full(n, -1, dtype=np.int8)
+    q = np.empty_like(p)
+
+    def take(mask, reg, value):
+        m = mask & (region < 0)
+        region[m] = reg
+        q[m] = value(m)
+
+    take((d1 <= 0) & (d2 <= 0), VERTEX_A, lambda m: a[m])
+    take((d3 >= 0) & (d4 <= d3), VERTEX_B, lambda m: b[m])
+    take((d6 >= 0) & (d5 <= d6), VERTEX_C, lambda m: c[m])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        take((vc <= 0) & (d1 >= 0) & (d3 <= 0), EDGE_AB,
+             lambda m: a[m] + (d1[m] / (d1[m] - d3[m]))[:, None] * ab[m])
+        take((vb <= 0) & (d2 >= 0) & (d6 <= 0), EDGE_CA,
+             lambda m: a[m] + (d2[m] / (d2[m] - d6[m]))[:, None] * ac[m])
+        take((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), EDGE_BC,
+             lambda m: b[m] + ((d4[m] - d3[m]) / ((d4[m] - d3[m]) + (d5[m] - d6[m])))[:, None]
+             * (c[m] - b[m]))
+        rest = region < 0
+        denom = va[rest] + vb[rest] + vc[rest]
+        ok = denom > 0
+        v = np.where(ok, vb[rest] / np.where(ok, denom, 1.0), 0.0)
+        w = np.where(ok, vc[rest] / np.where(ok, denom, 1.0), 0.0)
+    q[rest] = a[rest] + v[:, None] * ab[rest] + w[:, None] * ac[rest]
+    region[rest] = FACE
+    return q, region
+
+
+class MeshDistance:
+    """Nearest-triangle queries against one mesh: vertices (V, 3), faces (F, 3).
+
+    Build once, query many times. ``unsigned`` works on any triangle soup; ``signed`` assumes
+    a closed, outward-oriented 2-manifold (the watertight mesh).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, backend: str = "auto"):
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+        if backend == "auto":
+            backend = "fcpw" if _fcpw is not None else "igl"
+        self.backend = backend
+        self._pseudo = None
+        if backend == "fcpw":
+            scene = _fcpw.scene_3D()
+            scene.set_object_count(1)
+            scene.set_object_vertices(np.asfortranarray(self.vertices, dtype=np.float32), 0)
+            scene.set_object_triangles(np.asfortranarray(self.faces, dtype=np.int32), 0)
+            scene.build(_fcpw.aggregate_type.bvh_surface_area, True)
+            self._scene = scene
+        elif backend != "igl":
+            raise ValueError(f"unknown distance backend {backend!r}")
+
+    # -- nearest triangle ----------------------------------------------------------------
+    def _query(self, points: np.ndarray, max_distance, what: str) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(p) == 0:
+            return np.zeros(0, dtype=np.int64 if what == "face" else np.float64)
+        if self.backend == "fcpw":
+            r2 = np.broadcast_to(np.asarray(max_distance, dtype=np.float64) ** 2, (len(p),))
+            r2 = np.ascontiguousarray(np.minimum(r2, np.finfo(np.float32).max), dtype=np.float32)
+            inter = _fcpw.interaction_3D_list()
+            self._scene.find_closest_points(np.asfortranarray(p, dtype=np.float32), r2, inter)
+            if what == "face":
+                return np.fromiter((i.primitive_index for i in inter), dtype=np.int64,
+                                   count=len(p))
+            d = np.fromiter((i.d for i in inter), dtype=np.float64, count=len(p))
+            d[d >= np.finfo(np.float32).max] = np.inf
+            return d
+        import igl  # noqa: PLC0415
+
+        d2, idx, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(p), self.vertices,
+                                                      self.faces)
+        if what == "face":
+            return np.asarray(idx, dtype=np.int64)
+        d = np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64), 0.0))
+        return np.where(d <= max_distance, d, np.inf)
+
+    def nearest_face(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
+                     ) -> np.ndarray:
+        """(N,) int64 index of a nearest face to each (N, 3) point; -1 where none lies within
+        max_distance (only the fcpw backend prunes; igl answers every query)."""
+        return self._query(points, max_distance, "face")
+
+    def approx_unsigned(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
+                        ) -> np.ndarray:
+        """(N,) float64 distance to the nearest triangle as the BVH computes it (float32 with
+        fcpw: error up to about 1e-4 on slivers; exact with igl); inf beyond max_distance."""
+        return self._query(points, max_distance, "distance")
+
+    def closest(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Exact float64 closest points: (distance (N,), face (N,), point (N, 3), region (N,)).
+
+        Where no face lies within max_distance: distance inf, face -1, point NaN, region -1.
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        face = self.nearest_face(p, max_distance)
+        hit = face >= 0
+        dist = np.full(len(p), np.inf)
+        q = np.full((len(p), 3), np.nan)
+        region = np.full(len(p), -1, dtype=np.int8)
+        if hit.any():
+            tri = self.vertices[self.faces[face[hit]]]
+            qh, rh = closest_point_on_triangles(p[hit], tri[:, 0], tri[:, 1], tri[:, 2])
+            q[hit], region[hit] = qh, rh
+            dist[hit] = np.linalg.norm(p[hit] - qh, axis=1)
+        return dist, face, q, region
+
+    def unsigned(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
+                 ) -> np.ndarray:
+        """(N,) float64 exact distance to the nearest triangle (inf beyond max_distance)."""
+        return self.closest(points, max_distance)[0]
+
+    # -- signs ---------------------------------------------------------------------------
+    def _pseudonormals(self):
+        if self._pseudo is None:
+            v, f = self.vertices, self.faces
+            tri = v[f]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            ln = np.linalg.norm(n, axis=1, keepdims=True)
+            n = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+            # angle-weighted vertex pseudonormals
+            vn = np.zeros_like(v)
+            for k in range(3):
+                e1 = tri[:, (k + 1) % 3] - tri[:, k]
+                e2 = tri[:, (k + 2) % 3] - tri[:, k]
+                cosang = np.einsum("ij,ij->i", e1, e2) / np.maximum(
+                    np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
+                ang = np.arccos(np.clip(cosang, -1.0, 1.0))
+                for j in range(3):  # bincount: np.add.at is ten times slower
+                    vn[:, j] += np.bincount(f[:, k], weights=n[:, j] * ang, minlength=len(v))
+            # edge pseudonormals: sum of the normals of the faces that share the edge
+            edges = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2)
+            edges.sort(axis=1)
+            _, inverse = np.unique(edges[:, 0] * len(v) + edges[:, 1], return_inverse=True)
+            rep = np.repeat(n, 3, axis=0)
+            en = np.stack([np.bincount(inverse, weights=rep[:, j]) for j in range(3)], axis=1)
+            self._pseudo = (n, vn, en[inverse].reshape(-1, 3, 3))
+        return self._pseudo
+
+    def signed(self, points: np.ndarray) -> np.ndarray:
+        """(N,) float64 exact signed distance, negative inside (closed, outward mesh)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        dist, face, q, region = self.closest(p)
+        fn, vn, en = self._pseudonormals()
+        pn = np.empty((len(p), 3))
+        r = region.astype(np.int64)
+        m = r == FACE
+        pn[m] = fn[face[m]]
+        for k, reg in enumerate((VERTEX_A, VERTEX_B, VERTEX_C)):
+            m = r == reg
+            pn[m] = vn[self.faces[face[m], k]]
+        for k, reg in enumerate((EDGE_AB, EDGE_BC, EDGE_CA)):
+            m = r == reg
+            pn[m] = en[face[m], k]
+        outside = np.einsum("ij,ij->i", p - q, pn) >= 0
+        return np.where(outside, dist, -dist)
+
+
+__all__ = ["MeshDistance", "closest_point_on_triangles", "FACE", "VERTEX_A", "VERTEX_B",
+           "VERTEX_C", "EDGE_AB", "EDGE_BC", "EDGE_CA"]

@@ -1,0 +1,61 @@
+"""Simplify a watertight mesh to a face budget where fidelity holds.
+
+Quadric edge collapse (fast-simplification, the Fast-Quadric-Mesh-Simplification library).
+A result is kept only if it is still a closed 2-manifold (manifold3d) and its surface stays
+within ``tolerance`` of the input both ways (on samples); otherwise the budget is doubled and
+the input is returned when no budget below its own size holds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .distance import MeshDistance
+from .surface import sample_surface
+from .validate import InvalidMesh, validate_closed_manifold
+
+
+def two_sided_distance(v1, f1, v2, f2, n: int, rng: np.random.Generator) -> tuple[float, float]:
+    """(max, mean) over n area-uniform samples of each mesh of the distance to the other."""
+    p1, _ = sample_surface(v1, f1, n, rng)
+    p2, _ = sample_surface(v2, f2, n, rng)
+    d = np.concatenate([MeshDistance(v2, f2).approx_unsigned(p1),
+                        MeshDistance(v1, f1).approx_unsigned(p2)])
+    return float(d.max()), float(d.mean())
+
+
+def simplify_to_budget(vertices: np.ndarray, faces: np.ndarray, budget: int, tolerance: float,
+                       rng: np.random.Generator, *, samples: int = 20_000
+                       ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(vertices (V', 3) float64, faces (F', 3) int64, info) with F' <= budget where fidelity
+    holds: a closed 2-manifold whose sampled two-sided distance to the input is at most
+    ``tolerance`` (max) and ``tolerance / 10`` (mean). Otherwise the budget doubles; the input
+    comes back unchanged when no smaller budget holds. info: simplified (bool), faces_before,
+    simplify_max_error, simplify_mean_error (of the accepted result), and report (the
+    manifold_report of the accepted result)."""
+    import fast_simplification  # noqa: PLC0415
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    info = {"simplified": False, "faces_before": int(len(f))}
+    target = int(budget)
+    while target < len(f):
+        sv, sf = fast_simplification.simplify(v.astype(np.float32), f.astype(np.int32),
+                                              target_count=target)
+        sv = np.asarray(sv, dtype=np.float64)
+        sf = np.asarray(sf, dtype=np.int64)
+        try:
+            sv, sf, report = validate_closed_manifold(sv, sf)
+            sv = sv.astype(np.float64)
+            err_max, err_mean = two_sided_distance(v, f, sv, sf, samples, rng)
+        except InvalidMesh:
+            err_max = err_mean = np.inf
+        if err_max <= tolerance and err_mean <= tolerance / 10:
+            info.update(simplified=True, simplify_max_error=err_max,
+                        simplify_mean_error=err_mean, report=report)
+            return sv, sf, info
+        target *= 2
+    return v, f, info
+
+
+__all__ = ["two_sided_distance", "simplify_to_budget"]
