@@ -28,7 +28,7 @@ from .sampling import SDFNET_POINTS, sample_iou_points, sample_sdf
 from .simplify import simplify_to_budget
 from .surface import sample_surface
 from .validate import InvalidMesh, validate_closed_manifold
-from .watertight import GRID_HALF, offset_surface
+from .watertight import WatertightError, effective_offset, grid_spacing, offset_surface
 
 STAGE = "geometry"
 FIDELITY_SAMPLES = 20_000
@@ -52,7 +52,7 @@ def _alpha_wrap(vertices, faces, offset: float, resolution: int):
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, dtype=np.float64),
                                np.asarray(faces, dtype=np.int32)))
-    alpha = 2 * (2 * GRID_HALF / resolution)
+    alpha = 2 * grid_spacing(resolution)
     ms.generate_alpha_wrap(alpha=pymeshlab.PureValue(alpha), offset=pymeshlab.PureValue(offset))
     m = ms.current_mesh()
     return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(),
@@ -76,7 +76,7 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     "paper" layout and 32,768 for "sdfnet-code" (the original's count).
     attrs: norm_center (3,) f64, norm_scale float, source_sha256 str, and deterministic
     diagnostics (JSON-able scalars). ``timings`` (if given) receives seconds per step: load,
-    watertight, validate, simplify, sdf, surface, iou, fidelity, total.
+    watertight, simplify, validate, sdf, surface, iou, fidelity, total.
     Randomness comes from rng_for(seed, uid, "geometry", step) only. Raises MeshError naming
     the file and the cause (unreadable, no faces, NaN, zero area, invalid watertight result).
     """
@@ -99,12 +99,13 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     attrs: dict = {"norm_center": np.asarray(center, dtype=np.float64),
                    "norm_scale": float(scale), "source_sha256": sha,
                    "source_faces": int(len(src_f)), "watertight_method": cfg.watertight,
-                   "watertight_offset": float(cfg.offset),
+                   "watertight_offset": effective_offset(cfg.offset, cfg.grid_resolution),
                    "grid_resolution": int(cfg.grid_resolution)}
     stats: dict = {}
     try:
         if cfg.watertight == "udf":
-            wv, wf = offset_surface(src_v, src_f, cfg.offset, cfg.grid_resolution, stats=stats)
+            wv, wf = offset_surface(src_v, src_f, attrs["watertight_offset"],
+                                    cfg.grid_resolution, stats=stats)
         elif cfg.watertight == "alpha_wrap":
             wv, wf = _alpha_wrap(src_v, src_f, cfg.offset, cfg.grid_resolution)
         elif cfg.watertight == "none":
@@ -113,39 +114,43 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
             raise MeshError(f"{path}: unknown watertight method {cfg.watertight!r}")
     except MemoryError as e:
         raise MeshError(f"{path}: out of memory making the mesh watertight") from e
+    except (WatertightError, ValueError, RuntimeError) as e:  # incl. skimage, pymeshlab
+        raise MeshError(f"{path}: no watertight surface ({type(e).__name__}: {e})") from e
     if len(wf) == 0:
         raise MeshError(f"{path}: watertight surface is empty")
     wv, wf = _compact(wv, wf)
     attrs.update({k: v for k, v in stats.items()})
     lap("watertight")
 
-    try:
-        wv, wf, rep = validate_closed_manifold(wv, wf)
-        wv = wv.astype(np.float64)
-    except InvalidMesh as e:
-        raise MeshError(f"{path}: watertight mesh fails validation: {e}") from e
-    lap("validate")
-
-    h = 2 * GRID_HALF / cfg.grid_resolution
-    # Simplified meshes are validated inside simplify_to_budget (manifold3d works in float32,
-    # so the report holds for the stored float32 mesh too).
+    # Simplify first: an accepted simplification is validated inside simplify_to_budget, so
+    # the marching-cubes mesh needs its own check only when it is what gets stored.
+    h = grid_spacing(cfg.grid_resolution)
     wv, wf, info = simplify_to_budget(wv, wf, cfg.face_budget, tolerance=h,
                                       rng=rng_for(seed, uid, STAGE, "simplify"))
-    rep = info.pop("report", rep)
+    rep = info.pop("report", None)
     attrs.update(info)
-    # The stored mesh is float32: every distance below is to exactly that mesh.
+    lap("simplify")
+    if rep is None:
+        try:
+            wv, wf, rep = validate_closed_manifold(wv, wf)
+        except InvalidMesh as e:
+            raise MeshError(f"{path}: watertight mesh fails validation: {e}") from e
+    # manifold3d works in float32, so its verdict holds for the stored float32 mesh.
     mesh_vertices = np.ascontiguousarray(wv, dtype=np.float32)
     mesh_faces = np.ascontiguousarray(wf, dtype=np.int32)
+    lap("validate")
     attrs.update(mesh_faces=int(len(mesh_faces)), mesh_volume=rep["volume"],
                  mesh_area=rep["area"], mesh_genus=rep["genus"])
-    lap("simplify")
 
     v64 = mesh_vertices.astype(np.float64)
     f64 = mesh_faces.astype(np.int64)
     sdf = MeshDistance(v64, f64)
     n_sdf = cfg.sdf_points if cfg.sdf_layout == "paper" else SDFNET_POINTS
-    sdf_points, sdf_values, sinfo = sample_sdf(cfg.sdf_layout, sdf, v64, f64, n_sdf,
-                                               rng_for(seed, uid, STAGE, "sdf"))
+    try:
+        sdf_points, sdf_values, sinfo = sample_sdf(cfg.sdf_layout, sdf, v64, f64, n_sdf,
+                                                   rng_for(seed, uid, STAGE, "sdf"))
+    except RuntimeError as e:
+        raise MeshError(f"{path}: SDF sampling failed ({e})") from e
     attrs["sdf_layout"] = cfg.sdf_layout
     attrs.update(sinfo)
     lap("sdf")
@@ -160,7 +165,7 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
 
     # Fidelity: how far the watertight surface strays from the source soup.
     fp, _ = sample_surface(v64, f64, FIDELITY_SAMPLES, rng_for(seed, uid, STAGE, "fidelity"))
-    fd = MeshDistance(src_v, src_f).approx_unsigned(fp)
+    fd = MeshDistance(src_v, src_f).approx_unsigned(fp)  # float32 BVH: ample at 0.01
     attrs.update(fidelity_within_0_01=float(np.mean(fd <= FIDELITY_DISTANCE)),
                  fidelity_mean=float(fd.mean()), fidelity_p99=float(np.percentile(fd, 99)))
     lap("fidelity")

@@ -6,9 +6,9 @@ negative inside, then rounded to float32.
 
 Layouts (issue 3):
 - "paper": 50 % with |sdf| < 0.03, 30 % with 0.03 <= |sdf| < 0.1, 20 % uniform in the cube
-  [-0.6, 0.6]^3. Near points are surface samples displaced in a uniformly random direction by
-  a distance uniform in [0, 0.03) (always |sdf| < 0.03) or [0.03, 0.1) (kept when
-  0.03 <= |sdf| < 0.1); counts are exact.
+  [-0.6, 0.6]^3. Near points are surface samples moved along the outward or inward normal
+  (even odds) by a distance uniform in [0, 0.03) (always |sdf| < 0.03) or [0.03, 0.1) (kept
+  when 0.03 <= |sdf| < 0.1), so |sdf| is about uniform in each band; counts are exact.
 - "sdfnet-code": the original code's scheme: the nodes of a 256^3 grid over the cube of side
   1.2, binned by the signed distance to the watertight mesh (the original's sdf - 0.003) into
   SDFNET_BINS with SDFNET_FRACTIONS, drawn uniformly without replacement inside each bin,
@@ -50,36 +50,30 @@ def _f32_signed(sdf: MeshDistance, points: np.ndarray) -> tuple[np.ndarray, np.n
     return p32, sdf.signed(p32.astype(np.float64))
 
 
-def _random_directions(n: int, rng: np.random.Generator) -> np.ndarray:
-    d = rng.normal(size=(n, 3))
-    norm = np.linalg.norm(d, axis=1, keepdims=True)
-    return d / np.maximum(norm, 1e-12)
-
-
 def sample_band(sdf: MeshDistance, vertices: np.ndarray, faces: np.ndarray, n: int,
                 lo: float, hi: float, rng: np.random.Generator, *, max_rounds: int = 64
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """n points with lo <= |sdf| < hi: surface samples moved by a distance in [lo, hi) along a
-    random direction, kept by their exact |sdf|. -> (points (n, 3) f32, values (n,) f64).
+    """n points with lo <= |sdf| < hi: surface samples moved along +-normal by a distance in
+    [lo, hi), kept by their exact |sdf|. -> (points (n, 3) f32, values (n,) f64).
 
     Raises RuntimeError if max_rounds of candidates do not fill the band (it cannot happen
     for a closed mesh inside the unit cube and hi <= 0.1).
     """
     got_p, got_v, have = [], [], 0
-    batch = n if lo == 0 else 2 * n
+    batch = n if lo == 0 else int(1.3 * n) + 16
     for _ in range(max_rounds):
         if have >= n:
             break
-        k = max(batch, 1024)
-        base, _ = sample_surface(vertices, faces, k, rng)
-        r = lo + (hi - lo) * rng.random(k)
-        p32, val = _f32_signed(sdf, base + r[:, None] * _random_directions(k, rng))
+        k = max(batch, 256)
+        base, normal = sample_surface(vertices, faces, k, rng)
+        r = (lo + (hi - lo) * rng.random(k)) * np.where(rng.random(k) < 0.5, -1.0, 1.0)
+        p32, val = _f32_signed(sdf, base + r[:, None] * normal)
         keep = (np.abs(val) >= lo) & (np.abs(val) < hi)
         got_p.append(p32[keep])
         got_v.append(val[keep])
         have += int(keep.sum())
         rate = max(keep.mean(), 0.05)
-        batch = int((n - have) / rate * 1.2) + 1
+        batch = int((n - have) / rate * 1.2) + 16
     if have < n:
         raise RuntimeError(f"could not fill the band {lo} <= |sdf| < {hi}")
     return np.concatenate(got_p)[:n], np.concatenate(got_v)[:n]

@@ -25,7 +25,7 @@ def two_sided_distance(v1, f1, v2, f2, n: int, rng: np.random.Generator) -> tupl
 
 
 def simplify_to_budget(vertices: np.ndarray, faces: np.ndarray, budget: int, tolerance: float,
-                       rng: np.random.Generator, *, samples: int = 20_000
+                       rng: np.random.Generator, *, samples: int = 10_000
                        ) -> tuple[np.ndarray, np.ndarray, dict]:
     """(vertices (V', 3) float64, faces (F', 3) int64, info) with F' <= budget where fidelity
     holds: a closed 2-manifold whose sampled two-sided distance to the input is at most

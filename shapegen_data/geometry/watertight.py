@@ -11,9 +11,10 @@ the grid is only a boolean flood fill over the band's bounding box.
 
 All coordinates are in the normalized object frame (normalize.py). The grid covers the cube
 [-GRID_HALF, GRID_HALF]^3 (side 1.2, as the original's 256^3 grid) with ``resolution`` cells
-per side, so the node spacing is h = 1.2 / resolution (0.0047 at 256). Sheets thinner than the
-grid (h / 2 > offset, i.e. resolution < 200 at offset 0.003) may get holes; the result is still
-closed.
+per side, so the node spacing is h = 1.2 / resolution (0.0047 at 256). A sheet survives only
+if grid nodes on it lie within the offset (any plane has a node within h / 2), so the offset
+used is ``effective_offset(offset, resolution)`` = max(offset, 0.6 h): the configured 0.003 at
+resolution >= 240, thicker shells on coarser grids (0.0056 at 128), never sheets with holes.
 """
 
 from __future__ import annotations
@@ -25,6 +26,21 @@ from ..errors import MeshError
 from .distance import MeshDistance
 
 GRID_HALF = 0.6  # half side of the grid cube (normalized units), as the original's 1.2 cube
+MIN_OFFSET_CELLS = 0.6  # offset >= 0.6 h: every sheet has grid nodes within the offset
+
+
+class WatertightError(ValueError):
+    """No closed surface can be extracted (the message says why)."""
+
+
+def grid_spacing(resolution: int) -> float:
+    """Node spacing h of the grid over [-GRID_HALF, GRID_HALF]^3 with ``resolution`` cells."""
+    return 2 * GRID_HALF / resolution
+
+
+def effective_offset(offset: float, resolution: int) -> float:
+    """The offset the grid can resolve: max(offset, 0.6 h)."""
+    return max(float(offset), MIN_OFFSET_CELLS * grid_spacing(resolution))
 
 
 def surface_lattice(vertices: np.ndarray, faces: np.ndarray, spacing: float) -> np.ndarray:
@@ -74,15 +90,16 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
                    *, stats: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The outer ``offset`` level set of the unsigned distance to a soup, by marching cubes.
 
-    vertices (V, 3) float, faces (F, 3) int in the normalized frame (inside the unit cube) ->
+    ``offset`` is used as given (callers pass effective_offset(...)). vertices (V, 3) float, faces (F, 3) int in the normalized frame (inside the unit cube) ->
     (vertices (V', 3) float64, faces (F', 3) int64), outward-oriented (positive volume), not
-    yet validated. ``stats`` (optional dict) receives band and grid sizes.
+    yet validated. ``stats`` (optional dict) receives band and grid sizes. Raises
+    WatertightError when no grid node lies within the offset.
     """
     from skimage.measure import marching_cubes  # noqa: PLC0415 (import cost ~0.3 s)
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    h = 2 * GRID_HALF / resolution
+    h = grid_spacing(resolution)
     origin = -GRID_HALF
 
     # 1. Lattice on the soup: every surface point lies within `spacing` of a lattice point.
@@ -120,8 +137,12 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
     idx_a, d_a = evaluate(cand, offset)
     udf.flat[idx_a] = d_a
     inside = udf <= offset
-    # 3. The outside ends of crossing edges: 6-neighbours of inside nodes not yet evaluated.
-    ring = ndi.binary_dilation(inside, structure=ndi.generate_binary_structure(3, 1)) & ~cand
+    if not inside.any():
+        raise WatertightError(f"no grid node within {offset:g} of the surface")
+    # 3. The outside ends of crossing edges (6-neighbours of inside nodes) need their exact
+    #    distance too (pass 2 only pruned them as farther than the offset); all are within
+    #    offset + h of the surface.
+    ring = ndi.binary_dilation(inside, structure=ndi.generate_binary_structure(3, 1)) & ~inside
     idx_b, d_b = evaluate(ring, offset + 1.01 * h)
     udf.flat[idx_b] = d_b
     n_eval = len(idx_a) + len(idx_b)
@@ -157,4 +178,5 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
     return mv, mf
 
 
-__all__ = ["GRID_HALF", "surface_lattice", "offset_surface"]
+__all__ = ["GRID_HALF", "WatertightError", "grid_spacing", "effective_offset",
+           "surface_lattice", "offset_surface"]
