@@ -133,17 +133,19 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
         ijk = np.stack(np.unravel_index(idx, shape), axis=1)
         return idx, dist.approx_unsigned(origin + (ijk + lo) * h, radius)
 
+    # Distances up to offset + h: the inside nodes and the outside ends of their crossing
+    # edges (6-neighbours, within offset + h of the surface) get exact values in one pass.
     udf = np.full(shape, np.inf, dtype=np.float32)
-    idx_a, d_a = evaluate(cand, offset)
+    radius = offset + 1.01 * h
+    idx_a, d_a = evaluate(cand, radius)
     udf.flat[idx_a] = d_a
     inside = udf <= offset
     if not inside.any():
         raise WatertightError(f"no grid node within {offset:g} of the surface")
-    # 3. The outside ends of crossing edges (6-neighbours of inside nodes) need their exact
-    #    distance too (pass 2 only pruned them as farther than the offset); all are within
-    #    offset + h of the surface.
-    ring = ndi.binary_dilation(inside, structure=ndi.generate_binary_structure(3, 1)) & ~inside
-    idx_b, d_b = evaluate(ring, offset + 1.01 * h)
+    # 3. Crossing-edge ends outside the candidate box (rare: the box holds most of them).
+    ring = ndi.binary_dilation(inside, structure=ndi.generate_binary_structure(3, 1))
+    ring &= ~cand
+    idx_b, d_b = evaluate(ring, radius)
     udf.flat[idx_b] = d_b
     n_eval = len(idx_a) + len(idx_b)
     del cand, ring
