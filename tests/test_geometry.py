@@ -357,3 +357,11 @@ def test_watertight_none_requires_a_closed_mesh(tmp_path):
     trimesh.creation.box((1, 0.5, 0.5)).export(box)
     a, attrs = compute_geometry(box, cfg, seed=0, uid="b")
     assert len(a["mesh_faces"]) == 12 and attrs["mesh_volume"] == pytest.approx(0.25, rel=1e-5)
+
+
+def test_alpha_wrap_option_gives_a_valid_faithful_mesh():
+    cfg = GeometryConfig(watertight="alpha_wrap", grid_resolution=128, sdf_points=500,
+                         surface_points=500, iou_points=500)
+    a, attrs = compute_geometry(TABLE, cfg, seed=0, uid="aw")
+    assert_closed_oriented_manifold(a["mesh_vertices"].astype(np.float64), a["mesh_faces"])
+    assert attrs["watertight_method"] == "alpha_wrap" and attrs["fidelity_within_0_01"] >= 0.97
