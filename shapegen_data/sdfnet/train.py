@@ -178,7 +178,11 @@ class Trainer:
             if (self.run / "log.jsonl").exists():
                 (self.run / "log.jsonl").unlink()  # a log without a checkpoint: start afresh
             if self.cfg.input_kind == "est" and self.cfg.task == "sdfnet":
-                est, _ = load_estimator(self.cfg.estimator)
+                est, est_cfg = load_estimator(self.cfg.estimator)
+                if est_cfg.get("image_size") != self.cfg.image_size:
+                    log.warning("the estimator in %s was trained on %s px images, this run "
+                                "uses %s px", self.cfg.estimator, est_cfg.get("image_size"),
+                                self.cfg.image_size)
                 self.estimator_state = est.state_dict()
             return
         ckpt = load_checkpoint(path)
