@@ -171,7 +171,8 @@ class ViewDataset(Dataset):
         """The item of view ``v`` of ``uid`` (SDF points drawn from ``rng``); with
         ``with_sdf=False`` only the image-side arrays, plus ``rotation`` (3, 3), the rotation
         from the object frame to the frame of ``coords``, ``camera_rotation`` (3, 3), that of
-        ``world_to_camera``, and ``rgb``, the view as stored."""
+        ``world_to_camera``, ``camera_translation`` (3,), ``K`` (3, 3) and ``rgb``, the view as
+        stored."""
         view = self.reader.view(uid, self.renders, v)
         s = self.image_size
         out: dict[str, np.ndarray] = {"index": np.int64(index), "view": np.int64(v)}
@@ -188,6 +189,8 @@ class ViewDataset(Dataset):
         if not with_sdf:
             out["rotation"] = rot
             out["camera_rotation"] = np.asarray(view["world_to_camera"], np.float32)[:3, :3]
+            out["camera_translation"] = np.asarray(view["world_to_camera"], np.float32)[:3, 3]
+            out["K"] = np.asarray(view["K"], np.float32)
             out["rgb"] = np.asarray(view["rgb"])
             return out
         if rng is None:

@@ -207,24 +207,27 @@ def evaluate(run: str | Path, dataset: Any, *, renders: str | None = None,
 def write_prediction(out_dir: Path, uid: str, verts: np.ndarray, faces: np.ndarray,
                      item: dict, gt_points: np.ndarray, rotation: np.ndarray) -> None:
     """OUT/<uid>.ply (the predicted mesh, in the run's frame) and OUT/<uid>.png: the input
-    view, the predicted surface and the ground truth, both seen from the camera."""
+    view, the predicted surface and the ground truth, both projected through the view's
+    camera (colour: depth)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import trimesh
     if len(faces):
         trimesh.Trimesh(verts, faces, process=False).export(out_dir / f"{uid}.ply")
-    # the camera looks along +z of its frame with y down: show x right, -y up
     to_cam = item["camera_rotation"] @ rotation.T  # the run's frame -> the camera frame
+    h, w = item["rgb"].shape[:2]
     fig, axes = plt.subplots(1, 3, figsize=(9, 3))
     axes[0].imshow(item["rgb"])
     axes[0].set_title("input")
     for ax, pts, title in ((axes[1], verts, "prediction"), (axes[2], gt_points, "ground truth")):
-        p = np.asarray(pts, np.float64)
+        p = np.asarray(pts, np.float64) @ to_cam.T + item["camera_translation"]
+        p = p[p[:, 2] > 1e-6]
         if len(p):
-            p = p @ to_cam.T
-            ax.scatter(p[:, 0], -p[:, 1], s=0.2, c=p[:, 2], cmap="viridis_r")
-        ax.set_xlim(-0.6, 0.6), ax.set_ylim(-0.6, 0.6), ax.set_aspect("equal")
+            uv = p @ np.asarray(item["K"], np.float64).T
+            ax.scatter(uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2], s=0.2, c=p[:, 2],
+                       cmap="viridis_r")
+        ax.set_xlim(0, w), ax.set_ylim(h, 0), ax.set_aspect("equal")
         ax.set_title(title)
     for ax in axes:
         ax.set_xticks([]), ax.set_yticks([])
