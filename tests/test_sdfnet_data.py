@@ -145,3 +145,10 @@ def test_select_uids_by_subset(boxes3):
     assert select_uids(boxes3, "val", "basic") == ["box001"]
     assert select_uids(boxes3, "all", "basic") == boxes3.uids
     assert select_uids(boxes3, "train", "lrbg") == []  # no such render set
+    table = {u: dict(o) for u, o in boxes3.objects.items()}
+    table["box001"]["renders"] = {}   # its render failed
+    table["box002"].pop("geometry")   # its geometry failed
+
+    class Reader:
+        uids, objects = boxes3.uids, table
+    assert select_uids(Reader(), "all", "basic") == ["box000"]

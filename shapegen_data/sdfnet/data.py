@@ -51,11 +51,14 @@ def object_table(reader) -> dict[str, dict]:
 
 
 def select_uids(reader, subset: str, renders: str | None) -> list[str]:
-    """Sorted uids of ``subset`` (train/val/test/all) that have the render set ``renders``."""
+    """Sorted uids of ``subset`` (train/val/test/all) that have geometry and the render set
+    ``renders`` (objects whose geometry or render stage failed are left out)."""
     table = object_table(reader)
     out = []
     for uid in reader.uids:
         entry = table.get(uid, {})
+        if entry and not entry.get("geometry"):
+            continue
         if subset != "all" and entry.get("split", "train") != subset:
             continue
         if renders is not None and "renders" in entry and renders not in entry["renders"]:

@@ -123,7 +123,7 @@ class SyntheticDataset:
             self.objects[uid] = {"dataset": "synthetic",
                                  "category": categories[i % len(categories)],
                                  "split": splits[i % len(splits)],
-                                 "renders": {scene: "memory"}}
+                                 "geometry": "memory", "renders": {scene: "memory"}}
 
     def write(self, out) -> "Path":
         """Write the boxes as a dataset folder (schema shapegen/1: index.json, geometry and
