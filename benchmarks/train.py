@@ -23,11 +23,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import torch  # noqa: E402
-
 from shapegen_data.sdfnet.checkpoint import read_log  # noqa: E402
 from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
-from shapegen_data.sdfnet.train import TrainConfig, train  # noqa: E402
+from shapegen_data.sdfnet.train import (TrainConfig, describe_device,  # noqa: E402
+                                        resolve_device, train)
 
 
 def main(argv=None) -> int:
@@ -46,8 +45,6 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
 
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset
@@ -62,17 +59,17 @@ def main(argv=None) -> int:
                           steps=args.warmup + args.steps, batch_size=args.batch_size,
                           input_kind=args.input_kind, coords=args.coords,
                           image_size=args.image_size, points=args.points,
-                          workers=args.workers, device=args.device, log_every=1,
+                          workers=args.workers, device=args.device, threads=args.threads,
+                          log_every=1,
                           val_every=0, checkpoint_every=10**9)
         run = Path(tmp) / "run"
         train(cfg, run, echo=lambda *_: None, progress=False)
+        device = describe_device(resolve_device(args.device))  # after the threads are set
         log = [r for r in read_log(run) if r["step"] > args.warmup]
     step_time = sum(r["step_time"] for r in log)
     data_time = sum(r["data_time"] for r in log)
-    device = "cuda" if torch.cuda.is_available() and args.device != "cpu" else "cpu"
     result = {
-        "device": torch.cuda.get_device_name() if device == "cuda" else "cpu",
-        "torch_threads": torch.get_num_threads(), "workers": args.workers,
+        "device": device, "workers": args.workers,
         "batch_size": args.batch_size, "points": args.points, "image_size": args.image_size,
         "input": args.input_kind, "steps": len(log),
         "steps_per_s": len(log) / step_time,
@@ -83,9 +80,9 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result, sort_keys=True))
     else:
-        print(f"SDFNet training on {result['device']} ({result['torch_threads']} torch threads, "
-              f"{args.workers} loader workers), batch {args.batch_size}, {args.points} points, "
-              f"{args.image_size} px {args.input_kind} input:")
+        print(f"SDFNet training on {result['device']}, {args.workers} loader workers, batch "
+              f"{args.batch_size}, {args.points} points, {args.image_size} px "
+              f"{args.input_kind} input:")
         print(f"  {result['steps_per_s']:.3f} steps/s, {result['samples_per_s']:.2f} samples/s "
               f"({result['seconds_per_step']:.2f} s/step over {len(log)} steps)")
         print(f"  waiting on data: {100 * result['data_wait_share']:.1f}% of step time")

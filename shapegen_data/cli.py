@@ -263,6 +263,8 @@ _common_train = [
     click.option("--workers", type=int, default=2, show_default=True,
                  help="DataLoader worker processes (0: load in the training process)."),
     click.option("--seed", type=int, default=0, show_default=True),
+    click.option("--threads", type=int, default=0, show_default=True,
+                 help="torch threads of the training process (0: torch's default)."),
     click.option("--image-size", type=int, default=224, show_default=True,
                  help="Side the input image is resized to (px)."),
     click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate."),

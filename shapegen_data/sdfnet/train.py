@@ -56,6 +56,7 @@ class TrainConfig:
     lr: float = 1e-4
     workers: int = 0
     device: str = "auto"
+    threads: int = 0                # torch threads of the training process (0: torch's default)
     log_every: int = 10
     val_every: int = 500
     val_objects: int = 64
@@ -71,6 +72,13 @@ def resolve_device(name: str) -> torch.device:
     if name not in ("cpu", "cuda"):
         raise InputError(f"--device must be auto, cpu or cuda, not {name!r}")
     return torch.device(name)
+
+
+def describe_device(device: torch.device) -> str:
+    """'cpu (N threads)' or the CUDA device's name."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"cpu ({torch.get_num_threads()} torch threads)"
 
 
 def build_model(cfg: TrainConfig) -> nn.Module:
@@ -139,6 +147,8 @@ class Trainer:
         self.cfg, self.run, self.echo, self.progress = cfg, Path(run_dir), echo, progress
         # a reader object (e.g. SyntheticDataset) stands in for the dataset folder
         self.source = reader if reader is not None else cfg.dataset
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
         self.device = resolve_device(cfg.device)
         self.cuda = self.device.type == "cuda"
         if cfg.task not in ("sdfnet", "estimator"):
@@ -338,5 +348,5 @@ def read_losses(run_dir: str | Path) -> dict[int, float]:
     return {r["step"]: r["loss"] for r in read_log(run_dir) if "loss" in r}
 
 
-__all__ = ["TrainConfig", "Trainer", "train", "resolve_device", "build_model",
-           "load_estimator", "SketchFromEstimate", "read_losses"]
+__all__ = ["TrainConfig", "Trainer", "train", "resolve_device", "describe_device",
+           "build_model", "load_estimator", "SketchFromEstimate", "read_losses"]
