@@ -118,6 +118,9 @@ class LightConfig:
                                                doc="soft-shadow radius of the point light")
     temperature_range: tuple[float, float] = _f((6000.0, 6000.0), lo=1000.0, hi=20000.0,
                                                 doc="colour temperature (K), drawn per view")
+    ambient: float = _f(0.05, lo=0.0, hi=100.0,
+                        doc="grey world light from all sides (the original's Blender 2.79 "
+                            "default world, 0.05); the film is transparent, so it never shows")
 
 
 @dataclass(frozen=True)
@@ -145,6 +148,9 @@ class CyclesConfig:
     denoiser_quality: str = _f("FAST", choices=("HIGH", "BALANCED", "FAST"),
                                doc="OIDN quality; FAST costs a fraction of HIGH on the CPU")
     denoise_prefilter: str = _f("FAST", choices=("NONE", "FAST", "ACCURATE"))
+    denoise_guides: str = _f("RGB_ALBEDO_NORMAL", choices=("RGB", "RGB_ALBEDO",
+                                                           "RGB_ALBEDO_NORMAL"),
+                             doc="OIDN guide passes")
     adaptive_threshold: float = _f(0.0, lo=0.0, hi=1.0, doc="0 turns adaptive sampling off")
     pixel_filter_width: float = _f(1.5, lo=0.01, hi=10.0)
 

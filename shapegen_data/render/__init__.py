@@ -1,1 +1,10 @@
-"""The only place that imports bpy: scene building and the persistent render worker."""
+"""The only place that imports bpy (``blender.py``, in the worker's child process): scene
+description (``plan``), the persistent render worker (``worker``), passes to arrays (``post``).
+
+Importing this package does not import bpy.
+"""
+
+from .job import RenderJob
+from .worker import RenderWorker
+
+__all__ = ["RenderJob", "RenderWorker"]

@@ -1,0 +1,302 @@
+"""The one door to Blender: turns an ``ObjectPlan`` into bpy calls and reads the passes back.
+
+Imported only in the render worker's child process. Checked against bpy 5.0.1.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+import OpenEXR
+
+from ..camera import blender_camera_matrix
+from ..config import CyclesConfig
+from .materials import sanitize_obj
+from .plan import ObjectPlan, ViewPlan
+
+_KEEP = {"shapegen_camera", "shapegen_area", "shapegen_point"}
+GPU_TYPES = ("OPTIX", "CUDA", "HIP")
+
+
+# --------------------------------------------------------------------------- device
+def select_device(device: str) -> tuple[str, list[str], str]:
+    """Pick the Cycles device: 'cpu', 'auto' (OPTIX, CUDA, HIP, else CPU) or 'gpu' /
+    'gpu:0,2' (a GPU is required; indices into the first type that has devices).
+
+    Returns (cycles device 'CPU'|'GPU', device names, one log line). Raises RuntimeError for
+    'gpu' with no GPU: Cycles accepts device='GPU' silently and renders on the CPU otherwise.
+    """
+    scene = bpy.context.scene
+    if device == "cpu":
+        scene.cycles.device = "CPU"
+        return "CPU", ["CPU"], "render device: CPU (asked for)"
+    wanted: list[int] | None = None
+    if device.startswith("gpu:"):
+        wanted = [int(x) for x in device[4:].split(",") if x.strip()]
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    for kind in GPU_TYPES:
+        try:
+            prefs.compute_device_type = kind
+        except TypeError:  # this build lacks the backend
+            continue
+        try:
+            found = [d for d in prefs.get_devices_for_type(kind) if d.type == kind]
+        except Exception:  # noqa: BLE001 - driver probing can fail in many ways
+            continue
+        if not found:
+            continue
+        chosen = found if wanted is None else [found[i] for i in wanted if i < len(found)]
+        if not chosen:
+            raise RuntimeError(f"no {kind} device with index {wanted} (found {len(found)})")
+        for d in prefs.devices:
+            d.use = d in chosen
+        scene.cycles.device = "GPU"
+        names = [d.name for d in chosen]
+        return "GPU", names, f"render device: {kind} {', '.join(names)}"
+    prefs.compute_device_type = "NONE"
+    if device != "auto":
+        raise RuntimeError("device 'gpu' asked for but no OPTIX, CUDA or HIP device was found")
+    scene.cycles.device = "CPU"
+    return "CPU", ["CPU"], "render device: CPU (no OPTIX, CUDA or HIP device found)"
+
+
+# --------------------------------------------------------------------------- scene
+def reset_blender() -> None:
+    """An empty file: no default cube, camera or light."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: float,
+                device: str) -> None:
+    """Render settings, passes, output format, camera, the two lights and the world."""
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    c = scene.cycles
+    c.device = device
+    c.samples = cycles.samples
+    c.use_adaptive_sampling = cycles.adaptive_threshold > 0
+    if cycles.adaptive_threshold > 0:
+        c.adaptive_threshold = cycles.adaptive_threshold
+    c.max_bounces = cycles.max_bounces
+    c.diffuse_bounces = cycles.diffuse_bounces
+    c.glossy_bounces = cycles.glossy_bounces
+    c.transmission_bounces = cycles.transmission_bounces
+    c.transparent_max_bounces = cycles.transparent_max_bounces
+    c.volume_bounces = 0
+    c.caustics_reflective = False
+    c.caustics_refractive = False
+    c.use_denoising = cycles.denoise
+    c.denoiser = "OPENIMAGEDENOISE"
+    c.denoising_quality = cycles.denoiser_quality
+    c.denoising_prefilter = cycles.denoise_prefilter
+    c.denoising_input_passes = cycles.denoise_guides
+    c.filter_width = cycles.pixel_filter_width
+    r = scene.render
+    r.resolution_x = r.resolution_y = resolution
+    r.resolution_percentage = 100
+    r.pixel_aspect_x = r.pixel_aspect_y = 1.0
+    r.film_transparent = True
+    r.use_persistent_data = True
+    r.threads_mode = "FIXED" if threads > 0 else "AUTO"
+    if threads > 0:
+        r.threads = threads
+    # RGB through the Standard view transform (applied in numpy to the linear EXR); data
+    # passes are written raw to the EXR, never colour-managed.
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    im = r.image_settings
+    im.media_type = "MULTI_LAYER_IMAGE"
+    im.file_format = "OPEN_EXR_MULTILAYER"
+    im.color_depth = "32"
+    im.exr_codec = "NONE"
+    vl = scene.view_layers[0]
+    vl.use_pass_combined = True
+    vl.use_pass_z = True
+    vl.use_pass_normal = True
+    vl.use_pass_position = False
+    vl.use_pass_diffuse_color = True
+    scene.compositing_node_group = None
+    if "shapegen_camera" not in bpy.data.objects:
+        cam = bpy.data.cameras.new("shapegen_camera")
+        obj = bpy.data.objects.new("shapegen_camera", cam)
+        scene.collection.objects.link(obj)
+        scene.camera = obj
+        for kind, name in (("AREA", "shapegen_area"), ("POINT", "shapegen_point")):
+            light = bpy.data.lights.new(name, kind)
+            lo = bpy.data.objects.new(name, light)
+            scene.collection.objects.link(lo)
+    world = scene.world or bpy.data.worlds.new("shapegen_world")
+    scene.world = world
+    world.color = (ambient, ambient, ambient)
+    bg = world.node_tree.nodes.get("Background") if world.node_tree else None
+    if bg is not None:
+        bg.inputs["Color"].default_value = (ambient, ambient, ambient, 1.0)
+        bg.inputs["Strength"].default_value = 1.0
+
+
+def set_camera(plan: ObjectPlan, view: ViewPlan) -> None:
+    obj = bpy.data.objects["shapegen_camera"]
+    cam = obj.data
+    cam.type = "PERSP"
+    cam.lens = plan.focal_length_mm
+    cam.sensor_width = plan.sensor_mm
+    cam.sensor_fit = "HORIZONTAL"  # K fits the sensor to the image width
+    cam.shift_x = cam.shift_y = 0.0
+    cam.clip_start = 0.01
+    cam.clip_end = 1000.0
+    obj.matrix_world = _matrix(blender_camera_matrix(view.world_to_camera))
+
+
+def set_light(view: ViewPlan) -> None:
+    lp = view.light
+    for name, kind in (("shapegen_area", "AREA"), ("shapegen_point", "POINT")):
+        obj = bpy.data.objects[name]
+        on = kind == lp.type
+        obj.hide_render = not on
+        if not on:
+            continue
+        light = obj.data
+        light.energy = lp.strength
+        light.color = (1.0, 1.0, 1.0)
+        light.use_temperature = True
+        light.temperature = lp.temperature
+        if kind == "AREA":
+            light.shape = "SQUARE"
+            light.size = lp.size
+        else:
+            light.shadow_soft_size = lp.size
+        obj.matrix_world = _matrix(lp.matrix_world)
+
+
+def _matrix(m: np.ndarray):
+    from mathutils import Matrix
+    return Matrix([list(map(float, row)) for row in np.asarray(m)])
+
+
+# --------------------------------------------------------------------------- the object
+def load_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
+    """Import the mesh in the normalized frame with its materials set per the plan; return
+    warnings (missing or refused material libraries and textures)."""
+    san = sanitize_obj(plan.mesh_path, plan.root, work_dir, plan.uid)
+    before = set(bpy.data.objects.keys())
+    # forward Y, up Z: no axis conversion, so Blender's world is the source frame
+    bpy.ops.wm.obj_import(filepath=str(san.obj_path), forward_axis="Y", up_axis="Z",
+                          use_split_objects=False, use_split_groups=False,
+                          validate_meshes=True)
+    new = [bpy.data.objects[n] for n in bpy.data.objects.keys() if n not in before]
+    meshes = [o for o in new if o.type == "MESH"]
+    if not meshes or not any(len(o.data.polygons) for o in meshes):
+        raise RuntimeError(f"{plan.mesh_path}: no faces")
+    s = 1.0 / plan.norm_scale
+    c = np.asarray(plan.norm_center, dtype=float)
+    m = np.eye(4)
+    m[:3, :3] *= s
+    m[:3, 3] = -c * s
+    for o in new:
+        if o.parent is None:  # importer objects have identity transforms
+            o.matrix_world = _matrix(m @ np.asarray(o.matrix_world))
+    if plan.material_mode == "lambertian":
+        _assign_lambertian(meshes, plan.color)
+    else:
+        _jitter_materials(meshes, plan.specular_ior_level, plan.roughness)
+    return san.warnings
+
+
+def _assign_lambertian(meshes, color) -> None:
+    mat = bpy.data.materials.new("shapegen_lambertian")
+    nt = mat.node_tree
+    nt.nodes.clear()
+    bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")
+    bsdf.inputs["Color"].default_value = (*color, 1.0)
+    bsdf.inputs["Roughness"].default_value = 0.0
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    for o in meshes:
+        o.data.materials.clear()
+        o.data.materials.append(mat)
+
+
+def _jitter_materials(meshes, specular: float, roughness: float) -> None:
+    default = None
+    for o in meshes:
+        if not o.data.materials:
+            o.data.materials.append(None)
+        for i, mat in enumerate(o.data.materials):
+            if mat is None:
+                if default is None:
+                    default = bpy.data.materials.new("shapegen_default")
+                mat = default
+                o.data.materials[i] = mat
+            for node in mat.node_tree.nodes if mat.node_tree else ():
+                if node.bl_idname == "ShaderNodeBsdfPrincipled":
+                    node.inputs["Specular IOR Level"].default_value = specular
+                    node.inputs["Roughness"].default_value = roughness
+
+
+def clear_object() -> int:
+    """Remove everything but the camera and lights, and purge the orphan data (meshes,
+    materials, images) so a long-lived process does not grow; returns IDs purged."""
+    for o in list(bpy.data.objects):
+        if o.name not in _KEEP:
+            bpy.data.objects.remove(o, do_unlink=True)
+    return bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+
+
+# --------------------------------------------------------------------------- rendering
+def render_view(plan: ObjectPlan, view: ViewPlan, exr_path: str) -> float:
+    """Render one view to a multilayer EXR; return the seconds spent in Cycles."""
+    set_camera(plan, view)
+    set_light(view)
+    scene = bpy.context.scene
+    scene.render.filepath = exr_path
+    t = time.perf_counter()
+    bpy.ops.render.render(write_still=True)
+    return time.perf_counter() - t
+
+
+def read_passes(exr_path: str) -> dict[str, np.ndarray]:
+    """The passes of a multilayer EXR: 'Combined' (H,W,4), 'Depth' (H,W), 'Normal',
+    'Diffuse Color' (H,W,3), float32, row 0 at the top."""
+    out = {}
+    with OpenEXR.File(exr_path, separate_channels=False) as f:
+        for part in f.parts:
+            for name, ch in part.channels.items():
+                pass_name = name.split(".", 1)[1] if "." in name else name
+                base = pass_name.split(".")[0]
+                out.setdefault(base, {})[pass_name] = ch.pixels
+    passes = {}
+    for base, chans in out.items():
+        if len(chans) == 1:
+            passes[base] = next(iter(chans.values()))
+        else:  # separate X, Y, Z channels
+            keys = sorted(chans, key=lambda k: "XYZRGBA".find(k.rsplit(".", 1)[-1]))
+            passes[base] = np.stack([chans[k] for k in keys], axis=-1)
+    return passes
+
+
+def temp_dir() -> str:
+    """Scratch space for EXRs: RAM-backed where there is some."""
+    shm = "/dev/shm"
+    base = shm if os.path.isdir(shm) and os.access(shm, os.W_OK) else None
+    return tempfile.mkdtemp(prefix="shapegen-render-", dir=base)
+
+
+def rss_mb() -> float:
+    """Resident memory of this process in MB."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except OSError:
+        import resource
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
+
+
+__all__ = ["select_device", "reset_blender", "setup_scene", "set_camera", "set_light",
+           "load_object", "clear_object", "render_view", "read_passes", "temp_dir", "rss_mb"]

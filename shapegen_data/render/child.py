@@ -1,0 +1,155 @@
+"""The render worker's child process: imports bpy once, then renders object after object.
+
+Started by ``worker.RenderWorker`` as ``python -m shapegen_data.render.child FD LOG DEVICE
+THREADS`` (a fresh interpreter, never a fork). FD is its end of a
+``multiprocessing.connection`` pipe; Blender's own output (C level included) goes to LOG.
+Messages in: ("init", settings), ("render", plan), ("quit",). Messages out: ("ready", info),
+("ok", result), ("error", message).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from .post import composite, data_passes, srgb_decode, srgb_encode, to_uint8
+
+
+def _redirect_output(log_path: str) -> None:
+    """Point fds 1 and 2 at the log file so Blender's C-level prints never reach the
+    terminal."""
+    fd = os.open(log_path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+
+
+def _faults() -> dict[str, str]:
+    """Fault injection for tests: SHAPEGEN_RENDER_FAULTS='crash:UID,hang:UID'."""
+    out = {}
+    for item in os.environ.get("SHAPEGEN_RENDER_FAULTS", "").split(","):
+        kind, _, uid = item.partition(":")
+        if uid:
+            out[uid] = kind
+    return out
+
+
+def render_object(plan, photos, log) -> dict:
+    """Render every view of ``plan``; returns the arrays (V, ...) and attrs."""
+    from . import blender  # bpy: imported once, on the first object after start-up
+
+    t0 = time.perf_counter()
+    work = blender.temp_dir()
+    try:
+        blender.setup_scene(plan.resolution, plan.cycles, _settings["threads"], plan.ambient,
+                            _settings["cycles_device"])
+        warnings = blender.load_object(plan, Path(work))
+        t_load = time.perf_counter() - t0
+        V, R = len(plan.views), plan.resolution
+        rgb = np.zeros((V, R, R, 3), np.uint8)
+        depth = np.zeros((V, R, R), np.float32)
+        normal = np.zeros((V, R, R, 3), np.float16)
+        mask = np.zeros((V, R, R), bool)
+        albedo = np.zeros((V, R, R, 3), np.uint8) if plan.albedo else None
+        t_cycles = 0.0
+        t_post = 0.0
+        flat_bg = np.broadcast_to(srgb_decode(np.asarray(plan.background_color, np.float32)),
+                                  (R, R, 3))
+        for v, view in enumerate(plan.views):
+            exr = os.path.join(work, f"view_{v:03d}.exr")
+            t_cycles += blender.render_view(plan, view, exr)
+            t = time.perf_counter()
+            p = blender.read_passes(exr)
+            os.unlink(exr)
+            bg = photos.crop(view.background.photo, view.background.box, R) \
+                if view.background is not None else flat_bg
+            rgb[v] = composite(p["Combined"], bg)
+            mask[v], depth[v], n = data_passes(p["Depth"], p["Normal"], plan.K,
+                                                view.world_to_camera)
+            normal[v] = n
+            if albedo is not None:
+                albedo[v] = np.where(mask[v][..., None],
+                                     to_uint8(srgb_encode(p["Diffuse Color"])), 0)
+            t_post += time.perf_counter() - t
+        t = time.perf_counter()
+        purged = blender.clear_object()
+        t_clear = time.perf_counter() - t
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    out = {"rgb": rgb, "depth": depth, "normal": normal, "mask": mask,
+           "warnings": warnings,
+           "timing": {"child_s": time.perf_counter() - t0, "load_s": t_load,
+                      "cycles_s": t_cycles, "post_s": t_post, "clear_s": t_clear},
+           "purged_ids": purged, "rss_mb": blender.rss_mb()}
+    if albedo is not None:
+        out["albedo"] = albedo
+    for w in warnings:
+        log(f"warning: {w}")
+    return out
+
+
+_settings: dict = {}
+
+
+def main(argv: list[str]) -> int:
+    fd, log_path, device, threads = int(argv[0]), argv[1], argv[2], int(argv[3])
+    _redirect_output(log_path)
+    from multiprocessing.connection import Connection
+    conn = Connection(fd)
+
+    def log(msg: str) -> None:
+        print(f"[shapegen render {os.getpid()}] {msg}", flush=True)
+
+    try:
+        import bpy  # noqa: F401 - once per process
+        from . import blender
+        from .backgrounds import PhotoCache
+        blender.reset_blender()
+        cycles_device, names, line = blender.select_device(device)
+        log(line)
+    except Exception as e:  # noqa: BLE001
+        conn.send(("error", f"worker start failed: {type(e).__name__}: {e}"))
+        return 1
+    _settings.update(threads=threads, cycles_device=cycles_device)
+    conn.send(("ready", {"device": cycles_device, "devices": names, "log": line,
+                         "pid": os.getpid(), "blender": bpy.app.version_string}))
+    photos = PhotoCache([])
+    faults = _faults()
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return 0
+        if msg[0] == "quit":
+            return 0
+        if msg[0] == "photos":
+            photos = PhotoCache(msg[1])
+            continue
+        plan = msg[1]
+        fault = faults.get(plan.uid)
+        if fault == "crash":
+            os.abort()
+        if fault == "hang":
+            time.sleep(1e6)
+        log(f"object {plan.uid}: {plan.mesh_path}")
+        try:
+            conn.send(("ok", render_object(plan, photos, log)))
+        except Exception as e:  # noqa: BLE001 - reported per object, the worker goes on
+            log(traceback.format_exc())
+            try:
+                blender.clear_object()
+            except Exception:  # noqa: BLE001
+                pass
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
