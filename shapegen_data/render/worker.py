@@ -117,19 +117,25 @@ class RenderWorker:
             if self._conn.poll(0.1):
                 try:
                     return self._conn.recv()
-                except (EOFError, OSError):
-                    pass  # died while sending: reported below
-            code = self._proc.poll()
-            if code is not None and not self._conn.poll(0):
-                self._stop(kill=True)
-                self.restarts += 1
-                raise RenderError(f"{what}: render worker died (exit code {code})"
-                                  f"{self._log_hint()}")
+                except (EOFError, OSError):  # the child's end closed: it died
+                    try:
+                        self._proc.wait(5)
+                    except subprocess.TimeoutExpired:
+                        pass
+                    self._died(what)
+            if self._proc.poll() is not None:
+                self._died(what)
             if time.monotonic() > deadline:
                 self._stop(kill=True)
                 self.restarts += 1
                 raise RenderError(f"{what}: timed out after {timeout:g} s (worker killed)"
                                   f"{self._log_hint()}")
+
+    def _died(self, what: str) -> None:
+        code = self._proc.poll()
+        self._stop(kill=True)
+        self.restarts += 1
+        raise RenderError(f"{what}: render worker died (exit code {code}){self._log_hint()}")
 
     def _log_hint(self) -> str:
         return f"; Blender's log: {self.log_path}" if self.log_path else ""
