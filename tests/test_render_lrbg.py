@@ -1,0 +1,171 @@
+"""Render stage, LRBg condition, 3-DOF: photo backgrounds, own textures, jittered lights and
+materials. One worker process serves the module."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from scipy import ndimage
+
+from shapegen_data import camera as C
+from shapegen_data.config import CameraConfig, PoseConfig, load_scene, replace
+from shapegen_data.geometry.normalize import load_normalized
+from shapegen_data.geometry.sdf import unsigned_distance
+from shapegen_data.render import RenderJob, RenderWorker
+from shapegen_data.render.backgrounds import PhotoCache, list_photos
+from shapegen_data.render.plan import draw_light
+from shapegen_data.render.post import composite
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _fixtures() -> Path:
+    env = os.environ.get("SHAPEGEN_FIXTURES")
+    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "fixtures",
+                                                 Path("/work/shared/fixtures")]:
+        if cand.is_dir():
+            return cand
+    pytest.skip("fixture meshes not found: set SHAPEGEN_FIXTURES", allow_module_level=True)
+
+
+FIX = _fixtures()
+SHAPENET = FIX / "shapenet" / "ShapeNetCore.v2"
+SOFA = SHAPENET / "04256520/756f665c27b349f705d26c901a1a5fe2/models/model_normalized.obj"
+TABLE = SHAPENET / "04379243/120a3539deb2490aed22a3276032af87/models/model_normalized.obj"
+PHOTOS = list_photos(FIX / "backgrounds")
+RES, VIEWS = 64, 4
+CAM = CameraConfig(resolution=RES)
+SCENE = replace(load_scene("lrbg"), **{"cycles.samples": 4})
+
+
+def job_for(path: Path, uid: str, root: Path = SHAPENET, seed: int = 0):
+    mesh, center, scale = load_normalized(path)
+    return RenderJob(uid, str(path), str(root), tuple(center), scale, seed), mesh
+
+
+@pytest.fixture(scope="module")
+def worker(tmp_path_factory):
+    w = RenderWorker(SCENE, CAM, PoseConfig(dof=3, views=VIEWS), device="cpu",
+                     backgrounds=PHOTOS, timeout_s=120,
+                     log_path=tmp_path_factory.mktemp("lrbg") / "blender.log")
+    yield w
+    w.close()
+
+
+@pytest.fixture(scope="module")
+def sofa(worker):
+    job, mesh = job_for(SOFA, "sofa")
+    return worker.render(job), mesh
+
+
+def test_3dof_depth_back_projects_onto_the_rotated_mesh(sofa):
+    r, mesh = sofa
+    assert not np.allclose(r["object_rotation"], np.eye(3), atol=0.1)
+    for v in range(VIEWS):
+        assert r["mask"][v].sum() > 50
+        pts = C.back_project(r["depth"][v], r["K"].astype(float),
+                             r["world_to_camera"][v].astype(float))
+        assert unsigned_distance(mesh.vertices, mesh.faces, pts).max() < 0.01
+
+
+def test_3dof_poses_cover_rotations_2dof_poses_do_not():
+    """2-DOF cameras keep the object's +y up in the image and elevation within [-50, 50];
+    3-DOF ones (rotation first) see the object from every side and upside down."""
+    def up_and_elevation(poses):
+        ups, elev = [], []
+        for i in range(40):
+            w2c = C.sample_views(0, f"o{i}", poses, CAM).world_to_camera
+            ups.append(-w2c[:, 1, 1])                          # image-up . object +y
+            centre = np.linalg.inv(w2c)[:, :3, 3] / CAM.distance
+            elev.append(np.degrees(np.arcsin(np.clip(centre[:, 1], -1, 1))))
+        return np.concatenate(ups), np.concatenate(elev)
+    up2, el2 = up_and_elevation(PoseConfig(dof=2, views=10))
+    up3, el3 = up_and_elevation(PoseConfig(dof=3, views=10))
+    assert (up2 >= 0).all() and (np.abs(el2) <= 50 + 1e-6).all()
+    assert (up3 < -0.5).any() and (np.abs(el3) > 70).any()
+
+
+def test_lrbg_backgrounds_come_from_the_photos(sofa):
+    r, _ = sofa
+    photos = PhotoCache(PHOTOS)
+    crops = r["attrs"]["backgrounds"]
+    assert r["attrs"]["background_photos"] == [p.name for p in PHOTOS]
+    for v in range(VIEWS):
+        expected = composite(np.zeros((RES, RES, 4), np.float32),
+                             photos.crop(crops[v]["photo"], tuple(crops[v]["box"]), RES))
+        far = ~ndimage.binary_dilation(r["mask"][v], iterations=2)
+        diff = np.abs(r["rgb"][v][far].astype(int) - expected[far])
+        assert diff.max() <= 1
+        assert expected[far].std() > 5                         # a photo, not a flat colour
+
+
+def test_greyscale_photos_become_rgb():
+    grey = [i for i, p in enumerate(PHOTOS) if Image.open(p).mode == "L"]
+    assert grey
+    crop = PhotoCache(PHOTOS).crop(grey[0], (0, 0, 100, 100), 16)
+    assert crop.shape == (16, 16, 3)
+    assert np.allclose(crop[..., 0], crop[..., 2]) and crop.std() > 0
+
+
+def test_textures_load(sofa):
+    r, _ = sofa
+    assert r["attrs"]["warnings"] == []
+    fab = np.asarray(Image.open(SOFA.parents[1] / "images" / "texture0.jpg"), float)
+    obj = r["rgb"][r["mask"]].astype(float)
+    # the fabric's hue (red - blue) shows through the lights' jittered colour temperature
+    assert np.sign(obj[:, 0].mean() - obj[:, 2].mean()) == \
+        np.sign(fab[..., 0].mean() - fab[..., 2].mean())
+
+
+def test_material_jitter_within_ranges(sofa):
+    m = sofa[0]["attrs"]["material"]
+    assert 0.6 <= m["specular_ior_level"] <= 0.9 and 0.1 <= m["roughness"] <= 0.25
+
+
+def test_lights_one_per_view_with_its_own_ranges():
+    L = SCENE.lights
+    seen = set()
+    for v in range(200):
+        lp = draw_light(SCENE, 0, "x", v, np.eye(4), 2.2)
+        seen.add(lp.type)
+        assert 5000 <= lp.temperature <= 7000
+        if lp.type == "AREA":     # the original drew the area strength from the point range
+            assert L.area_strength_range[0] <= lp.strength <= L.area_strength_range[1]
+            assert lp.location == tuple(L.area_location)
+        else:
+            corner = min(L.point_locations, key=lambda c: np.linalg.norm(np.subtract(c, lp.location)))
+            assert np.abs(np.subtract(lp.location, corner)).max() <= L.point_jitter
+            assert L.point_strength_range[0] <= lp.strength <= L.point_strength_range[1]
+    assert seen == {"AREA", "POINT"}
+    assert draw_light(SCENE, 0, "x", 3, np.eye(4), 2.2).strength == \
+        draw_light(SCENE, 0, "x", 3, np.eye(4), 2.2).strength
+
+
+def test_lights_sit_in_the_camera_rig(sofa):
+    """The rig turns with the camera: a light's place in the camera frame is fixed."""
+    r, _ = sofa
+    w2c = r["world_to_camera"][0].astype(float)
+    lp = draw_light(SCENE, 0, "sofa", 0, w2c, CAM.distance)
+    in_camera = C.transform(w2c, lp.matrix_world[None, :3, 3])[0]
+    expected = C.transform(C.rig_to_camera(CAM.distance), np.array([lp.location]))[0]
+    assert np.allclose(in_camera, expected)
+    assert in_camera[1] < 0                                    # above the camera: y down
+
+
+def test_texture_outside_root_is_not_used(worker, tmp_path):
+    root = tmp_path / "root"
+    model = root / "04379243" / "x" / "models"
+    model.mkdir(parents=True)
+    shutil.copy(TABLE, model / "model_normalized.obj")
+    Image.new("RGB", (8, 8), (255, 0, 0)).save(tmp_path / "red.png")   # outside the root
+    (model / "model_normalized.mtl").write_text(
+        "newmtl material_0\nKd 0.1 0.1 0.9\nmap_Kd ../../../../red.png\n")
+    r = worker.render(job_for(model / "model_normalized.obj", "outside", root=root)[0])
+    assert any("outside the dataset root" in w for w in r["attrs"]["warnings"])
+    obj = r["rgb"][r["mask"]].astype(float)
+    assert obj[:, 2].mean() > obj[:, 0].mean() + 20            # the flat blue Kd, not red
