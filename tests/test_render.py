@@ -61,7 +61,7 @@ def log_path(tmp_path_factory) -> Path:
 def worker(log_path):
     scene = replace(load_scene("basic"), **{"cycles.samples": 4})
     os.environ["SHAPEGEN_RENDER_FAULTS"] = "crash:crash-me,hang:hang-me"  # read by the child
-    w = RenderWorker(scene, CAM, POSES, device="cpu", log_path=log_path, timeout_s=120)
+    w = RenderWorker(scene, CAM, POSES, device="auto", log_path=log_path, timeout_s=120)
     yield w
     w.close()
     os.environ.pop("SHAPEGEN_RENDER_FAULTS", None)
@@ -183,7 +183,7 @@ def test_basic_material_is_lambertian_white_whatever_the_textures(worker):
 
 def test_blender_log_goes_to_the_file_not_the_terminal(car, log_path, capfd):
     text = log_path.read_text()
-    assert "render device: CPU" in text and "Saved:" in text
+    assert "render device: " in text and "Saved:" in text
     out, err = capfd.readouterr()
     assert "Saved:" not in out + err and "Fra:" not in out + err
 
@@ -292,3 +292,22 @@ def test_same_seed_same_images_other_seed_other_views(worker, car):
     other = worker.render(RenderJob(job.uid, job.mesh_path, job.root, job.norm_center,
                                     job.norm_scale, seed=1))
     assert not np.allclose(other["azimuth"], car[0]["azimuth"])
+
+
+def test_auto_device_falls_back_to_cpu_and_says_so(car, worker):
+    assert car[0]["attrs"]["device"] in ("CPU", "GPU")
+    assert worker.info["log"].startswith("render device: ")
+    if car[0]["attrs"]["device"] == "CPU":
+        assert "no OPTIX, CUDA or HIP" in worker.info["log"]
+
+
+def test_gpu_device_without_a_gpu_is_an_error_not_a_silent_cpu_render():
+    scene = replace(load_scene("basic"), **{"cycles.samples": 1, "cycles.denoise": False})
+    with RenderWorker(scene, CameraConfig(resolution=16), PoseConfig(dof=2, views=1),
+                      device="gpu") as w:
+        try:
+            r = w.render(job_for(TABLE, "gpu")[0])
+        except RenderError as e:
+            assert "no OPTIX, CUDA or HIP device" in str(e)
+        else:  # a machine with a GPU
+            assert r["attrs"]["device"] == "GPU"

@@ -40,7 +40,7 @@ TABLE = SHAPENET / "04379243/120a3539deb2490aed22a3276032af87/models/model_norma
 PHOTOS = list_photos(FIX / "backgrounds")
 RES, VIEWS = 64, 4
 CAM = CameraConfig(resolution=RES)
-SCENE = replace(load_scene("lrbg"), **{"cycles.samples": 4})
+SCENE = replace(load_scene("lrbg"), **{"cycles.samples": 4, "albedo": True})
 
 
 def job_for(path: Path, uid: str, root: Path = SHAPENET, seed: int = 0):
@@ -169,3 +169,14 @@ def test_texture_outside_root_is_not_used(worker, tmp_path):
     assert any("outside the dataset root" in w for w in r["attrs"]["warnings"])
     obj = r["rgb"][r["mask"]].astype(float)
     assert obj[:, 2].mean() > obj[:, 0].mean() + 20            # the flat blue Kd, not red
+
+
+def test_albedo_is_the_texture_colour_on_the_object_only(sofa):
+    r, _ = sofa
+    alb = r["albedo"]
+    assert alb.shape == r["rgb"].shape and alb.dtype == np.uint8
+    assert (alb[~r["mask"]] == 0).all()
+    fab = np.asarray(Image.open(SOFA.parents[1] / "images" / "texture0.jpg"), float)
+    obj = alb[r["mask"]].astype(float)
+    # unlit: the albedo's mean is close to the fabric's mean colour, whatever the light
+    assert np.abs(obj.mean(0) - fab.reshape(-1, 3).mean(0)).max() < 25

@@ -95,6 +95,7 @@ def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: fl
     c.denoising_quality = cycles.denoiser_quality
     c.denoising_prefilter = cycles.denoise_prefilter
     c.denoising_input_passes = cycles.denoise_guides
+    c.denoising_use_gpu = device == "GPU"  # OIDN on the GPU when rendering there
     c.filter_width = cycles.pixel_filter_width
     r = scene.render
     r.resolution_x = r.resolution_y = resolution
