@@ -42,15 +42,15 @@ def _faults() -> dict[str, str]:
     return out
 
 
-def render_object(plan, photos, log) -> dict:
-    """Render every view of ``plan``; returns the arrays (V, ...) and attrs."""
+def render_object(plan, photos, log, threads: int, cycles_device: str) -> dict:
+    """Render every view of ``plan``; returns the arrays (V, ...), warnings and timing."""
     from . import blender  # bpy: imported once, on the first object after start-up
 
     t0 = time.perf_counter()
     work = blender.temp_dir()
     try:
-        blender.setup_scene(plan.resolution, plan.cycles, _settings["threads"], plan.ambient,
-                            _settings["cycles_device"])
+        blender.setup_scene(plan.resolution, plan.cycles, threads, plan.ambient,
+                            cycles_device)
         warnings = blender.load_object(plan, Path(work))
         t_load = time.perf_counter() - t0
         V, R = len(plan.views), plan.resolution
@@ -96,9 +96,6 @@ def render_object(plan, photos, log) -> dict:
     return out
 
 
-_settings: dict = {}
-
-
 def main(argv: list[str]) -> int:
     fd, log_path, device, threads = int(argv[0]), argv[1], argv[2], int(argv[3])
     _redirect_output(log_path)
@@ -118,7 +115,6 @@ def main(argv: list[str]) -> int:
     except Exception as e:  # noqa: BLE001
         conn.send(("error", f"worker start failed: {type(e).__name__}: {e}"))
         return 1
-    _settings.update(threads=threads, cycles_device=cycles_device)
     conn.send(("ready", {"device": cycles_device, "devices": names, "log": line,
                          "pid": os.getpid(), "blender": bpy.app.version_string}))
     photos = PhotoCache([])
@@ -141,7 +137,7 @@ def main(argv: list[str]) -> int:
             time.sleep(1e6)
         log(f"object {plan.uid}: {plan.mesh_path}")
         try:
-            conn.send(("ok", render_object(plan, photos, log)))
+            conn.send(("ok", render_object(plan, photos, log, threads, cycles_device)))
         except Exception as e:  # noqa: BLE001 - reported per object, the worker goes on
             log(traceback.format_exc())
             try:
