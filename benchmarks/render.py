@@ -134,18 +134,13 @@ def run_baseline(job, scene, cam, poses) -> dict:
 
 
 # --------------------------------------------------------------------------- ours
-def run_ours(job_list, scene, cam, poses, threads=0) -> list[dict]:
-    """Per object timing; the first object's figures include the worker's start."""
-    out = []
-    t_start = time.perf_counter()
-    with RenderWorker(scene, cam, poses, device="cpu", threads=threads) as w:
-        for k, job in enumerate(job_list):
-            t = time.perf_counter()
-            r = w.render(job)
-            timing = dict(r["attrs"]["timing"])
-            timing["wall_s"] = time.perf_counter() - (t_start if k == 0 else t)
-            out.append(timing)
-    return out
+def timed_render(worker: RenderWorker, job: RenderJob, started: float | None) -> dict:
+    """One object's timing; ``started``: when the worker was made (its start counts in)."""
+    t = time.perf_counter() if started is None else started
+    r = worker.render(job)
+    timing = dict(r["attrs"]["timing"])
+    timing["wall_s"] = time.perf_counter() - t
+    return timing
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -208,22 +203,34 @@ def main() -> None:
                                  "scene": a.scene, "cpu_count": os.cpu_count(),
                                  "denoiser": scene.cycles.denoiser_quality,
                                  "prefilter": scene.cycles.denoise_prefilter}}
-    ours = run_ours(js, scene, cam, poses)
-    report["ours"] = ours
     high = replace(scene, **{"cycles.denoiser_quality": "HIGH",
                              "cycles.denoise_prefilter": "ACCURATE"})
-    report["ours_high"] = run_ours(js, high, cam, poses)
-    if not a.skip_baseline:
-        report["baseline"] = [run_baseline(j, high, cam, poses) for j in js]
+    report["ours"], report["ours_high"], report["baseline"] = [], [], []
+    t_made = time.perf_counter()
+    # interleaved per object, so the load of a shared machine hits all three alike
+    with RenderWorker(scene, cam, poses, device="cpu") as w_ours, \
+            RenderWorker(high, cam, poses, device="cpu") as w_high:
+        for k, job in enumerate(js):
+            report["ours"].append(timed_render(w_ours, job, t_made if k == 0 else None))
+            t_high = time.perf_counter() if k == 0 else None
+            report["ours_high"].append(timed_render(w_high, job, t_high))
+            if not a.skip_baseline:
+                report["baseline"].append(run_baseline(job, high, cam, poses))
+            report["ours"][-1]["uid"] = report["ours_high"][-1]["uid"] = job.uid
+            if not a.skip_baseline:
+                report["baseline"][-1]["uid"] = job.uid
+    if a.skip_baseline:
+        del report["baseline"]
+    ours = report["ours"]
     if not a.skip_psnr:
         report["psnr"] = denoiser_quality(js[0], scene, cam, a.psnr_views,
                                           a.reference_samples)
 
     def per_object(rows, key="wall_s"):
-        return float(np.mean([r.get(key, r.get("total_s")) for r in rows]))
+        return float(np.mean([r.get(key, r["total_s"]) for r in rows]))
 
     def outside(rows, key="wall_s"):
-        total = sum(r.get(key, r.get("total_s")) for r in rows)
+        total = sum(r.get(key, r["total_s"]) for r in rows)
         return 1.0 - sum(r["cycles_s"] for r in rows) / total
 
     summary = {
@@ -258,6 +265,12 @@ def main() -> None:
               f"{100 * summary['baseline_outside_cycles_share']:.1f} %")
         print(f"  speed-up {summary['speedup']:.2f}x (process model alone, equal denoiser: "
               f"{summary['speedup_process_model_only']:.2f}x)")
+    for k, row in enumerate(report["ours"]):
+        line = f"    {row['uid']}: ours {row['wall_s']:.2f} s, ours HIGH " \
+               f"{report['ours_high'][k]['wall_s']:.2f} s"
+        if "baseline" in report:
+            line += f", baseline {report['baseline'][k]['total_s']:.2f} s"
+        print(line + (" (ours include the workers' start)" if k == 0 else ""))
     for row in report.get("psnr", []):
         print(f"  denoiser {row['setting']:8s} ({row['samples']} samples): "
               f"{row['cycles_s_per_view']:.3f} s/view in Cycles, PSNR vs "
