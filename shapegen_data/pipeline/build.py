@@ -34,8 +34,6 @@ from .units import ObjectSpec, UnitResult, UnitSpec
 
 log = logging.getLogger(__name__)
 
-SAMPLES = Path(__file__).resolve().parents[1] / "samples"
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 STAGES = ("geometry", "render")
 
 
@@ -88,15 +86,15 @@ def versions() -> dict[str, str]:
 
 def list_backgrounds(directory: str | Path | None) -> tuple[str, ...]:
     """Image files under ``directory`` (SUN397-style nested folders), sorted; the bundled
-    photos when None."""
-    d = Path(directory) if directory else SAMPLES / "backgrounds"
+    photos when None. InputError names the folder when it is missing or holds none."""
+    from ..render.backgrounds import bundled_backgrounds, list_photos
+    d = Path(directory) if directory else bundled_backgrounds()
     if not d.is_dir():
         raise InputError(f"{d}: background folder not found")
-    files = sorted(str(p) for p in d.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES
-                   and p.is_file())
+    files = tuple(str(p) for p in list_photos(d))
     if not files:
-        raise InputError(f"{d}: no background photos ({' '.join(IMAGE_SUFFIXES)}) found")
-    return tuple(files)
+        raise InputError(f"{d}: no background photos (.jpg, .png, ...) found")
+    return files
 
 
 def _backgrounds_fingerprint(files: tuple[str, ...]) -> list:

@@ -62,7 +62,8 @@ def render_unit_results(spec: UnitSpec, workers: list[Any]) -> Iterator[ObjectRe
 def make_render_workers(spec_scene, cfg: BuildConfig, out: str, name: str,
                         backgrounds: tuple[str, ...], options: dict | None = None) -> list[Any]:
     """Persistent render workers for one scene: one per GPU, or one CPU worker."""
-    from ..render.worker import RenderWorker, plan_devices
+    from ..render.devices import plan_devices
+    from ..render.worker import RenderWorker
     logs = Path(out) / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     devices = plan_devices(cfg.device)

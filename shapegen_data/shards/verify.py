@@ -20,8 +20,12 @@ from .reader import read_index
 from .schema import (GEOMETRY, GEOMETRY_ATTRS, RENDER_OTHER, RENDER_REQUIRED, RENDER_VIEWS,
                      SCHEMA, check_shape, object_group)
 
-#: Back-projected depth may sit this far from the watertight surface (normalized units).
-DEPTH_TOLERANCE = 0.02
+#: Back-projected depth may sit this far from the watertight surface (normalized units), on
+#: top of the surface's own offset and grid spacing (it is an offset surface of the source,
+#: which the renders show): at the paper's 256 grid, 0.01 + 0.003 + 0.0047.
+DEPTH_TOLERANCE = 0.01
+#: Share of sampled pixels allowed beyond it (narrow gaps the watertight surface closes).
+DEPTH_OUTLIERS = 0.02
 
 
 def _check_arrays(g: h5py.Group, specs: dict, required, where: str) -> list[str]:
@@ -91,11 +95,12 @@ def _check_render(g: h5py.Group, where: str, mesh: tuple | None, pixels: int,
                 p = p[rng.choice(len(p), per_view, replace=False)]
             pts.append(p)
         pts = np.concatenate(pts)
-        d = unsigned_distance(mesh[0], mesh[1], pts)
-        far = float(np.mean(d > DEPTH_TOLERANCE))
-        if far > 0.01:
+        vertices, faces, tol = mesh
+        d = unsigned_distance(vertices, faces, pts)
+        far = float(np.mean(d > tol))
+        if far > DEPTH_OUTLIERS:
             problems.append(f"{where}: {far:.1%} of back-projected depth pixels lie more "
-                            f"than {DEPTH_TOLERANCE} from the watertight mesh")
+                            f"than {tol:.3f} from the watertight mesh")
     return problems
 
 
@@ -160,7 +165,9 @@ def verify_dataset(out: str | Path, pixels: int = 2000, seed: int = 0) -> list[s
                 if is_geometry:
                     ps = _check_geometry(g, where)
                     if not ps:
-                        meshes[uid] = (g["mesh_vertices"][()], g["mesh_faces"][()])
+                        tol = DEPTH_TOLERANCE + float(g.attrs.get("watertight_offset", 0.003)) \
+                            + float(g.attrs.get("grid_spacing", 1.2 / 256))
+                        meshes[uid] = (g["mesh_vertices"][()], g["mesh_faces"][()], tol)
                 else:
                     ps = _check_render(g, where, meshes.get(uid), pixels, rng)
                 problems.extend(ps)
