@@ -59,7 +59,7 @@ def test_slurm_driver_killed_then_merge_only_then_resume(local_reference, tmp_pa
                               stderr=subprocess.DEVNULL)
     jobs = out / "logs" / "slurm"
     deadline = time.time() + 120
-    while len(list(jobs.glob("*"))) < 3 and time.time() < deadline:
+    while len(list(jobs.glob("*/*_submitted.pkl"))) < 3 and time.time() < deadline:
         time.sleep(0.05)
     driver.kill()  # the driver dies right after submitting; its array tasks go on
     driver.wait()
