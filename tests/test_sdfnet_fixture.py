@@ -32,9 +32,10 @@ def batch_loss(trainer: Trainer) -> float:
 
 
 def test_a_few_steps_on_fixture_shards_lower_the_loss(tiny_dataset, tmp_path):
-    cfg = TrainConfig(task="sdfnet", dataset=str(tiny_dataset), renders="lrbg", steps=10,
+    # The paper's learning rate; batch 2 is noisy, so give it a few dozen steps.
+    cfg = TrainConfig(task="sdfnet", dataset=str(tiny_dataset), renders="lrbg", steps=30,
                       batch_size=2, input_kind="gt", coords="3dof", image_size=32, points=128,
-                      lr=3e-4, log_every=1, val_every=0, workers=2, device="cpu")
+                      lr=1e-4, log_every=1, val_every=0, workers=2, device="cpu")
     trainer = Trainer(cfg, tmp_path / "run", echo=lambda *_: None, progress=False)
     assert trainer.uids == sorted(open_dataset(tiny_dataset).subset("train"))
     before = batch_loss(trainer)
