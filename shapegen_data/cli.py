@@ -15,7 +15,7 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import InputError, NotAvailableError, ShapegenError
+from .errors import InputError, ShapegenError
 
 
 def _run(fn):
@@ -38,10 +38,6 @@ def _run(fn):
         sys.exit(int(code or 0))
 
     return wrapper
-
-
-def _not_yet(what: str) -> None:
-    raise NotAvailableError(f"{what} is not available in this version of shapegen yet")
 
 
 def _print_json(obj) -> None:

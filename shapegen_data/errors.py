@@ -28,4 +28,4 @@ class ShardError(ShapegenError):
 
 
 class NotAvailableError(InputError):
-    """A capability of the contract that this version does not provide yet (exit 2)."""
+    """A capability that needs an optional extra that is not installed (exit 2)."""
