@@ -7,7 +7,6 @@ Exit status: 0 success; 1 the job ran but something failed or a check found a pr
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import sys
 from pathlib import Path
@@ -35,13 +34,21 @@ def _run(fn):
             click.echo("shapegen: interrupted; finished shards are kept, rerun to resume",
                        err=True)
             sys.exit(130)
+        except (click.exceptions.Exit, click.ClickException, SystemExit):
+            raise
+        except Exception as e:  # noqa: BLE001 - one line for the user; details with -vv
+            logging.getLogger("shapegen").debug("unexpected error", exc_info=True)
+            click.echo(f"shapegen: failed: {type(e).__name__}: {e} (rerun with -vv for the "
+                       f"traceback)", err=True)
+            sys.exit(1)
         sys.exit(int(code or 0))
 
     return wrapper
 
 
-def _print_json(obj) -> None:
-    click.echo(json.dumps(obj, indent=None, sort_keys=True, default=float))
+def _require_dataset(out: Path) -> None:
+    if not (Path(out) / "index.json").is_file():
+        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -158,6 +165,7 @@ def render(out, **opts):
 def verify(out, pixels):
     """Check a dataset: checksums, schema, shapes, NaNs, mask vs depth, depth vs mesh."""
     from .shards.verify import verify_dataset
+    _require_dataset(out)
     problems = verify_dataset(out, pixels=pixels)
     for p in problems:
         click.echo(p)
@@ -178,6 +186,7 @@ def verify(out, pixels):
 def inspect(out, uid, preview, as_json):
     """Counts per split and category, sizes and failures of a dataset."""
     from .shards.inspect import inspect_dataset
+    _require_dataset(out)
     return inspect_dataset(out, uid=uid, preview=preview, as_json=as_json, echo=click.echo)
 
 

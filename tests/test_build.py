@@ -14,13 +14,12 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-import pytest
 from click.testing import CliRunner
 
 from conftest import BROKEN, REPO, TINY_BUILD, TINY_MODELS, make_tree
 from shapegen_data.cli import main
 from shapegen_data.fileio import file_sha256
-from shapegen_data.pipeline import build_dataset, render_dataset
+from shapegen_data.pipeline import build_dataset
 from shapegen_data.shards import open_dataset
 from shapegen_data.shards.verify import verify_dataset
 
@@ -236,7 +235,10 @@ def test_bad_inputs_exit_2(tmp_path):
     r = CliRunner().invoke(main, ["render", str(tmp_path / "none"), "--scene", "basic"])
     assert r.exit_code == 2 and "not a shapegen dataset" in r.output
     r = CliRunner().invoke(main, ["verify", str(tmp_path / "none")])
-    assert r.exit_code == 1 and "index.json" in r.output
+    assert r.exit_code == 2 and "index.json" in r.output
+    r = CliRunner().invoke(main, ["build", str(tmp_path), "--out", str(tmp_path / "o"),
+                                  "--source", "folder", "--samples", "0"])
+    assert r.exit_code == 2 and "cycles.samples" in r.output
 
 
 def _cli_build(tree: Path, out: Path) -> list[str]:

@@ -25,20 +25,7 @@ from shapegen_data.geometry.sdf import unsigned_distance
 from shapegen_data.render import RenderJob, RenderWorker
 from shapegen_data.render.materials import sanitize_obj
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _fixtures() -> Path:
-    env = os.environ.get("SHAPEGEN_FIXTURES")
-    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "fixtures",
-                                                 Path("/work/shared/fixtures")]:
-        if cand.is_dir():
-            return cand
-    pytest.skip("fixture meshes not found: set SHAPEGEN_FIXTURES", allow_module_level=True)
-
-
-FIX = _fixtures()
-SHAPENET = FIX / "shapenet" / "ShapeNetCore.v2"
+from conftest import SHAPENET  # noqa: E402
 CAR = SHAPENET / "02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
 BOWL = SHAPENET / "02880940/1b74701440c4cf51cb1c3b5a0c6562bb/models/model_normalized.obj"
 TABLE = SHAPENET / "04379243/120a3539deb2490aed22a3276032af87/models/model_normalized.obj"

@@ -3,7 +3,6 @@ materials. One worker process serves the module."""
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
@@ -21,20 +20,7 @@ from shapegen_data.render.backgrounds import PhotoCache, list_photos
 from shapegen_data.render.plan import draw_light
 from shapegen_data.render.post import composite
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _fixtures() -> Path:
-    env = os.environ.get("SHAPEGEN_FIXTURES")
-    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "fixtures",
-                                                 Path("/work/shared/fixtures")]:
-        if cand.is_dir():
-            return cand
-    pytest.skip("fixture meshes not found: set SHAPEGEN_FIXTURES", allow_module_level=True)
-
-
-FIX = _fixtures()
-SHAPENET = FIX / "shapenet" / "ShapeNetCore.v2"
+from conftest import FIXTURES as FIX, SHAPENET  # noqa: E402
 SOFA = SHAPENET / "04256520/756f665c27b349f705d26c901a1a5fe2/models/model_normalized.obj"
 TABLE = SHAPENET / "04379243/120a3539deb2490aed22a3276032af87/models/model_normalized.obj"
 PHOTOS = list_photos(FIX / "backgrounds")
@@ -94,7 +80,7 @@ def test_lrbg_backgrounds_come_from_the_photos(sofa):
     r, _ = sofa
     photos = PhotoCache(PHOTOS)
     crops = r["attrs"]["backgrounds"]
-    assert r["attrs"]["background_photos"] == [p.name for p in PHOTOS]
+    assert r["attrs"]["background_photos"] == [PHOTOS[c["photo"]].name for c in crops]
     for v in range(VIEWS):
         expected = composite(np.zeros((RES, RES, 4), np.float32),
                              photos.crop(crops[v]["photo"], tuple(crops[v]["box"]), RES))

@@ -22,7 +22,6 @@ from __future__ import annotations
 import numpy as np
 import scipy.ndimage as ndi
 
-from ..errors import MeshError
 from .distance import MeshDistance
 
 GRID_HALF = 0.6  # half side of the grid cube (normalized units), as the original's 1.2 cube

@@ -152,8 +152,10 @@ def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec], sha
     else:
         rest = [o.uid for o in pending]
     if rest:
-        state.index["plans"].pop(stage.plan_name, None)
+        # Number new units after every listed shard and every unit of any plan (the old one
+        # included, whose unfinished units are reused above), so no path is given twice.
         start = state.next_shard_number(stage.directory)
+        state.index["plans"].pop(stage.plan_name, None)
         rest.sort()
         for i in range(0, len(rest), shard_size):
             units.append((f"{stage.directory}/{shard_name(start + i // shard_size)}",
@@ -181,8 +183,20 @@ def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
             entry.setdefault("renders", {})[stage.name] = res.shard_path
             entry.setdefault("render_keys", {})[stage.name] = res.keys[uid]
         state.clear_failure(uid, stage.plan_name)
+    transient = set(res.transient)
     for uid, error in res.failed.items():
-        state.record_failure(uid, stage.plan_name, error, res.keys.get(uid, ""))
+        # A failed recompute must not leave the old output standing in for the new.
+        entry = state.objects[uid]
+        if stage.kind == "geometry":
+            for k in ("geometry", "geometry_key", "norm_center", "norm_scale"):
+                entry.pop(k, None)
+        else:
+            entry.get("renders", {}).pop(stage.name, None)
+            entry.get("render_keys", {}).pop(stage.name, None)
+        # Input failures keep their key (skipped while the input is the same); failures of
+        # the machinery get none, so the next run tries again.
+        key = "" if uid in transient else res.keys.get(uid, "")
+        state.record_failure(uid, stage.plan_name, error, key)
     if res.entry is not None:
         state.add_shard(res.entry)
     plan = state.index["plans"].get(stage.plan_name)
@@ -251,14 +265,25 @@ def _make_executor(name: str, cfg: BuildConfig, **kw):
 
 
 def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[str, str]
-                     ) -> None:
+                     ) -> list[Record]:
+    """Index entries for the records, with their source hashes; -> the records whose source
+    could be read (the others are recorded as failures of the 'source' stage)."""
+    readable = []
     for rec in records:
         entry = state.objects.setdefault(rec.uid, {})
         entry.update(dataset=rec.dataset, category=rec.category,
                      category_name=rec.category_name, model_id=rec.model_id,
                      split=subsets.get(rec.uid, ""), source_path=rec.rel_path)
-        entry["source_sha256"] = _source_sha(state, rec)
         entry.setdefault("renders", {})
+        try:
+            entry["source_sha256"] = _source_sha(state, rec)
+        except OSError as e:
+            state.record_failure(rec.uid, "source", f"{rec.path}: unreadable source "
+                                 f"({e.strerror or e})", "")
+            continue
+        state.clear_failure(rec.uid, "source")
+        readable.append(rec)
+    return readable
 
 
 def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
@@ -277,6 +302,21 @@ def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
          f"{total_bytes / 1e6:.1f} MB, {seconds:.1f} s; failures in "
          f"{state.out / 'failures.jsonl'}")
     return 1 if failed_any else 0
+
+
+def _render_entry(cfg: BuildConfig, scene: SceneConfig, stage: Stage) -> dict:
+    """index.json's record of a render set: its scene, and the poses it was rendered with."""
+    return {"scene": to_dict(scene), "scene_hash": stable_hash(scene), "key": stage.key,
+            "seed": cfg.seed, "camera": to_dict(cfg.camera), "poses": to_dict(cfg.poses),
+            "backgrounds": len(stage.backgrounds)}
+
+
+def _with_samples(scene: SceneConfig, samples: int | None) -> SceneConfig:
+    """The scene with --samples applied, validated like a preset value."""
+    if samples is None:
+        return scene
+    return from_dict(SceneConfig, to_dict(replace(scene, **{"cycles.samples": samples})),
+                     "--samples")
 
 
 def _parse_stages(stages: str) -> set[str]:
@@ -311,9 +351,9 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
         cfg = from_dict(BuildConfig, to_dict(cfg), "command line")  # validate every value
     except TypeError as e:
         raise InputError(f"bad option: {e}") from e
-    scene_cfgs = [load_scene(s) for s in (scenes or ("basic", "lrbg"))]
-    if samples is not None:
-        scene_cfgs = [replace(s, **{"cycles.samples": samples}) for s in scene_cfgs]
+    scene_cfgs = [_with_samples(load_scene(s), samples) for s in (scenes or ("basic", "lrbg"))]
+    if limit is not None and limit < 1:
+        raise InputError(f"--limit {limit}: expected a positive number of objects")
     names = [safe_name(s.name) for s in scene_cfgs]
     if len(set(names)) != len(names):
         raise InputError(f"--scene: two scenes share the name {names}")
@@ -333,13 +373,18 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                  f"{sum(len(p['units']) for p in state.index['plans'].values())} still "
                  f"pending")
             return 0
+        from .executors import merge_pending
+        if merge_pending(state):  # finished SLURM tasks of a driver that is gone
+            echo("merged the saved results of finished tasks of an earlier run")
         state.remove_stale_temporaries()
         prev_root = state.index.get("root")
         if prev_root and prev_root != root_s:
             log.warning("%s was built from %s; now building from %s", out, prev_root, root_s)
         state.index.update(root=root_s, source=source, config=to_dict(cfg),
                            config_hash=stable_hash(cfg), versions=versions())
-        _prepare_objects(state, chosen, subsets)
+        unreadable = len(chosen)
+        chosen = _prepare_objects(state, chosen, subsets)
+        unreadable -= len(chosen)
         stage_list: list[Stage] = []
         if "geometry" in todo:
             stage_list.append(make_stage_geometry(cfg))
@@ -347,12 +392,12 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
             for scene, name in zip(scene_cfgs, names):
                 st = make_stage_render(cfg, scene, name, backgrounds)
                 stage_list.append(st)
-                state.index["renders"][name] = {
-                    "scene": to_dict(scene), "scene_hash": stable_hash(scene), "key": st.key,
-                    "camera": to_dict(cfg.camera), "poses": to_dict(cfg.poses),
-                    "backgrounds": len(st.backgrounds)}
+                state.index["renders"][name] = _render_entry(cfg, scene, st)
         state.save()
         reports = []
+        if unreadable:
+            reports.append(StageReport("source", failed=unreadable,
+                                       reasons=Counter({"unreadable source": unreadable})))
         with _make_executor(executor, cfg, ray_address=ray_address,
                             **(executor_options or {})) as ex:
             for st in stage_list:
@@ -365,42 +410,60 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
                    echo: Callable[[str], None] | None = None,
                    executor_options: dict | None = None) -> int:
     """Render the objects of an existing dataset with ``scene`` into ``renders/<name>``,
-    with the dataset's poses (paired with its other render sets); geometry is untouched."""
+    with the poses of its existing render sets (paired data); geometry is untouched."""
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
-    scene_cfg = load_scene(scene)
-    if samples is not None:
-        scene_cfg = replace(scene_cfg, **{"cycles.samples": samples})
+    scene_cfg = _with_samples(load_scene(scene), samples)
     name = safe_name(name or scene_cfg.name)
     with DatasetState(out, create=False) as state:
         state.remove_stale_temporaries()
         index = state.index
-        cfg = from_dict(BuildConfig, index["config"], f"{Path(out) / 'index.json'}")
-        cfg = replace(cfg, workers=workers, device=device)
+        where = f"{Path(out) / 'index.json'}"
+        cfg = replace(from_dict(BuildConfig, index["config"], where), workers=workers,
+                      device=device)
+        # Poses come from the render sets already there (a later `build --stages geometry`
+        # with other pose options rewrites the config, not those sets).
+        existing = [e for n, e in sorted(index["renders"].items()) if n != name and "poses" in e]
+        if existing:
+            e = existing[0]
+            cfg = replace(cfg, seed=int(e.get("seed", cfg.seed)),
+                          camera=from_dict(CameraConfig, e["camera"], where),
+                          poses=from_dict(PoseConfig, e["poses"], where))
         root = Path(index["root"])
         uids = sorted(u for u, o in state.objects.items()
-                      if subset == "all" or o.get("split") == subset)
+                      if (subset == "all" or o.get("split") == subset)
+                      and o.get("source_sha256"))
         if not uids:
             raise InputError(f"{out}: no objects in subset '{subset}'")
-        recs = []
+        recs, problems = [], 0
         for u in uids:
             o = state.objects[u]
-            path = root / o["source_path"]
-            if not path.is_file():
-                state.record_failure(u, f"render:{name}", f"{path}: source mesh not found",
-                                     "")
+            rec = Record(uid=u, dataset=o["dataset"], category=o["category"],
+                         model_id=o.get("model_id", u), path=root / o["source_path"],
+                         rel_path=o["source_path"],
+                         category_name=o.get("category_name", o["category"]))
+            why = None
+            if not rec.path.is_file():
+                why = f"{rec.path}: source mesh not found"
+            elif _source_sha(state, rec) != o["source_sha256"]:
+                why = (f"{rec.path}: source changed since the dataset was built "
+                       f"(rerun shapegen build to update its geometry)")
+            if why:
+                state.record_failure(u, f"render:{name}", why, "")
+                problems += 1
                 continue
-            recs.append(Record(uid=u, dataset=o["dataset"], category=o["category"],
-                               model_id=o.get("model_id", u), path=path,
-                               rel_path=o["source_path"],
-                               category_name=o.get("category_name", o["category"])))
+            recs.append(rec)
+        if not recs:
+            state.save()
+            raise InputError(f"{out}: none of the {len(uids)} source meshes is readable under "
+                             f"{root} (moved? the dataset was built from there)")
         st = make_stage_render(cfg, scene_cfg, name, backgrounds)
-        index["renders"][name] = {"scene": to_dict(scene_cfg),
-                                  "scene_hash": stable_hash(scene_cfg), "key": st.key,
-                                  "camera": to_dict(cfg.camera), "poses": to_dict(cfg.poses),
-                                  "backgrounds": len(st.backgrounds)}
+        index["renders"][name] = _render_entry(cfg, scene_cfg, st)
         state.save()
         with _make_executor(executor, cfg, ray_address=ray_address,
                             **(executor_options or {})) as ex:
             rep = run_stage(state, st, recs, cfg, str(root), ex, echo)
+        rep.failed += problems
+        if problems:
+            rep.reasons["source missing or changed"] += problems
         return _summarize([rep], state, time.perf_counter() - t0, echo)

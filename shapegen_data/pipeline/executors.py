@@ -38,10 +38,9 @@ def with_normalization(o: ObjectSpec) -> ObjectSpec | str:
         return o
     from dataclasses import replace
 
-    from ..geometry.normalize import load_mesh, normalization
+    from ..geometry.normalize import load_normalized
     try:
-        mesh = load_mesh(o.path)
-        center, scale = normalization(mesh.vertices, mesh.faces)
+        _, center, scale = load_normalized(o.path)  # MeshError names the file
     except MeshError as e:
         return str(e)
     return replace(o, norm_center=tuple(float(c) for c in center), norm_scale=float(scale))

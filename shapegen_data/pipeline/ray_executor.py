@@ -81,7 +81,9 @@ class RayExecutor:
             self._started = True
         resources = self.ray.cluster_resources()
         self.gpus = int(resources.get("GPU", 0))
-        self.cpus = max(1, int(resources.get("CPU", 1)))
+        # A CPU render actor lives on one node: size it by the largest node, not the cluster.
+        nodes = [n.get("Resources", {}) for n in self.ray.nodes() if n.get("Alive")]
+        self.cpus = max([1] + [int(n.get("CPU", 0)) for n in nodes])
         log.info("ray: %d CPUs, %d GPUs", self.cpus, self.gpus)
 
     def _collect(self, ref, spec: UnitSpec, on_object, on_unit) -> None:
@@ -93,7 +95,8 @@ class RayExecutor:
             msg = f"ray task for {spec.shard_path} failed: {type(e).__name__}: {e}"
             res = UnitResult(shard_path=spec.shard_path, entry=None,
                              failed={o.uid: msg.splitlines()[0] for o in spec.objects},
-                             keys={o.uid: o.key for o in spec.objects})
+                             keys={o.uid: o.key for o in spec.objects},
+                             transient=[o.uid for o in spec.objects])
         for o in spec.objects:
             on_object(o.uid, o.uid in res.done)
         on_unit(spec, res)

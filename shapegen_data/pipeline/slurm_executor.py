@@ -111,7 +111,8 @@ class SlurmExecutor:
                           f"{type(e).__name__}: {str(e).strip().splitlines()[-1][:200]}"
                     res = UnitResult(shard_path=spec.shard_path, entry=None,
                                      failed={o.uid: msg for o in spec.objects},
-                                     keys={o.uid: o.key for o in spec.objects})
+                                     keys={o.uid: o.key for o in spec.objects},
+                             transient=[o.uid for o in spec.objects])
                 for o in spec.objects:
                     on_object(o.uid, o.uid in res.done)
                 on_unit(spec, res)

@@ -15,12 +15,21 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from ..config import BuildConfig, SceneConfig
-from ..errors import MeshError, RenderError, ShapegenError, ShardError
+from ..errors import MeshError, RenderError, ShapegenError
 
 log = logging.getLogger(__name__)
 
-#: (uid, arrays, attrs) on success, (uid, None, error message) on failure.
+#: (uid, arrays, attrs) on success, (uid, None, error) on failure; the error is a message,
+#: or a Transient(message) when the machinery failed rather than the input.
 ObjectResult = tuple[str, dict[str, np.ndarray] | None, Any]
+
+#: Attributes of a render that differ from run to run; kept out of the shards so the same
+#: objects give byte-identical shards.
+RUN_SPECIFIC_ATTRS = ("timing", "rss_mb")
+
+
+class Transient(str):
+    """A failure message for a failure of the machinery (retried by the next run)."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,9 @@ class UnitResult:
     done: dict[str, dict] = field(default_factory=dict)      # uid -> per-object summary
     failed: dict[str, str] = field(default_factory=dict)     # uid -> error
     keys: dict[str, str] = field(default_factory=dict)       # uid -> the object's stage key
+    #: failures of the machinery (a worker that died or hung, a lost task), not of the input:
+    #: a rerun tries these objects again, while input failures are remembered and skipped.
+    transient: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
 
@@ -106,9 +118,17 @@ def render_results(objs: Iterable[ObjectSpec], workers: list[Any], seed: int, ro
                         seed=seed)
         try:
             out = worker.render(job)
-        except (RenderError, ShapegenError) as e:
+        except MeshError as e:  # the input: remembered, not retried
             return o.uid, None, str(e)
+        except (RenderError, ShapegenError) as e:  # a crash, a hang, a dead worker: retried
+            return o.uid, None, Transient(str(e))
+        except Exception as e:  # noqa: BLE001 - one object's trouble must not stop the build
+            log.debug("render of %s raised:\n%s", o.uid, traceback.format_exc())
+            return o.uid, None, Transient(f"{o.path}: {type(e).__name__}: {e}")
         attrs = dict(out.pop("attrs", {}) or {})
+        for k in RUN_SPECIFIC_ATTRS:
+            if k in attrs:
+                log.debug("%s: %s = %s", o.uid, k, attrs.pop(k))
         attrs.update(dataset=o.dataset, category=o.category, source_path=o.rel_path,
                      source_sha256=o.source_sha256)
         return o.uid, out, attrs
@@ -151,6 +171,8 @@ def run_unit(spec: UnitSpec, results: Iterable[ObjectResult],
         for uid, arrays, attrs in results:
             if arrays is None:
                 res.failed[uid] = str(attrs)
+                if isinstance(attrs, Transient):
+                    res.transient.append(uid)
                 log.warning("%s failed (%s): %s", uid, spec.stage, attrs)
             else:
                 if writer is None:
@@ -182,5 +204,5 @@ def _summary(stage: str, arrays: dict, attrs: dict) -> dict:
     return {"views": int(np.asarray(arrays["rgb"]).shape[0])}
 
 
-__all__ = ["ObjectSpec", "UnitSpec", "UnitResult", "geometry_object", "geometry_results",
-           "render_results", "run_unit", "ShardError"]
+__all__ = ["ObjectSpec", "UnitSpec", "UnitResult", "Transient", "geometry_object",
+           "geometry_results", "render_results", "run_unit"]

@@ -170,8 +170,9 @@ class RenderWorker:
         timing["total_s"] = time.perf_counter() - t0
         attrs.update(warnings=payload["warnings"], timing=timing, rss_mb=payload["rss_mb"],
                      device=self.info.get("device"), devices=self.info.get("devices"))
-        if self.photos:
-            attrs["background_photos"] = [p.name for p in self.photos]
+        if self.photos:  # the photo each view used (the list itself can be 100K names)
+            attrs["background_photos"] = [self.photos[c["photo"]].name
+                                          for c in attrs.get("backgrounds", [])]
         out = {k: payload[k] for k in ("rgb", "depth", "normal", "mask")}
         if "albedo" in payload:
             out["albedo"] = payload["albedo"]

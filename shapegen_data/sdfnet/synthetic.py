@@ -10,6 +10,7 @@ planar camera-frame z (0 off the object), normals are camera-frame unit normals.
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 
 import numpy as np
 
@@ -125,11 +126,10 @@ class SyntheticDataset:
                                  "split": splits[i % len(splits)],
                                  "geometry": "memory", "renders": {scene: "memory"}}
 
-    def write(self, out) -> "Path":
+    def write(self, out) -> Path:
         """Write the boxes as a dataset folder (schema shapegen/1: index.json, geometry and
         render shards) through the shard writer; ``open_dataset(out)`` then reads them."""
         import json
-        from pathlib import Path
 
         from ..shards.schema import SCHEMA, shard_name
         from ..shards.writer import ShardWriter

@@ -10,10 +10,11 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import socket
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError, ShardError
+from ..errors import InputError
 from ..fileio import write_json_atomic, write_text_atomic
 from .reader import read_index
 from .schema import FAILURES, INDEX, SCHEMA
@@ -118,21 +119,21 @@ class DatasetState:
         self.close()
 
     def remove_stale_temporaries(self) -> None:
-        """Delete temporary files a killed build left (never a listed shard)."""
+        """Delete temporary files that dead processes of this host left (never a listed
+        shard, never a file another live process or another node is still writing)."""
+        host = socket.gethostname()
         for tmp in self.out.rglob(".*.tmp-*"):
-            try:
-                pid = int(tmp.name.rsplit("-", 1)[1])
-            except ValueError:
+            owner, _, pid = tmp.name.rpartition(".tmp-")[2].rpartition("-")
+            if owner != host or not pid.isdigit() or _alive(int(pid)):
                 continue
-            if pid != os.getpid():
-                tmp.unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
 
 
-def check_writable(out: Path) -> None:
+def _alive(pid: int) -> bool:
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".probe-{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise ShardError(f"{out}: not writable ({e})") from e
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -10,6 +10,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..errors import InputError
 from .reader import open_dataset
 
 
@@ -45,6 +46,8 @@ def summary(out: str | Path) -> dict:
 
 def object_detail(out: str | Path, uid: str) -> dict:
     ds = open_dataset(out)
+    if uid not in ds.objects:
+        raise InputError(f"{out}: no object '{uid}' in index.json")
     info = dict(ds.info(uid))
     g = ds.geometry(uid) if info.get("geometry") else None
     detail = {"uid": uid, "index": info}
@@ -91,7 +94,7 @@ def write_preview(out: str | Path, path: str | Path, objects: int = 4, views: in
                 rows.append(np.concatenate(tiles, axis=1))
                 labels.append(f"{sc} {uid} view {i}")
     if not rows:
-        raise ValueError(f"{out}: no rendered views to preview")
+        raise InputError(f"{out}: no rendered views to preview (build with the render stage)")
     h = max(r.shape[0] for r in rows)
     w = max(r.shape[1] for r in rows)
     pad = 14

@@ -73,8 +73,10 @@ class Dataset:
     # ----------------------------------------------------------------- metadata
     @property
     def uids(self) -> list[str]:
-        """Every object with geometry or renders, sorted."""
-        return sorted(self.objects)
+        """Every object with geometry or renders, sorted (objects that failed every stage are
+        in index.json and failures.jsonl, not here)."""
+        return sorted(u for u, o in self.objects.items()
+                      if o.get("geometry") or o.get("renders"))
 
     @property
     def scenes(self) -> list[str]:
@@ -194,17 +196,8 @@ class Dataset:
         if total == 0:
             raise ShardError(f"{uid}: no SDF samples")
         idx = rng.choice(total, size=n, replace=n > total)
-        order = np.argsort(idx)
-        sorted_idx = idx[order]
-        # h5py fancy indexing wants increasing, unique indices; read the covering rows once.
-        uniq, inverse = np.unique(sorted_idx, return_inverse=True)
-        if len(uniq) > total // 8:  # dense: one contiguous read is cheaper
-            p_all, v_all = pts[()], vals[()]
-            return p_all[idx], v_all[idx]
-        p_u, v_u = pts[uniq], vals[uniq]
-        back = np.empty(n, dtype=np.int64)
-        back[order] = inverse
-        return p_u[back], v_u[back]
+        # One contiguous read of each array beats h5py's point selection by far.
+        return pts[()][idx], vals[()][idx]
 
 
 def open_dataset(out: str | Path) -> Dataset:

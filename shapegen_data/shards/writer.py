@@ -1,9 +1,10 @@
 """Write shards: one HDF5 file per work unit, written under a temporary name and renamed
 into place when complete, so a shard on disk under its final name is always whole.
 
-Views are chunked one per chunk (reading one view reads about one view's bytes); arrays are
-compressed with gzip (shuffled), which every HDF5 reader decodes. Files carry no timestamps,
-so the same objects give byte-identical shards.
+Views are chunked one per chunk (reading one view reads about one view's bytes) and
+compressed with gzip (shuffled), which every HDF5 reader decodes; float point arrays are
+stored contiguous and uncompressed, so a training sample reads them in one go. Files carry
+no timestamps, so the same objects give byte-identical shards.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from __future__ import annotations
 import errno
 import json
 import os
+import shutil
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +26,10 @@ from .schema import SCHEMA, object_group
 
 COMPRESSION = "gzip"
 COMPRESSION_LEVEL = 3
+#: Free space kept in reserve beyond an object's uncompressed size before writing it. HDF5
+#: does not report a full disk as an error it can recover from (it fails on close, or
+#: crashes), so the writer refuses to start an object that might not fit.
+RESERVE_BYTES = 64 << 20
 
 
 def _attr_value(v: Any) -> Any:
@@ -34,15 +41,28 @@ def _attr_value(v: Any) -> Any:
     return v
 
 
-def _chunks(name: str, arr: np.ndarray, per_view: bool) -> tuple | None:
+def _layout(arr: np.ndarray, per_view: bool) -> dict:
+    """h5py storage options: per-view arrays in chunks of one view, gzip-compressed (images,
+    depth and masks compress well); float point arrays contiguous and uncompressed, since
+    random floats hardly compress and training reads them whole (``Dataset.sdf``)."""
     if arr.ndim == 0 or arr.size == 0:
-        return None
+        return {}
     if per_view and arr.ndim >= 3:
-        return (1,) + arr.shape[1:]  # one view per chunk
-    # 1-D / 2-D point arrays: chunks of about 256 KiB.
+        return dict(chunks=(1,) + arr.shape[1:], compression=COMPRESSION,
+                    compression_opts=COMPRESSION_LEVEL, shuffle=arr.dtype.itemsize > 1)
+    if arr.dtype.kind == "f":
+        return {}
+    # Integer and boolean arrays (faces, occupancy): chunks of about 256 KiB, compressed.
     row = max(1, int(np.prod(arr.shape[1:])) * arr.dtype.itemsize)
     rows = max(1, min(arr.shape[0], (256 << 10) // row))
-    return (rows,) + arr.shape[1:]
+    return dict(chunks=(rows,) + arr.shape[1:], compression=COMPRESSION,
+                compression_opts=COMPRESSION_LEVEL, shuffle=arr.dtype.itemsize > 1)
+
+
+def temp_name(name: str) -> str:
+    """Temporary name of a file being written: hidden, with this host and process in it, so
+    a cleanup removes only what a dead process on this host left."""
+    return f".{name}.tmp-{socket.gethostname()}-{os.getpid()}"
 
 
 class ShardWriter:
@@ -55,7 +75,7 @@ class ShardWriter:
     def __init__(self, path: str | Path, *, kind: str, key: str, scene: str | None = None,
                  per_view: bool = False):
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self.tmp = self.path.with_name(temp_name(self.path.name))
         self.kind, self.key, self.scene, self.per_view = kind, key, scene, per_view
         self.uids: list[str] = []
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -71,21 +91,25 @@ class ShardWriter:
             self.file.attrs["scene"] = scene
         self.file.create_group("objects")
 
+    def _check_space(self, uid: str, arrays: dict[str, np.ndarray]) -> None:
+        need = sum(np.asarray(a).nbytes for a in arrays.values()) + RESERVE_BYTES
+        free = shutil.disk_usage(self.tmp.parent).free
+        if free < need:
+            self.abort()
+            raise ShardError(f"{self.path}: disk full ({free / 1e6:.0f} MB free, object {uid} "
+                             f"needs up to {need / 1e6:.0f} MB); finished shards are intact")
+
     def add(self, uid: str, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+        self._check_space(uid, arrays)
         try:
             g = self.file.create_group(object_group(uid))
             for name in sorted(arrays):
                 arr = np.ascontiguousarray(arrays[name])
-                chunks = _chunks(name, arr, self.per_view)
-                kw = {}
-                if chunks is not None:
-                    kw = dict(chunks=chunks, compression=COMPRESSION,
-                              compression_opts=COMPRESSION_LEVEL,
-                              shuffle=arr.dtype.itemsize > 1)
-                g.create_dataset(name, data=arr, track_times=False, **kw)
+                g.create_dataset(name, data=arr, track_times=False,
+                                 **_layout(arr, self.per_view))
             for k in sorted(attrs):
                 g.attrs[k] = _attr_value(attrs[k])
-        except OSError as e:
+        except (OSError, RuntimeError) as e:
             self.abort()
             if getattr(e, "errno", None) == errno.ENOSPC or "No space" in str(e):
                 raise ShardError(f"{self.path}: disk full while writing object {uid}; "
@@ -101,9 +125,9 @@ class ShardWriter:
             with open(self.tmp, "rb") as f:
                 os.fsync(f.fileno())
             os.replace(self.tmp, self.path)
-        except OSError as e:
+        except (OSError, RuntimeError) as e:
             self.abort()
-            if getattr(e, "errno", None) == errno.ENOSPC:
+            if getattr(e, "errno", None) == errno.ENOSPC or "No space" in str(e):
                 raise ShardError(f"{self.path}: disk full; finished shards are intact") from e
             raise ShardError(f"{self.path}: cannot finish shard ({e})") from e
         return {"sha256": file_sha256(self.path), "bytes": self.path.stat().st_size,
