@@ -225,7 +225,9 @@ def test_broken_mesh_is_reported_and_the_rest_is_built(tmp_path):
     assert len(fails) == 1 and fails[0]["uid"] == "04379243_deadbeef"
     assert fails[0]["stage"] == "geometry"
     assert "deadbeef/models/model_normalized.obj" in fails[0]["error"]
-    assert open_dataset(out).info("03797390_f7fe99a57f62e816c4f5edb6ec6503e9")["geometry"]
+    ds = open_dataset(out)
+    assert ds.info("03797390_f7fe99a57f62e816c4f5edb6ec6503e9")["geometry"]
+    assert ds.uids == ["03797390_f7fe99a57f62e816c4f5edb6ec6503e9"]  # the failed one is not
     assert verify_dataset(out) == []
 
 
@@ -272,3 +274,57 @@ def test_killed_build_resumes_to_identical_arrays(tmp_path):
     assert verify_dataset(out) == []
     leftovers = [p for p in out.rglob("*") if ".tmp-" in p.name]
     assert leftovers == []
+
+
+def test_replanning_after_a_kill_never_reuses_a_shard_path(tmp_path):
+    """A killed run left a plan; the rerun brings new objects: every unit gets its own path."""
+    from shapegen_data.config import BuildConfig
+    from shapegen_data.pipeline.build import make_stage_geometry, plan_units
+    from shapegen_data.pipeline.units import ObjectSpec
+    from shapegen_data.shards.index import DatasetState
+
+    cfg = BuildConfig(shard_size=2)
+    stage = make_stage_geometry(cfg)
+
+    def spec(u):
+        return ObjectSpec(uid=u, dataset="x", category="c", path="/x", rel_path="x",
+                          source_sha256="s", key="k")
+
+    with DatasetState(tmp_path / "ds") as st:
+        first = plan_units(st, stage, [spec(u) for u in "abcdef"], 2, cfg, "/")
+        assert [u.shard_path for u in first] == [f"geometry/shard-0000{i}.h5" for i in range(3)]
+        st.add_shard({"path": first[0].shard_path, "sha256": "", "bytes": 0, "objects": 2})
+        st.index["plans"]["geometry"]["units"].pop(0)  # unit 0 finished, then the kill
+        again = plan_units(st, stage, [spec(u) for u in "cdefgh"], 2, cfg, "/")
+    paths = [u.shard_path for u in again]
+    assert len(set(paths)) == len(paths)
+    assert first[0].shard_path not in paths
+    by_path = {u.shard_path: [o.uid for o in u.objects] for u in again}
+    assert by_path["geometry/shard-00001.h5"] == ["c", "d"]  # the old plan's unit is reused
+    assert sorted(u for us in by_path.values() for u in us) == list("cdefgh")
+
+
+def test_full_disk_stops_with_a_clear_error_and_keeps_finished_work(tiny_dataset, tmp_path,
+                                                                    monkeypatch):
+    from shapegen_data.shards import writer
+    ds = _copy(tiny_dataset, tmp_path / "full")
+    index_before = (ds / "index.json").read_text()
+    tree = Path(json.loads(index_before)["root"])
+    # Ask for more free space than any disk has: the writer must refuse before HDF5 fails.
+    monkeypatch.setattr(writer, "RESERVE_BYTES", 1 << 60)
+    r = CliRunner().invoke(main, ["build", str(tree), "--out", str(ds), "--scene", "basic",
+                                  "--stages", "geometry", "--sdf-points", "3333",
+                                  "--grid-resolution", "64", "--workers", "1"])
+    assert r.exit_code == 1
+    assert "disk full" in r.output and "finished shards are intact" in r.output
+    assert verify_dataset(ds) == []  # what was complete is intact
+    assert not [p for p in ds.rglob("*") if ".tmp-" in p.name]
+
+
+def test_render_of_a_moved_dataset_names_the_root(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path / "moved")
+    idx = json.loads((ds / "index.json").read_text())
+    idx["root"] = str(tmp_path / "gone")
+    (ds / "index.json").write_text(json.dumps(idx))
+    r = CliRunner().invoke(main, ["render", str(ds), "--scene", "basic", "--name", "again"])
+    assert r.exit_code == 2 and str(tmp_path / "gone") in r.output
