@@ -94,6 +94,12 @@ class MaterialConfig:
     roughness_range: tuple[float, float] = _f((0.5, 0.5), lo=0.0, hi=1.0,
                                               doc="Principled roughness, drawn per object")
 
+    def unused_fields(self) -> set[str]:
+        """Fields that cannot change the renders in this mode (left out of the hash)."""
+        if self.mode == "lambertian":
+            return {"specular_ior_level_range", "roughness_range"}
+        return {"color"}
+
 
 @dataclass(frozen=True)
 class LightConfig:
@@ -122,6 +128,16 @@ class LightConfig:
                         doc="grey world light from all sides (the original's Blender 2.79 "
                             "default world, 0.05); the film is transparent, so it never shows")
 
+    def unused_fields(self) -> set[str]:
+        """Fields of light types that are never drawn (left out of the hash)."""
+        out = set()
+        if "AREA" not in self.types:
+            out |= {"area_location", "area_size", "area_strength_range"}
+        if "POINT" not in self.types:
+            out |= {"point_locations", "point_jitter", "point_strength_range",
+                    "point_size_range"}
+        return out
+
 
 @dataclass(frozen=True)
 class BackgroundConfig:
@@ -132,6 +148,9 @@ class BackgroundConfig:
     directory: str = _f("", doc="folder of photos; empty: --backgrounds, else the bundled ones")
     min_crop: float = _f(0.5, lo=0.05, hi=1.0, doc="smallest crop side, as a share of the "
                                                    "photo's shorter side")
+
+    def unused_fields(self) -> set[str]:
+        return {"directory", "min_crop"} if self.mode == "color" else {"color"}
 
 
 @dataclass(frozen=True)
@@ -195,8 +214,9 @@ def to_dict(obj: Any) -> Any:
 
 def _hash_view(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj):
+        unused = obj.unused_fields() if hasattr(obj, "unused_fields") else set()
         return {f.name: _hash_view(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if f.metadata.get("hash", True)}
+                if f.metadata.get("hash", True) and f.name not in unused}
     if isinstance(obj, (tuple, list)):
         return [_hash_view(v) for v in obj]
     if isinstance(obj, float) and obj.is_integer():

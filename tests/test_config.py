@@ -82,3 +82,18 @@ def test_hash_changes_exactly_with_output_affecting_values():
     # Geometry does not depend on render settings and vice versa.
     assert c.geometry_key(c.replace(cfg, **{"camera.resolution": 64})) == base_g
     assert c.render_key(c.replace(cfg, **{"geometry.sdf_points": 5}), scene) == base_r
+
+
+def test_values_a_scene_never_uses_leave_its_hash_alone():
+    basic = c.load_scene("basic")  # area light only, flat background, Lambertian
+    h = c.stable_hash(basic)
+    assert c.stable_hash(c.replace(basic, **{"lights.point_strength_range": (1.0, 2.0)})) == h
+    assert c.stable_hash(c.replace(basic, **{"background.directory": "/photos"})) == h
+    assert c.stable_hash(c.replace(basic, **{"material.roughness_range": (0.2, 0.3)})) == h
+    assert c.stable_hash(c.replace(basic, **{"lights.area_strength_range": (1.0, 2.0)})) != h
+    assert c.stable_hash(c.replace(basic, **{"material.color": (0.5, 0.5, 0.5)})) != h
+    lrbg = c.load_scene("lrbg")
+    h = c.stable_hash(lrbg)
+    assert c.stable_hash(c.replace(lrbg, **{"lights.point_strength_range": (1.0, 2.0)})) != h
+    assert c.stable_hash(c.replace(lrbg, **{"material.color": (0.1, 0.1, 0.1)})) == h
+    assert c.stable_hash(c.replace(lrbg, **{"background.color": (0.0, 0.0, 0.0)})) == h
