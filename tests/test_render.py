@@ -114,6 +114,22 @@ def test_normals_agree_with_the_mesh_and_face_the_camera(car):
         assert np.mean(cos > 0.8) > 0.85, np.mean(cos > 0.8)
 
 
+def test_stored_normals_pointing_inward_do_not_darken_or_bend(bowl):
+    """The bowl's OBJ normals (vn) disagree with its faces on many faces: shading and the
+    Normal pass must follow the faces themselves, not those normals."""
+    r, mesh = bowl
+    K = r["K"].astype(float)
+    for v in range(VIEWS):
+        w2c = r["world_to_camera"][v].astype(float)
+        m = r["mask"][v]
+        pts = C.back_project(r["depth"][v], K, w2c)
+        _, tri, _ = igl.point_mesh_squared_distance(pts, np.asarray(mesh.vertices, float),
+                                                    np.asarray(mesh.faces, np.int64))
+        face_n = mesh.face_normals[tri] @ w2c[:3, :3].T
+        cos = np.abs(np.sum(face_n * r["normal"][v][m].astype(float), axis=1))
+        assert np.mean(cos > 0.95) > 0.95, np.mean(cos > 0.95)  # was about 0.4 with the vn
+
+
 def rasterize(mesh: trimesh.Trimesh, K: np.ndarray, w2c: np.ndarray, res: int) -> np.ndarray:
     """(res, res) bool: pixels whose centre a projected triangle covers."""
     out = np.zeros((res, res), bool)

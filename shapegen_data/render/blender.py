@@ -203,11 +203,23 @@ def load_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
     for o in new:
         if o.parent is None:  # importer objects have identity transforms
             o.matrix_world = _matrix(m @ np.asarray(o.matrix_world))
+    for o in meshes:
+        _geometric_normals(o.data)
     if plan.material_mode == "lambertian":
         _assign_lambertian(meshes, plan.color)
     else:
         _jitter_materials(meshes, plan.specular_ior_level, plan.roughness)
     return san.warnings
+
+
+def _geometric_normals(mesh) -> None:
+    """Shade with the faces' own normals: ShapeNet's stored normals (``vn``) often point
+    into the object, which darkens those faces (black patches in Basic) and puts wrong
+    normals into the Normal pass; Cycles turns each face's normal toward the viewer."""
+    custom = mesh.attributes.get("custom_normal")
+    if custom is not None:
+        mesh.attributes.remove(custom)
+    mesh.shade_flat()
 
 
 def _assign_lambertian(meshes, color) -> None:
