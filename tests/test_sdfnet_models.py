@@ -84,8 +84,10 @@ def test_sdf_loss_weights_near_surface_points_by_four():
     assert sdf_loss(pred.repeat(3, 1), sdf.repeat(3, 1)).item() == pytest.approx(1.0, rel=1e-5)
 
 
-def test_occupancy_is_sdf_at_most_0003_and_bce():
-    sdf = torch.tensor([[-0.1, 0.0, 0.003, 0.0031, 0.5]])
+def test_occupancy_is_inside_the_watertight_surface_and_bce():
+    # Stored values are distances to the 0.003 offset surface: the original's sdf <= 0.003
+    # is sdf <= 0 here.
+    sdf = torch.tensor([[-0.1, -0.001, 0.0, 0.0001, 0.5]])
     assert occupancy_targets(sdf).tolist() == [[1.0, 1.0, 1.0, 0.0, 0.0]]
     confident = torch.tensor([[20.0, 20.0, 20.0, -20.0, -20.0]])
     assert occ_loss(confident, sdf).item() < 1e-6

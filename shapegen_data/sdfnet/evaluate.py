@@ -3,7 +3,8 @@
 For each object of the subset: one view drawn from (seed, uid); the network's values on a
 ``resolution``^3 grid over the box of side 1.1 centred on the origin, in the run's frame
 (``oc``: the object frame, ``2dof``/``3dof``: turned by the view's rotation); marching cubes
-at the isovalue 0.003 (SDF) or the probability 0.2 (occupancy); the mesh scored with the
+at the surface level (SDF 0 on the stored values, which is the original's 0.003 level) or
+the probability 0.2 (occupancy); the mesh scored with the
 metrics of :mod:`shapegen_data.eval` against the ground-truth surface points and normals
 taken into the same frame, and IoU from the network's occupancy at the ground-truth IoU
 points. Per-object results, means overall, per category, and for seen/unseen classes.
@@ -48,7 +49,7 @@ class LoadedRun:
 
     @property
     def level(self) -> float:
-        """Where the surface is: SDF 0.003, or occupancy probability 0.2."""
+        """Where the surface is: SDF ISO (the watertight surface), or occupancy probability 0.2."""
         return ISO if self.config.rep == "sdf" else OCC_THRESHOLD
 
 

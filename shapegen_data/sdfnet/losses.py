@@ -5,9 +5,11 @@ from __future__ import annotations
 import torch
 from torch.nn import functional as F
 
-#: The isovalue of the surface: the ground-truth mesh is the 0.003 level set (the original's
-#: ``iso``); occupancy targets are sdf <= ISO and meshes are extracted there.
-ISO = 0.003
+#: The isovalue of the surface on the stored values. The original's values were distances to
+#: the polygon soup and its surface their 0.003 level set; ours are signed distances to that
+#: 0.003 offset surface itself (the watertight mesh), so the same surface is our level 0.
+#: Occupancy targets are sdf <= ISO and meshes are extracted there.
+ISO = 0.0
 NEAR_SURFACE = 0.01
 NEAR_WEIGHT = 4.0
 #: OccNet extracts meshes at this occupancy probability.
