@@ -141,7 +141,7 @@ def floor_command(out, *, as_json: bool = False, echo=print, samples="10000,1000
     from ..shards import open_dataset
 
     with open_dataset(out) as ds:
-        uids = list(ds.uids)
+        uids = [u for u in ds.uids if ds.info(u).get("geometry")]  # not render-only ones
         if limit is not None:
             uids = uids[:max(int(limit), 0)]
 

@@ -25,8 +25,9 @@ GPU_TYPES = ("OPTIX", "CUDA", "HIP")
 
 # --------------------------------------------------------------------------- device
 def select_device(device: str) -> tuple[str, list[str], str]:
-    """Pick the Cycles device: 'cpu', 'auto' (OPTIX, CUDA, HIP, else CPU) or 'gpu' /
-    'gpu:0,2' (a GPU is required; indices into the first type that has devices).
+    """Pick the Cycles device: 'cpu', 'auto' (OPTIX, CUDA, HIP, else CPU), 'auto:1' (that GPU
+    if there is one, else CPU) or 'gpu' / 'gpu:0,2' (a GPU is required; indices into the
+    first type that has devices).
 
     Returns (cycles device 'CPU'|'GPU', device names, one log line). Raises RuntimeError for
     'gpu' with no GPU: Cycles accepts device='GPU' silently and renders on the CPU otherwise.
@@ -36,8 +37,11 @@ def select_device(device: str) -> tuple[str, list[str], str]:
         scene.cycles.device = "CPU"
         return "CPU", ["CPU"], "render device: CPU (asked for)"
     wanted: list[int] | None = None
-    if device.startswith("gpu:"):
-        wanted = [int(x) for x in device[4:].split(",") if x.strip()]
+    fallback = device == "auto" or device.startswith("auto:")
+    if device.startswith(("gpu:", "auto:")):
+        wanted = [int(x) for x in device.split(":", 1)[1].split(",") if x.strip()]
+        if any(i < 0 for i in wanted):
+            raise RuntimeError(f"device {device!r}: GPU indices must be 0 or more")
     prefs = bpy.context.preferences.addons["cycles"].preferences
     for kind in GPU_TYPES:
         try:
@@ -50,17 +54,21 @@ def select_device(device: str) -> tuple[str, list[str], str]:
             continue
         if not found:
             continue
-        chosen = found if wanted is None else [found[i] for i in wanted if i < len(found)]
-        if not chosen:
-            raise RuntimeError(f"no {kind} device with index {wanted} (found {len(found)})")
+        missing = [i for i in (wanted or []) if i >= len(found)]
+        if missing:
+            if fallback:
+                break
+            raise RuntimeError(f"no {kind} device with index {missing} (found {len(found)})")
+        chosen = found if wanted is None else [found[i] for i in wanted]
         for d in prefs.devices:
             d.use = d in chosen
         scene.cycles.device = "GPU"
         names = [d.name for d in chosen]
         return "GPU", names, f"render device: {kind} {', '.join(names)}"
     prefs.compute_device_type = "NONE"
-    if device != "auto":
-        raise RuntimeError("device 'gpu' asked for but no OPTIX, CUDA or HIP device was found")
+    if not fallback:
+        raise RuntimeError(f"device {device!r} asked for but no OPTIX, CUDA or HIP device "
+                           f"was found")
     scene.cycles.device = "CPU"
     return "CPU", ["CPU"], "render device: CPU (no OPTIX, CUDA or HIP device found)"
 
@@ -123,6 +131,9 @@ def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: fl
     vl.use_pass_normal = True
     vl.use_pass_position = False
     vl.use_pass_diffuse_color = True
+    # Data passes take the first surface hit even where a material is see-through (glass,
+    # ShapeNet windows, MTL "d" < 0.5): the mask and depth must follow the geometry.
+    vl.pass_alpha_threshold = 0.0
     scene.compositing_node_group = None
     if "shapegen_camera" not in bpy.data.objects:
         cam = bpy.data.cameras.new("shapegen_camera")
@@ -294,11 +305,15 @@ def read_passes(exr_path: str) -> dict[str, np.ndarray]:
     return passes
 
 
+TEMP_PREFIX = "shapegen-render-"
+
+
 def temp_dir() -> str:
     """Scratch space for EXRs: RAM-backed where there is some."""
     shm = "/dev/shm"
     base = shm if os.path.isdir(shm) and os.access(shm, os.W_OK) else None
-    return tempfile.mkdtemp(prefix="shapegen-render-", dir=base)
+    # The pid in the name lets a later worker remove what a killed one left behind.
+    return tempfile.mkdtemp(prefix=f"{TEMP_PREFIX}{os.getpid()}-", dir=base)
 
 
 def rss_mb() -> float:

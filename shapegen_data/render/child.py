@@ -96,9 +96,43 @@ def render_object(plan, photos, log, threads: int, cycles_device: str) -> dict:
     return out
 
 
+def _exit_with_parent() -> None:
+    """End this process when the worker that started it is gone, even mid-render (a parent
+    killed with SIGKILL cannot tell its child, and a hung Cycles never reads the pipe)."""
+    import threading
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(3)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
+def _remove_stale_scratch() -> None:
+    """Scratch folders of render children that died without cleaning up (timeouts, crashes)."""
+    import glob
+    import tempfile
+    for base in ("/dev/shm", tempfile.gettempdir()):
+        for d in glob.glob(os.path.join(base, "shapegen-render-*-*")):
+            pid = os.path.basename(d)[len("shapegen-render-"):].split("-", 1)[0]
+            if not pid.isdigit() or int(pid) == os.getpid():
+                continue
+            try:
+                os.kill(int(pid), 0)
+            except ProcessLookupError:
+                shutil.rmtree(d, ignore_errors=True)
+            except PermissionError:
+                pass
+
+
 def main(argv: list[str]) -> int:
     fd, log_path, device, threads = int(argv[0]), argv[1], argv[2], int(argv[3])
+    _exit_with_parent()
     _redirect_output(log_path)
+    _remove_stale_scratch()
     from multiprocessing.connection import Connection
     conn = Connection(fd)
 

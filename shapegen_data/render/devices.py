@@ -32,9 +32,10 @@ def count_gpus() -> int:
 
 
 def plan_devices(device: str) -> list[str]:
-    """Device strings for the render workers of one machine: 'auto' / 'gpu' -> one 'gpu:i'
-    per GPU found ('auto' falls back to one worker that chooses for itself), 'cpu' -> one
-    CPU worker, 'gpu:I,J' -> one worker per listed device."""
+    """Device strings for the render workers of one machine: 'gpu' -> one 'gpu:i' per GPU
+    found (each fails loudly if Cycles cannot use it); 'auto' -> one 'auto:i' per GPU found
+    (each falls back to the CPU if Cycles cannot use it), or one 'auto' worker when none is
+    found; 'cpu' -> one CPU worker; 'gpu:I,J' -> one worker per listed device."""
     if device == "cpu":
         return ["cpu"]
     if device.startswith("gpu:"):
@@ -42,7 +43,7 @@ def plan_devices(device: str) -> list[str]:
     n = count_gpus()
     if n:
         log.info("render: one worker per GPU (%d)", n)
-        return [f"gpu:{i}" for i in range(n)]
+        return [f"{device}:{i}" for i in range(n)]
     return [device]  # 'auto' picks OPTIX/CUDA/HIP or the CPU itself; 'gpu' fails loudly
 
 

@@ -13,9 +13,12 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-#: MTL statements that name a file.
-_MAP_KEYS = {"map_kd", "map_ka", "map_ks", "map_ns", "map_d", "map_bump", "bump", "disp",
-             "decal", "refl", "norm", "map_pr", "map_pm", "map_ps", "map_ke", "map_tr"}
+#: MTL statements that name a file: every ``map_*`` (Blender's own rule), and these.
+_MAP_KEYS = {"bump", "disp", "decal", "refl", "norm"}
+
+
+def _names_file(key: str) -> bool:
+    return key.startswith("map_") or key.startswith("refl") or key in _MAP_KEYS
 #: Options of map statements: those taking one word, and those taking up to n numbers.
 _WORD_OPTIONS = {"-blendu", "-blendv", "-cc", "-clamp", "-imfchan", "-type"}
 _NUMBER_OPTIONS = {"-mm": 2, "-o": 3, "-s": 3, "-t": 3, "-texres": 1, "-bm": 1, "-boost": 1}
@@ -83,7 +86,7 @@ def sanitize_mtl(mtl_path: Path, root: Path, out_path: Path, where: str) -> tupl
         key = parts[0].lower()
         if key == "newmtl":
             material = " ".join(parts[1:])
-        if key not in _MAP_KEYS:
+        if not _names_file(key):
             lines_out.append(line)
             continue
         opts, name = _split_map(parts[1:])
@@ -115,7 +118,18 @@ def sanitize_obj(obj_path: str | os.PathLike, root: str | os.PathLike, work_dir:
     data = obj_path.read_bytes()
     libs = _MTLLIB.findall(data)
     if not libs:
-        return SanitizedObj(obj_path)
+        # Without an mtllib line Blender reads <stem>.mtl beside the OBJ on its own: import
+        # through a link in work_dir instead, with that library sanitized if there is one.
+        link = work_dir / "model.obj"
+        link.unlink(missing_ok=True)
+        os.symlink(os.path.realpath(obj_path), link)
+        result = SanitizedObj(link)
+        default = obj_path.with_suffix(".mtl")
+        if default.is_file() and inside(default, root):
+            w, kept = sanitize_mtl(default, root, work_dir / "model.mtl", where)
+            result.warnings += w
+            result.textures += kept
+        return result
     result = SanitizedObj(work_dir / "model.obj")
     new_names: list[str] = []
     names: list[str] = []

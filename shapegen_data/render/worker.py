@@ -44,8 +44,8 @@ class RenderWorker:
                  device: str = "auto", backgrounds: list[Path] | None = None,
                  log_path: Path | None = None, recycle_every: int = 50,
                  memory_limit_mb: int = 4000, timeout_s: float = 600.0, threads: int = 0):
-        if device not in ("auto", "cpu", "gpu") and not device.startswith("gpu:"):
-            raise ValueError(f"device must be auto, cpu, gpu or gpu:I,J, not {device!r}")
+        if device not in ("auto", "cpu", "gpu") and not device.startswith(("gpu:", "auto:")):
+            raise ValueError(f"device must be auto, cpu, gpu, gpu:I,J or auto:I, not {device!r}")
         self.scene, self.camera, self.poses = scene, camera, poses
         self.device = device
         self.log_path = Path(log_path) if log_path else None
@@ -154,9 +154,15 @@ class RenderWorker:
         """
         t0 = time.perf_counter()
         plan = plan_object(job, self.scene, self.camera, self.poses, self.photo_sizes)
+        if self._proc is not None and self._proc.poll() is not None:
+            self._stop(kill=True)  # it died while idle (say, the OOM killer): start afresh
+            self.restarts += 1
         if self._proc is None:
             self._start()
-        self._conn.send(("render", plan))
+        try:
+            self._conn.send(("render", plan))
+        except OSError:  # the pipe broke: the child is gone
+            self._died(f"{job.uid}")
         kind, payload = self._receive(f"{job.uid}", self.timeout_s)
         if kind != "ok":
             raise RenderError(f"{job.uid}: {job.mesh_path}: {payload}")

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import signal
+import threading
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -288,6 +290,12 @@ class Trainer:
         t_start = time.perf_counter()
         t_ready = time.perf_counter()
         it = iter(loader)
+        # Ctrl-C only raises a flag; the loop stops (and saves) between steps, so a checkpoint
+        # never holds weights of a step its step counter does not count.
+        interrupted: list[int] = []
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGINT, lambda sig, frame: interrupted.append(sig))
         try:
             while self.step < cfg.steps:
                 batch = next(it)
@@ -320,10 +328,14 @@ class Trainer:
                 bar.update(1)
                 bar.set_postfix(loss=f"{value:.4g}")
                 t_ready = time.perf_counter()
+                if interrupted:
+                    raise KeyboardInterrupt
         except KeyboardInterrupt:
             self.save()
             raise
         finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
             bar.close()
         self.echo(f"train: {self.run} step {self.step}, loss {losses[-1]:.5g}")
         return {"step": self.step, "losses": losses, "resumed_from": start}
