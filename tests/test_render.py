@@ -241,6 +241,37 @@ def test_material_library_outside_the_root_is_refused(tmp_path):
     assert "evil" not in san.obj_path.read_text()
 
 
+def test_every_map_statement_and_the_default_library_are_checked(tmp_path):
+    """map_refl and friends name files too; an OBJ without mtllib gets <stem>.mtl read by
+    Blender on its own: both must go through the sanitizer."""
+    secret = tmp_path / "secret.png"
+    secret.write_bytes(b"not for reading")
+    root = tmp_path / "root"
+    root.mkdir()
+    obj = root / "m.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl a\nf 1 2 3\n")
+    (root / "m.mtl").write_text("newmtl a\nKd 1 0 0\nmap_refl ../secret.png\n"
+                                "map_Pr ../secret.png\nrefl -type sphere ../secret.png\n")
+    work = tmp_path / "work"
+    work.mkdir()
+    san = sanitize_obj(obj, root, work, "m")
+    assert san.obj_path.parent == work  # Blender looks for its default library in work/
+    assert len([w for w in san.warnings if "outside the dataset root" in w]) == 3
+    assert "secret" not in (work / "model.mtl").read_text()
+    assert "Kd 1 0 0" in (work / "model.mtl").read_text()
+
+
+def test_a_child_that_died_while_idle_is_replaced(worker, car):
+    import signal
+    worker.render(job_for(TABLE, "before-idle-death")[0])
+    pid = worker.info["pid"]
+    os.kill(pid, signal.SIGKILL)
+    import time
+    time.sleep(0.5)
+    r = worker.render(job_for(TABLE, "after-idle-death")[0])
+    assert worker.info["pid"] != pid and r["mask"].sum() > 100
+
+
 def test_a_crash_costs_that_object_only(worker, car):
     pid = worker.info["pid"]
     job, _ = job_for(TABLE, "crash-me")
