@@ -13,22 +13,14 @@ pytest.importorskip("shapegen_data.render.worker", reason="the renderer is neede
 from click.testing import CliRunner  # noqa: E402
 
 from shapegen_data.cli import main  # noqa: E402
-from shapegen_data.sdfnet.data import TRAIN_STREAM, ViewStream  # noqa: E402
 from shapegen_data.sdfnet.train import TrainConfig, Trainer  # noqa: E402
 from shapegen_data.shards import open_dataset  # noqa: E402
+from test_sdfnet_train import fixed_batch_loss as batch_loss  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
 def _one_thread():
     torch.set_num_threads(1)
-
-
-def batch_loss(trainer: Trainer) -> float:
-    ds = trainer._dataset(trainer.uids, TRAIN_STREAM)
-    keys = next(iter(ViewStream(len(trainer.uids), 4, seed=99, start=0, end=1)))
-    batch = torch.utils.data.default_collate([ds[k] for k in keys])
-    with torch.no_grad():
-        return float(trainer.loss(trainer._to_device(batch)))
 
 
 def test_a_few_steps_on_fixture_shards_lower_the_loss(tiny_dataset, tmp_path):
