@@ -223,7 +223,7 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
         known = state.failure(rec.uid, stage.plan_name)
         if known and known.get("key") == key:
             report.failed += 1  # the same input failed before: not retried
-            report.reasons[known["error"].split(":")[-1].strip()[:80]] += 1
+            report.reasons[_reason(known["error"])] += 1
             continue
         norm = (None, None)
         if entry.get("norm_center") is not None and entry.get("geometry_key") == \
@@ -248,7 +248,7 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
         report.done += len(res.done)
         report.failed += len(res.failed)
         for err in res.failed.values():
-            report.reasons[err.split(": ", 1)[-1][:80]] += 1
+            report.reasons[_reason(err)] += 1
 
     try:
         executor.run(stage, units, on_object, on_unit)
@@ -257,6 +257,11 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
     state.collect_garbage()
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def _reason(error: str) -> str:
+    """The cause of a failure message ('<file>: <cause>'), for counting in the summary."""
+    return error.split(": ", 1)[-1][:80]
 
 
 def _make_executor(name: str, cfg: BuildConfig, **kw):
