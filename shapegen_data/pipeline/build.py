@@ -370,15 +370,14 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
     if not chosen:
         raise InputError(f"{root}: no objects in subset '{subset}' of the split")
     root_s = str(Path(root).resolve())
+    from .slurm_executor import merge_pending  # submitit is imported only by its executor
     with DatasetState(out) as state:
         if merge_only:  # SLURM tasks may still be writing: leave their temporaries alone
-            from .executors import merge_pending
             n = merge_pending(state)
             echo(f"merged {n} finished unit(s) into {state.out / 'index.json'}; "
                  f"{sum(len(p['units']) for p in state.index['plans'].values())} still "
                  f"pending")
             return 0
-        from .executors import merge_pending
         if merge_pending(state):  # finished SLURM tasks of a driver that is gone
             echo("merged the saved results of finished tasks of an earlier run")
         state.remove_stale_temporaries()

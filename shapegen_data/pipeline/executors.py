@@ -146,8 +146,3 @@ def make_executor(name: str, cfg: BuildConfig, ray_address: str | None = None, *
         from .slurm_executor import SlurmExecutor
         return SlurmExecutor(cfg, **kw)
     raise InputError(f"unknown executor '{name}' (expected local, ray or slurm)")
-
-
-def merge_pending(state) -> int:
-    from .slurm_executor import merge_pending as merge
-    return merge(state)
