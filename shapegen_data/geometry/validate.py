@@ -21,8 +21,14 @@ def _manifold(vertices: np.ndarray, faces: np.ndarray):
     return manifold3d.Manifold(manifold3d.Mesh(vert_properties=v, tri_verts=f))
 
 
+def _status_name(status) -> str:
+    """The enum member's own name ("NoError", "NotManifold", ...): stable across manifold3d
+    releases, unlike str(), whose text changed in 4.0 ("No error")."""
+    return status.name
+
+
 def _report(m) -> dict:
-    return {"status": str(m.status()).split(".")[-1], "volume": float(m.volume()),
+    return {"status": _status_name(m.status()), "volume": float(m.volume()),
             "area": float(m.surface_area()), "genus": int(m.genus()), "faces": int(m.num_tri())}
 
 
@@ -46,7 +52,7 @@ def validate_closed_manifold(vertices: np.ndarray, faces: np.ndarray
         raise InvalidMesh("no triangles")
     m = _manifold(vertices, faces)
     rep = _report(m)
-    if rep["status"] != "NoError":
+    if m.status() != manifold3d.Error.NoError:
         raise InvalidMesh(f"not a closed 2-manifold (manifold3d status {rep['status']})")
     if not rep["volume"] > 0:
         raise InvalidMesh(f"non-positive volume {rep['volume']:.3g} (inside out or empty)")
