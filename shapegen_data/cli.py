@@ -106,6 +106,9 @@ def main(verbose: int) -> None:
 @click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
 @click.option("--merge-only", is_flag=True,
               help="Only merge the shards of finished SLURM tasks into index.json.")
+@click.option("--retry-failed", is_flag=True,
+              help="Try again the objects whose failures are remembered (input failures, "
+                   "and crashes that reached 3 attempts).")
 @click.option("--slurm-partition", default=None, help="SLURM partition (--executor slurm).")
 @click.option("--slurm-gpus", type=int, default=0, show_default=True,
               help="GPUs per SLURM array task.")
@@ -149,6 +152,8 @@ def build(root, out, **opts):
 @click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto")
 @click.option("--executor", type=click.Choice(["local", "ray", "slurm"]), default="local")
 @click.option("--ray-address", default=None)
+@click.option("--retry-failed", is_flag=True,
+              help="Try again the objects whose render failures are remembered.")
 @_run
 def render(out, **opts):
     """(Re)render an existing dataset with a scene, reusing its geometry and poses."""

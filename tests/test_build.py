@@ -251,19 +251,27 @@ def _cli_build(tree: Path, out: Path) -> list[str]:
     return args
 
 
+def _shards_written(out: Path) -> int:
+    return sum(1 for p in out.rglob("shard-*.h5") if ".tmp-" not in p.name)
+
+
 def test_killed_build_resumes_to_identical_arrays(tmp_path):
+    """kill -9 at three random moments, each after a random number of finished shards (a
+    moment tied to progress, not to wall time, so a loaded machine cannot let a run finish
+    before its kill), then a rerun equals an uninterrupted build array by array."""
     tree = make_tree(tmp_path / "tree")
     ref, out = tmp_path / "ref", tmp_path / "out"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    t0 = time.perf_counter()
     subprocess.run(_cli_build(tree, ref), check=True, env=env, capture_output=True)
-    full = time.perf_counter() - t0
+    total = _shards_written(ref)  # 3 geometry + 3 render shards (shard size 1)
     rng = np.random.default_rng(7)
     kills = 0
-    for frac in sorted(rng.uniform(0.15, 0.9, 3)):
+    for target in sorted(rng.choice(np.arange(1, total), 3, replace=False)):
         p = subprocess.Popen(_cli_build(tree, out), env=env, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL, start_new_session=True)
-        time.sleep(frac * full)
+        while p.poll() is None and _shards_written(out) < target:
+            time.sleep(0.05)
+        time.sleep(float(rng.uniform(0, 0.5)))  # somewhere inside the next unit
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)  # kill -9 the build and its workers
             kills += 1

@@ -36,6 +36,10 @@ log = logging.getLogger(__name__)
 
 STAGES = ("geometry", "render")
 
+#: Tries of an object whose failures are transient (crashes, hangs, lost workers) before the
+#: failure is remembered like an input failure (until `build --retry-failed`).
+MAX_ATTEMPTS = 3
+
 
 @dataclass(frozen=True)
 class Stage:
@@ -194,9 +198,14 @@ def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
             entry.get("renders", {}).pop(stage.name, None)
             entry.get("render_keys", {}).pop(stage.name, None)
         # Input failures keep their key (skipped while the input is the same); failures of
-        # the machinery get none, so the next run tries again.
-        key = "" if uid in transient else res.keys.get(uid, "")
-        state.record_failure(uid, stage.plan_name, error, key)
+        # the machinery get none, so the next run tries again, until MAX_ATTEMPTS.
+        prev = state.failure(uid, stage.plan_name) or {}
+        cls = "transient" if uid in transient else "input"
+        attempts = int(prev.get("attempts", 0)) + 1 if prev.get("class") == cls else 1
+        remembered = cls == "input" or attempts >= MAX_ATTEMPTS
+        state.record_failure(uid, stage.plan_name, error,
+                             res.keys.get(uid, "") if remembered else "",
+                             cls=cls, attempts=attempts)
     if res.entry is not None:
         state.add_shard(res.entry)
     plan = state.index["plans"].get(stage.plan_name)
@@ -209,7 +218,8 @@ def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
 
 # --------------------------------------------------------------------------- running
 def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: BuildConfig,
-              root: str, executor, echo: Callable[[str], None]) -> StageReport:
+              root: str, executor, echo: Callable[[str], None],
+              retry_failed: bool = False) -> StageReport:
     report = StageReport(stage.name if stage.kind == "render" else "geometry",
                          reasons=Counter())
     t0 = time.perf_counter()
@@ -221,8 +231,10 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
             report.skipped += 1
             continue
         known = state.failure(rec.uid, stage.plan_name)
-        if known and known.get("key") == key:
-            report.failed += 1  # the same input failed before: not retried
+        if known and retry_failed:
+            state.clear_failure(rec.uid, stage.plan_name)  # tried afresh, attempts from 1
+        elif known and known.get("key") == key:
+            report.failed += 1  # the same input failed before (or too often): not retried
             report.reasons[_reason(known["error"])] += 1
             continue
         norm = (None, None)
@@ -284,7 +296,7 @@ def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[s
             entry["source_sha256"] = _source_sha(state, rec)
         except OSError as e:
             state.record_failure(rec.uid, "source", f"{rec.path}: unreadable source "
-                                 f"({e.strerror or e})", "")
+                                 f"({e.strerror or e})", "", cls="transient")
             continue
         state.clear_failure(rec.uid, "source")
         readable.append(rec)
@@ -338,7 +350,8 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                   sdf_points=100_000, surface_points=100_000, iou_points=100_000,
                   grid_resolution=256, shard_size=128, workers=0, executor="local",
                   limit=None, seed=0, stages="geometry,render", device="auto",
-                  ray_address=None, merge_only=False, echo: Callable[[str], None] | None = None,
+                  ray_address=None, merge_only=False, retry_failed=False,
+                  echo: Callable[[str], None] | None = None,
                   geometry_overrides: dict | None = None, executor_options: dict | None = None
                   ) -> int:
     """Build (or resume) the dataset at ``out`` from the tree at ``root``; -> exit status."""
@@ -405,13 +418,14 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
         with _make_executor(executor, cfg, ray_address=ray_address,
                             **(executor_options or {})) as ex:
             for st in stage_list:
-                reports.append(run_stage(state, st, chosen, cfg, root_s, ex, echo))
+                reports.append(run_stage(state, st, chosen, cfg, root_s, ex, echo,
+                                         retry_failed))
         return _summarize(reports, state, time.perf_counter() - t0, echo)
 
 
 def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgrounds=None,
                    workers=0, device="auto", executor="local", ray_address=None,
-                   echo: Callable[[str], None] | None = None,
+                   retry_failed=False, echo: Callable[[str], None] | None = None,
                    executor_options: dict | None = None) -> int:
     """Render the objects of an existing dataset with ``scene`` into ``renders/<name>``,
     with the poses of its existing render sets (paired data); geometry is untouched."""
@@ -466,7 +480,7 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
         state.save()
         with _make_executor(executor, cfg, ray_address=ray_address,
                             **(executor_options or {})) as ex:
-            rep = run_stage(state, st, recs, cfg, str(root), ex, echo)
+            rep = run_stage(state, st, recs, cfg, str(root), ex, echo, retry_failed)
         rep.failed += problems
         if problems:
             rep.reasons["source missing or changed"] += problems

@@ -18,8 +18,8 @@ from typing import Any, Callable, Iterator
 
 from ..config import BuildConfig
 from ..errors import InputError, MeshError
-from .units import (ObjectResult, ObjectSpec, UnitResult, UnitSpec, geometry_object,
-                    geometry_results, render_results, run_unit)
+from .units import (ObjectResult, ObjectSpec, Transient, UnitResult, UnitSpec,
+                    geometry_object, geometry_results, render_results, run_unit)
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +98,7 @@ class LocalExecutor:
                 yield self._geometry_pool().submit(geometry_object, o, spec.config).result()
             except BrokenProcessPool:
                 self._reset_pool()
-                yield o.uid, None, f"{o.path}: the geometry worker process crashed"
+                yield o.uid, None, Transient(f"{o.path}: the geometry worker process crashed")
 
     def run(self, stage, units: list[UnitSpec], on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:

@@ -4,7 +4,9 @@ Started by ``worker.RenderWorker`` as ``python -m shapegen_data.render.child FD 
 THREADS`` (a fresh interpreter, never a fork). FD is its end of a
 ``multiprocessing.connection`` pipe; Blender's own output (C level included) goes to LOG.
 Messages in: ("init", settings), ("render", plan), ("quit",). Messages out: ("ready", info),
-("ok", result), ("error", message).
+("ok", result), ("input_error", message) when the object itself cannot be loaded (Blender's
+importer drops its faces, a material it cannot set up: the same input fails again, so it is
+remembered), ("error", message) for any other failure (retried on a later run).
 """
 
 from __future__ import annotations
@@ -32,8 +34,12 @@ def _redirect_output(log_path: str) -> None:
     os.close(fd)
 
 
+class ObjectInputError(Exception):
+    """The object could not be loaded into the scene: a property of the input."""
+
+
 def _faults() -> dict[str, str]:
-    """Fault injection for tests: SHAPEGEN_RENDER_FAULTS='crash:UID,hang:UID'."""
+    """Fault injection for tests: SHAPEGEN_RENDER_FAULTS='crash:UID,hang:UID,input:UID'."""
     out = {}
     for item in os.environ.get("SHAPEGEN_RENDER_FAULTS", "").split(","):
         kind, _, uid = item.partition(":")
@@ -42,8 +48,10 @@ def _faults() -> dict[str, str]:
     return out
 
 
-def render_object(plan, photos, log, threads: int, cycles_device: str) -> dict:
-    """Render every view of ``plan``; returns the arrays (V, ...), warnings and timing."""
+def render_object(plan, photos, log, threads: int, cycles_device: str,
+                  fault: str | None = None) -> dict:
+    """Render every view of ``plan``; returns the arrays (V, ...), warnings and timing.
+    ObjectInputError when the object cannot be loaded (its file or materials)."""
     from . import blender  # bpy: imported once, on the first object after start-up
 
     t0 = time.perf_counter()
@@ -51,7 +59,13 @@ def render_object(plan, photos, log, threads: int, cycles_device: str) -> dict:
     try:
         blender.setup_scene(plan.resolution, plan.cycles, threads, plan.ambient,
                             cycles_device)
-        warnings = blender.load_object(plan, Path(work))
+        try:
+            if fault == "input":
+                raise RuntimeError(f"{plan.mesh_path}: injected input failure")
+            warnings = blender.load_object(plan, Path(work))
+        except Exception as e:  # noqa: BLE001 - whatever the importer or materials raise
+            raise ObjectInputError(f"cannot load the object into Blender: "
+                                   f"{type(e).__name__}: {e}") from e
         t_load = time.perf_counter() - t0
         V, R = len(plan.views), plan.resolution
         rgb = np.zeros((V, R, R, 3), np.uint8)
@@ -164,21 +178,25 @@ def main(argv: list[str]) -> int:
             photos = PhotoCache(msg[1])
             continue
         plan = msg[1]
+        log(f"object {plan.uid}: {plan.mesh_path}")
         fault = faults.get(plan.uid)
         if fault == "crash":
             os.abort()
         if fault == "hang":
             time.sleep(1e6)
-        log(f"object {plan.uid}: {plan.mesh_path}")
         try:
-            conn.send(("ok", render_object(plan, photos, log, threads, cycles_device)))
+            conn.send(("ok", render_object(plan, photos, log, threads, cycles_device,
+                                           fault)))
         except Exception as e:  # noqa: BLE001 - reported per object, the worker goes on
             log(traceback.format_exc())
             try:
                 blender.clear_object()
             except Exception:  # noqa: BLE001
                 pass
-            conn.send(("error", f"{type(e).__name__}: {e}"))
+            if isinstance(e, ObjectInputError):
+                conn.send(("input_error", str(e)))
+            else:
+                conn.send(("error", f"{type(e).__name__}: {e}"))
 
 
 if __name__ == "__main__":

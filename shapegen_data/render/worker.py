@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import CameraConfig, PoseConfig, SceneConfig
-from ..errors import RenderError
+from ..errors import MeshError, RenderError
 from .backgrounds import bundled_backgrounds, list_photos, photo_sizes
 from .job import RenderJob
 from .plan import plan_attrs, plan_object
@@ -150,7 +150,8 @@ class RenderWorker:
         float32, azimuth and elevation (V,) float32 degrees, object_rotation (3,3) float32,
         albedo (V,H,W,3) uint8 sRGB when the scene asks for it, and attrs (JSON-able:
         warnings, material and light draws, background crops, timing, device).
-        Raises RenderError naming the object on a failure, crash or timeout.
+        Raises MeshError naming the file when Blender cannot load the object (an input
+        failure), RenderError naming the object on any other failure, crash or timeout.
         """
         t0 = time.perf_counter()
         plan = plan_object(job, self.scene, self.camera, self.poses, self.photo_sizes)
@@ -164,6 +165,8 @@ class RenderWorker:
         except OSError:  # the pipe broke: the child is gone
             self._died(f"{job.uid}")
         kind, payload = self._receive(f"{job.uid}", self.timeout_s)
+        if kind == "input_error":  # the object itself: the same input fails again
+            raise MeshError(f"{job.mesh_path}: {payload}")
         if kind != "ok":
             raise RenderError(f"{job.uid}: {job.mesh_path}: {payload}")
         self._rendered += 1

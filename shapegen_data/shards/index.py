@@ -68,8 +68,16 @@ class DatasetState:
         self.index["shards"].append(entry)
         self.index["shards"].sort(key=lambda s: s["path"])
 
-    def record_failure(self, uid: str, stage: str, error: str, key: str) -> None:
-        self.index["failures"].setdefault(uid, {})[stage] = {"error": error, "key": key}
+    def record_failure(self, uid: str, stage: str, error: str, key: str, *,
+                       cls: str = "input", attempts: int = 1) -> None:
+        """Remember that ``uid`` failed at ``stage``. ``key`` is the input's stage key while
+        the failure is remembered (skipped until the input changes or ``--retry-failed``),
+        "" while a later run should try again. ``cls``: "input" (the object's own fault) or
+        "transient" (a crash, a hang, a lost worker); ``attempts``: tries so far."""
+        if cls not in ("input", "transient"):
+            raise ValueError(f"failure class must be input or transient, not {cls!r}")
+        self.index["failures"].setdefault(uid, {})[stage] = {
+            "error": error, "key": key, "class": cls, "attempts": int(attempts)}
 
     def clear_failure(self, uid: str, stage: str) -> None:
         f = self.index["failures"].get(uid)
@@ -103,7 +111,9 @@ class DatasetState:
         lines = []
         for uid in sorted(self.index["failures"]):
             for stage, f in sorted(self.index["failures"][uid].items()):
-                lines.append(json.dumps({"uid": uid, "stage": stage, "error": f["error"]},
+                lines.append(json.dumps({"uid": uid, "stage": stage, "error": f["error"],
+                                         "class": f.get("class", "input"),
+                                         "attempts": int(f.get("attempts", 1))},
                                         sort_keys=True))
         write_text_atomic(self.out / FAILURES, "".join(line + "\n" for line in lines))
 
