@@ -56,13 +56,13 @@ test-latest:
 	$(LATEST)/bin/python -m pip install -q --upgrade --upgrade-strategy eager -e ".[$(EXTRAS)]"
 	$(LATEST)/bin/python -m pip list --format=freeze > $(LATEST)/versions.txt
 	@echo "newest allowed versions: $(LATEST)/versions.txt"
-	$(LATEST)/bin/python -m pytest -n $(JOBS) --timeout=1200 -q -m "not slow" tests
+	$(LATEST)/bin/python -m pytest -n $(JOBS) --dist loadgroup --timeout=1200 -q -m "not slow" tests
 
 demo: install
 	$(BIN)/shapegen demo --out $(DEMO_OUT)
 
 test: install
-	$(BIN)/python -m pytest -n $(JOBS) --timeout=1200 -q tests
+	$(BIN)/python -m pytest -n $(JOBS) --dist loadgroup --timeout=1200 -q tests
 
 bench: install
 	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

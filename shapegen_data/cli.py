@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -29,6 +30,10 @@ def _run(fn):
             sys.exit(2)
         except ShapegenError as e:
             click.echo(f"shapegen: failed: {e}", err=True)
+            if getattr(e, "exit_now", False):  # e.g. a dead Ray cluster: its client's exit
+                sys.stderr.flush()             # handlers would wait on it, so skip them
+                sys.stdout.flush()
+                os._exit(1)
             sys.exit(1)
         except KeyboardInterrupt:
             click.echo("shapegen: interrupted; finished shards are kept, rerun to resume",
@@ -104,6 +109,9 @@ def main(verbose: int) -> None:
 @click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto",
               show_default=True, help="Render device.")
 @click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
+@click.option("--ray-render-cpus", type=int, default=None,
+              help="Cores per render actor on a CPU Ray cluster (default: one actor per "
+                   "node using all its cores).")
 @click.option("--merge-only", is_flag=True,
               help="Only merge the shards of finished SLURM tasks into index.json.")
 @click.option("--retry-failed", is_flag=True,
@@ -136,8 +144,9 @@ def build(root, out, **opts):
     slurm = {k: opts.pop(k) for k in list(opts) if k.startswith("slurm_")}
     cluster = slurm.pop("slurm_cluster")
     slurm["cluster"] = None if cluster == "auto" else cluster
-    return build_dataset(root, out, executor_options=slurm if opts["executor"] == "slurm"
-                         else None, echo=click.echo, **opts)
+    ray = {"render_cpus": opts.pop("ray_render_cpus")}
+    options = {"slurm": slurm, "ray": ray}.get(opts["executor"])
+    return build_dataset(root, out, executor_options=options, echo=click.echo, **opts)
 
 
 @main.command()

@@ -3,6 +3,7 @@ executor gives identical arrays; a Ray worker killed mid-build does not change t
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -97,6 +98,7 @@ def _ray_worker_pids(task_name: str) -> list[int]:
     return pids
 
 
+@pytest.mark.xdist_group("ray")  # one xdist worker runs the Ray tests: `ray stop` is global
 def test_ray_matches_local_even_when_a_worker_is_killed(local_reference, tmp_path):
     pytest.importorskip("ray")
     tree, ref = local_reference
@@ -135,3 +137,84 @@ def test_ray_matches_local_even_when_a_worker_is_killed(local_reference, tmp_pat
     assert killed, "no Ray worker was seen to kill"
     _assert_same_arrays(ref, out)
     assert verify_dataset(out) == []
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.xdist_group("ray")
+def test_ray_build_whose_cluster_is_stopped_exits_1_then_local_rerun_completes(
+        local_reference, tmp_path):
+    """`ray stop --force` mid-build: the driver stops within 2 minutes with exit 1 and one
+    line naming the cause (it used to wait in ray.wait for ever); the finished shards stay
+    listed and a rerun with the local executor gives the uninterrupted build's arrays."""
+    pytest.importorskip("ray")
+    tree, ref = local_reference
+    out = tmp_path / "ray-dies"
+    ray_cli = str(Path(sys.executable).parent / "ray")
+    port = _free_port()
+    subprocess.run([ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1",
+                    "--port", str(port), "--num-cpus", "2", "--include-dashboard=false",
+                    "--disable-usage-stats"], check=True, capture_output=True, timeout=120)
+    try:
+        p = subprocess.Popen(_ray_build_cmd(tree, out) + ["--ray-address",
+                                                          f"127.0.0.1:{port}"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
+        deadline = time.time() + 300
+        while p.poll() is None and time.time() < deadline and \
+                not list((out / "geometry").glob("shard-*.h5")):
+            time.sleep(0.1)
+        assert p.poll() is None, p.communicate()
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)
+        t_stop = time.time()
+        try:
+            _, err = p.communicate(timeout=150)
+        finally:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+        waited = time.time() - t_stop
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], capture_output=True, timeout=120)
+    assert p.returncode == 1, err
+    assert waited < 120, waited
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("shapegen: failed:") and "Ray" in last, err[-2000:]
+    index = json.loads((out / "index.json").read_text())
+    assert index["shards"], "the shards finished before the stop are listed"
+    for s in index["shards"]:
+        assert (out / s["path"]).is_file()
+    assert build_dataset(tree, out, echo=lambda s: None, **SMALL) == 0
+    _assert_same_arrays(ref, out)
+    assert verify_dataset(out) == []
+
+
+@pytest.mark.xdist_group("ray")
+def test_cpu_ray_cluster_gets_a_render_actor_on_every_node(local_reference, tmp_path, caplog):
+    """Two Ray nodes on this machine (Ray's own test utility): each renders."""
+    pytest.importorskip("ray")
+    import logging
+    import re
+
+    from ray.cluster_utils import Cluster
+    tree, ref = local_reference
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        nodes = {n.node_id for n in cluster.list_all_nodes()}
+        assert len(nodes) == 2
+        out = tmp_path / "two-nodes"
+        with caplog.at_level(logging.INFO, logger="shapegen_data.pipeline.ray_executor"):
+            code = build_dataset(tree, out, executor="ray", ray_address=cluster.address,
+                                 echo=lambda s: None, **SMALL)
+        assert code == 0
+        seen = set(re.findall(r"render actor on node (\w+)", caplog.text))
+        assert seen == nodes
+    finally:
+        cluster.shutdown()
+    _assert_same_arrays(ref, out)

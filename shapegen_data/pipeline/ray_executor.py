@@ -5,21 +5,110 @@ each own a persistent Blender worker and ask Ray for one GPU where the cluster h
 (CPU-only clusters work too); actors restart, and their tasks retry, when a worker is lost.
 Every task runs `run_unit`, and the driver merges each result into the index as it arrives,
 exactly as the local executor does.
+
+A CPU cluster gets one render actor per node (sized to that node's cores, or one per
+``render_cpus`` cores), pinned to it. A cluster that dies does not hang the build: a
+heartbeat asks Ray for its live nodes every few seconds, and when Ray stops answering, no node
+is alive, or no unit finishes within ``stall_timeout_s``, the build stops with
+`ClusterLost` (exit 1, one line); finished shards stay listed, and a rerun with any executor
+completes the rest.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import threading
+import time
 from typing import Any, Callable
 
 from ..config import BuildConfig
-from ..errors import InputError
+from ..errors import InputError, ShapegenError
 from .units import UnitResult, UnitSpec, geometry_results, run_unit
 
 log = logging.getLogger(__name__)
 
 TASK_RETRIES = 3
+#: Seconds between the driver's questions to Ray about its live nodes.
+HEARTBEAT_S = 5.0
+#: Ray unanswered for this long = the cluster is gone (Ray's own client gives up after 60 s
+#: and ends the process with a page of log; this comes first, with one line).
+UNANSWERED_S = 25.0
+#: No unit finished for this long = stalled (a render unit of 128 objects at 25 views takes
+#: well under an hour on one GPU); SHAPEGEN_RAY_STALL_S overrides it.
+STALL_S = 4 * 3600.0
+
+
+class ClusterLost(ShapegenError):
+    """The Ray cluster died or stalled: the build stops (exit 1); finished shards stay."""
+
+    #: the command line exits at once: Ray's exit handlers would wait on the dead cluster
+    exit_now = True
+
+
+class _Heartbeat:
+    """Asks Ray for its live nodes every HEARTBEAT_S in a thread of its own, so a call that
+    never returns (a dead cluster) cannot block the driver's loop.
+
+    The driver's loop calls `check` between waits and raises ClusterLost. If the driver is
+    itself stuck inside a Ray call when the cluster goes (creating an actor, fetching a
+    result), nothing would return to it: Ray's client ends the process 60 s after losing
+    its cluster with a page of log. The heartbeat comes first: GRACE_S after it found the
+    cluster gone, it prints the one-line cause and ends the process with exit status 1,
+    which is as safe as kill -9 here (shards and the index are only ever renamed into
+    place)."""
+
+    GRACE_S = 10.0
+
+    def __init__(self, ray):
+        self.ray = ray
+        self.last_answer = time.monotonic()
+        self.alive: int | None = None
+        self.cause: str | None = None
+        self.acknowledged = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="ray-heartbeat")
+        self._watch = threading.Thread(target=self._watchdog, daemon=True, name="ray-watchdog")
+        self._thread.start()
+        self._watch.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.alive = sum(1 for n in self.ray.nodes() if n.get("Alive"))
+                self.last_answer = time.monotonic()
+            except Exception as e:  # noqa: BLE001 - an unreachable GCS raises or hangs
+                log.debug("ray heartbeat: %s", e)
+            self._stop.wait(HEARTBEAT_S)
+
+    def _diagnose(self) -> str | None:
+        quiet = time.monotonic() - self.last_answer
+        if quiet > UNANSWERED_S:
+            return (f"the Ray cluster stopped answering ({quiet:.0f} s without a reply); "
+                    f"finished shards are kept, rerun to resume")
+        if self.alive == 0:
+            return "no Ray node is alive; finished shards are kept, rerun to resume"
+        return None
+
+    def _watchdog(self) -> None:
+        while not self._stop.wait(1.0):
+            if self.cause is None:
+                self.cause = self._diagnose()
+                found = time.monotonic()
+            elif not self.acknowledged and time.monotonic() - found > self.GRACE_S:
+                import sys
+                sys.stdout.flush()
+                print(f"shapegen: failed: {self.cause}", file=sys.stderr, flush=True)
+                os._exit(1)
+
+    def check(self) -> None:
+        cause = self.cause or self._diagnose()
+        if cause:
+            self.cause, self.acknowledged = cause, True
+            raise ClusterLost(cause)
+
+    def close(self) -> None:
+        self._stop.set()
 
 
 def _import_ray():
@@ -49,6 +138,11 @@ class RenderActorBody:
     def pid(self) -> int:
         return os.getpid()
 
+    def node(self) -> str:
+        """The id of the Ray node this actor runs on, as Ray tells the actor itself."""
+        import ray
+        return ray.get_runtime_context().get_node_id()
+
     def run(self, spec: UnitSpec) -> UnitResult:
         from .executors import render_unit_results
         return run_unit(spec, render_unit_results(spec, self.workers))
@@ -63,10 +157,16 @@ class RayExecutor:
     machine) and otherwise starts a local one, which it shuts down again when closed."""
 
     def __init__(self, cfg: BuildConfig, ray_address: str | None = None,
-                 render_options: dict | None = None, num_cpus: int | None = None, **_: Any):
+                 render_options: dict | None = None, num_cpus: int | None = None,
+                 render_cpus: int | None = None, stall_timeout_s: float | None = None,
+                 **_: Any):
         self.ray = _import_ray()
         self.cfg = cfg
         self.render_options = render_options or {}
+        self.render_cpus = render_cpus
+        self.stall_s = float(stall_timeout_s or os.environ.get("SHAPEGEN_RAY_STALL_S")
+                             or STALL_S)
+        self._lost = False
         self._started = False
         if not self.ray.is_initialized():
             kw: dict[str, Any] = {"log_to_driver": False, "include_dashboard": False}
@@ -81,10 +181,42 @@ class RayExecutor:
             self._started = True
         resources = self.ray.cluster_resources()
         self.gpus = int(resources.get("GPU", 0))
-        # A CPU render actor lives on one node: size it by the largest node, not the cluster.
-        nodes = [n.get("Resources", {}) for n in self.ray.nodes() if n.get("Alive")]
-        self.cpus = max([1] + [int(n.get("CPU", 0)) for n in nodes])
-        log.info("ray: %d CPUs, %d GPUs", self.cpus, self.gpus)
+        self._heartbeat = _Heartbeat(self.ray)
+        log.info("ray: %d CPUs, %d GPUs", int(resources.get("CPU", 0)), self.gpus)
+
+    def _cpu_actor_slots(self) -> list[tuple[str, int]]:
+        """(node id, cores) of each CPU render actor: one per alive node using its cores, or
+        one per ``render_cpus`` cores of each node."""
+        slots = []
+        for n in self.ray.nodes():
+            cpus = int(n.get("Resources", {}).get("CPU", 0)) if n.get("Alive") else 0
+            if cpus < 1:
+                continue
+            per = min(cpus, self.render_cpus) if self.render_cpus else cpus
+            slots += [(n["NodeID"], per)] * max(1, cpus // per)
+        return slots
+
+    def _wait_one(self, pending: dict, last_progress: list[float]):
+        """The next finished ref of ``pending``; ClusterLost when the cluster is gone or no
+        unit has finished for stall_s."""
+        while True:
+            done, _ = self.ray.wait(list(pending), num_returns=1, timeout=HEARTBEAT_S)
+            if done:
+                last_progress[0] = time.monotonic()
+                return done[0]
+            self._check()
+            stalled = time.monotonic() - last_progress[0]
+            if stalled > self.stall_s:
+                self._lost = True
+                raise ClusterLost(f"no unit finished in {stalled:.0f} s on the Ray cluster "
+                                  f"(stalled); finished shards are kept, rerun to resume")
+
+    def _check(self) -> None:
+        try:
+            self._heartbeat.check()
+        except ClusterLost:
+            self._lost = True
+            raise
 
     def _collect(self, ref, spec: UnitSpec, on_object, on_unit) -> None:
         """Merge one finished unit; a unit whose task failed on every retry is recorded as a
@@ -104,43 +236,68 @@ class RayExecutor:
     def run(self, stage, units: list[UnitSpec], on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
         ray = self.ray
+        self._check()
         if stage.kind == "geometry":
             task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES,
                               retry_exceptions=False)(geometry_unit_task)
             pending = {task.remote(spec): spec for spec in units}
+            progress = [time.monotonic()]
             while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
-                self._collect(done[0], pending.pop(done[0]), on_object, on_unit)
+                ref = self._wait_one(pending, progress)
+                self._collect(ref, pending.pop(ref), on_object, on_unit)
             return
-        if self.gpus:
-            n_actors, opts, device = self.gpus, {"num_gpus": 1}, "gpu"
-        else:  # one CPU renderer using the cores of its node
-            n_actors, opts, device = 1, {"num_cpus": self.cpus}, "cpu"
-        actor_cls = ray.remote(max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES,
-                               **opts)(RenderActorBody)
-        actors = [actor_cls.remote(stage.scene, self.cfg, units[0].out, stage.name,
-                                   stage.backgrounds, i, device, self.render_options)
-                  for i in range(min(n_actors, len(units)))]
+        actors = self._render_actors(stage, units)
         try:
             queue, pending, idle = list(units), {}, list(actors)
+            progress = [time.monotonic()]
             while queue or pending:
                 while idle and queue:
                     spec, actor = queue.pop(0), idle.pop()
                     pending[actor.run.remote(spec)] = (spec, actor)
-                done, _ = ray.wait(list(pending), num_returns=1)
-                spec, actor = pending.pop(done[0])
-                self._collect(done[0], spec, on_object, on_unit)
+                ref = self._wait_one(pending, progress)
+                spec, actor = pending.pop(ref)
+                self._collect(ref, spec, on_object, on_unit)
                 idle.append(actor)
         finally:
-            for a in actors:
-                try:
-                    ray.get(a.close.remote(), timeout=60)
-                except Exception:  # noqa: BLE001 - the actor may already be gone
-                    pass
-                ray.kill(a)
+            if not self._lost:  # a dead cluster answers no call: leave the actors be
+                for a in actors:
+                    try:
+                        ray.get(a.close.remote(), timeout=60)
+                    except Exception:  # noqa: BLE001 - the actor may already be gone
+                        pass
+                    ray.kill(a)
+
+    def _render_actors(self, stage, units: list[UnitSpec]) -> list:
+        """One actor per GPU on GPU clusters; on CPU clusters one per node (or per
+        render_cpus cores), pinned to that node and using its cores."""
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+        ray = self.ray
+
+        def make(i: int, device: str, options: dict, **ray_opts):
+            cls = ray.remote(max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES,
+                             **ray_opts)(RenderActorBody)
+            return cls.remote(stage.scene, self.cfg, units[0].out, stage.name,
+                              stage.backgrounds, i, device, options)
+
+        if self.gpus:
+            return [make(i, "gpu", self.render_options, num_gpus=1)
+                    for i in range(min(self.gpus, len(units)))]
+        actors = []
+        for i, (node, cpus) in enumerate(self._cpu_actor_slots()[:len(units)]):
+            strategy = NodeAffinitySchedulingStrategy(node_id=node, soft=False)
+            actors.append(make(i, "cpu", {**self.render_options, "threads": cpus},
+                               num_cpus=cpus, scheduling_strategy=strategy))
+        refs = {a.node.remote(): a for a in actors}
+        progress = [time.monotonic()]
+        while refs:
+            ref = self._wait_one(refs, progress)
+            refs.pop(ref)
+            log.info("ray: render actor on node %s", ray.get(ref))
+        return actors
 
     def close(self) -> None:
-        if self._started:
+        self._heartbeat.close()
+        if self._started and not self._lost:  # shutdown would wait on the dead cluster
             self.ray.shutdown()
 
     def __enter__(self) -> "RayExecutor":
