@@ -15,10 +15,20 @@ class InvalidMesh(ValueError):
     """The mesh is not a closed 2-manifold with positive volume; the message says why."""
 
 
+#: manifold3d 4 raises this (with the status enum as ``code``) where 3.x returned a Manifold
+#: whose status() said the same; both are read the same way below.
+_ManifoldError = getattr(manifold3d, "ManifoldError", ())
+
+
 def _manifold(vertices: np.ndarray, faces: np.ndarray):
+    """-> (Manifold or None, status: a manifold3d.Error member)."""
     v = np.array(vertices, dtype=np.float32, order="C", copy=True)
     f = np.array(faces, dtype=np.uint32, order="C", copy=True).reshape(-1, 3)
-    return manifold3d.Manifold(manifold3d.Mesh(vert_properties=v, tri_verts=f))
+    try:
+        m = manifold3d.Manifold(manifold3d.Mesh(vert_properties=v, tri_verts=f))
+    except _ManifoldError as e:
+        return None, e.code
+    return m, m.status()
 
 
 def _status_name(status) -> str:
@@ -27,8 +37,11 @@ def _status_name(status) -> str:
     return status.name
 
 
-def _report(m) -> dict:
-    return {"status": _status_name(m.status()), "volume": float(m.volume()),
+def _report(m, status) -> dict:
+    if m is None or status != manifold3d.Error.NoError:
+        return {"status": _status_name(status), "volume": 0.0, "area": 0.0, "genus": 0,
+                "faces": 0 if m is None else int(m.num_tri())}
+    return {"status": _status_name(status), "volume": float(m.volume()),
             "area": float(m.surface_area()), "genus": int(m.genus()), "faces": int(m.num_tri())}
 
 
@@ -37,7 +50,7 @@ def manifold_report(vertices: np.ndarray, faces: np.ndarray) -> dict:
     sees them (float32 positions, as stored in the shards). Raises nothing."""
     if len(faces) == 0:
         return {"status": "Empty", "volume": 0.0, "area": 0.0, "genus": 0, "faces": 0}
-    return _report(_manifold(vertices, faces))
+    return _report(*_manifold(vertices, faces))
 
 
 def validate_closed_manifold(vertices: np.ndarray, faces: np.ndarray
@@ -50,9 +63,9 @@ def validate_closed_manifold(vertices: np.ndarray, faces: np.ndarray
     """
     if len(faces) == 0:
         raise InvalidMesh("no triangles")
-    m = _manifold(vertices, faces)
-    rep = _report(m)
-    if m.status() != manifold3d.Error.NoError:
+    m, status = _manifold(vertices, faces)
+    rep = _report(m, status)
+    if status != manifold3d.Error.NoError:
         raise InvalidMesh(f"not a closed 2-manifold (manifold3d status {rep['status']})")
     if not rep["volume"] > 0:
         raise InvalidMesh(f"non-positive volume {rep['volume']:.3g} (inside out or empty)")
