@@ -207,7 +207,9 @@ def inspect(out, uid, preview, as_json):
 @main.command()
 @click.argument("root", type=click.Path(path_type=Path))
 @click.option("--source", type=click.Choice(["shapenet", "abc"]), required=True)
-@click.option("--preset", type=click.Choice(["shapenet-13-42", "abc-30k"]), required=True)
+@click.option("--preset", required=True,
+              help="Split preset: shapenet-13-42, abc-30k, or your own .toml (a copy of one "
+                   "in splits/).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Split file.")
 @_run
 def split(root, source, preset, out):

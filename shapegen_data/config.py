@@ -190,6 +190,19 @@ class SceneConfig:
 
 # --------------------------------------------------------------------------- the whole build
 @dataclass(frozen=True)
+class RenderWorkerConfig:
+    """How a persistent render worker runs (not what it renders: never hashed)."""
+
+    recycle_every: int = _f(50, lo=1, hi=1_000_000, hash=False,
+                            doc="start a fresh Blender process after this many objects")
+    memory_limit_mb: int = _f(4000, lo=100, hi=10_000_000, hash=False,
+                              doc="... or when the process grew past this")
+    timeout_s: float = _f(600.0, lo=1.0, hi=1e6, hash=False,
+                          doc="per object; the process is killed and replaced after it")
+    threads: int = _f(0, lo=0, hi=4096, hash=False, doc="Cycles threads, 0: every core")
+
+
+@dataclass(frozen=True)
 class BuildConfig:
     """Everything `shapegen build` needs beside the source tree."""
 
@@ -200,6 +213,8 @@ class BuildConfig:
     shard_size: int = _f(128, lo=1, hi=1_000_000, hash=False)
     workers: int = _f(0, lo=0, hi=4096, hash=False, doc="0: one per core")
     device: str = _f("auto", choices=("auto", "cpu", "gpu"), hash=False)
+    render_worker: RenderWorkerConfig = field(default_factory=RenderWorkerConfig,
+                                              metadata={"hash": False})
 
 
 # --------------------------------------------------------------------------- hashing
@@ -328,6 +343,117 @@ def replace(obj: Any, **changes: Any) -> Any:
     return dataclasses.replace(obj, **direct)
 
 
+def replace_checked(obj: Any, where: str, **changes: Any) -> Any:
+    """`replace` that validates (and coerces: 2 -> 2.0) each changed value as a preset value
+    is validated (type, range, choices), without a round trip through a dict; ConfigError
+    names ``where``, the key and the value."""
+    return replace(obj, **{k: _checked(obj, where, k, v) for k, v in changes.items()})
+
+
+def _checked(obj: Any, where: str, key: str, value: Any, prefix: str = "") -> Any:
+    hints = typing.get_type_hints(type(obj))
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    head, _, rest = key.partition(".")
+    if head not in fields:
+        raise ConfigError(f"{where}: unknown key '{prefix}{head}' "
+                          f"(known: {', '.join(sorted(fields))})")
+    if rest:
+        return _checked(getattr(obj, head), where, rest, value, f"{prefix}{head}.")
+    if dataclasses.is_dataclass(hints[head]):
+        if not isinstance(value, hints[head]):
+            raise ConfigError(f"{where}: key '{prefix}{head}' must be a "
+                              f"{hints[head].__name__}")
+        return value
+    return _check_value(where, prefix + head, value, hints[head], dict(fields[head].metadata))
+
+
+# --------------------------------------------------------------------------- split presets
+@dataclass(frozen=True)
+class SubsetFractions:
+    train: float = _f(0.7, lo=0.0, hi=1.0)
+    val: float = _f(0.1, lo=0.0, hi=1.0)
+    test: float = _f(0.2, lo=0.0, hi=1.0)
+
+
+@dataclass(frozen=True)
+class SubsetCounts:
+    train: int = _f(0, lo=0, hi=10**9)
+    val: int = _f(0, lo=0, hi=10**9)
+    test: int = _f(0, lo=0, hi=10**9)
+
+
+@dataclass(frozen=True)
+class SplitPreset:
+    """A split preset, as in ``splits/*.toml`` (see `splits.py` for how it assigns models).
+
+    kind "categories": ``seen`` categories split per category by ``fractions``, ``unseen``
+    ones all to test; kind "counts": every model pooled and cut by ``counts``.
+    """
+
+    name: str = _f("custom")
+    kind: str = _f("categories", choices=("categories", "counts"))
+    source: str = _f("shapenet", choices=("shapenet", "abc", "folder"),
+                     doc="the source layout the preset is meant for")
+    fractions: SubsetFractions = field(default_factory=SubsetFractions)
+    counts: SubsetCounts = field(default_factory=SubsetCounts)
+    seen: tuple[str, ...] = _f(())
+    unseen: tuple[str, ...] = _f(())
+
+
+def splits_dir() -> Path:
+    """Folder of the shipped split presets (``splits/`` of the checkout)."""
+    repo = Path(__file__).resolve().parents[1] / "splits"
+    if (repo / "shapenet-13-42.toml").is_file():
+        return repo
+    return Path(__file__).resolve().parent / "presets" / "splits"  # wheel install
+
+
+def split_preset_names() -> list[str]:
+    return sorted(p.stem for p in splits_dir().glob("*.toml"))
+
+
+def load_split_preset(name_or_path: str | os.PathLike) -> SplitPreset:
+    """A split preset from its name (``shapenet-13-42``, ``abc-30k``) or a TOML file of the
+    same form. ConfigError names the file, key and value for anything that does not
+    validate (fractions must add up to 1; a category cannot be both seen and unseen)."""
+    path = _preset_path(name_or_path, splits_dir(), "split preset", split_preset_names)
+    data = _read_toml(path, "split preset")
+    data.setdefault("name", path.stem)
+    preset = from_dict(SplitPreset, data, str(path))
+    if preset.kind == "categories":
+        f = preset.fractions
+        if abs(f.train + f.val + f.test - 1.0) > 1e-9:
+            raise ConfigError(f"{path}: key 'fractions' = {to_dict(f)}: must add up to 1")
+        if not preset.seen:
+            raise ConfigError(f"{path}: key 'seen': a categories preset needs seen categories")
+        both = sorted(set(preset.seen) & set(preset.unseen))
+        if both:
+            raise ConfigError(f"{path}: key 'unseen': {both[0]} is also in 'seen'")
+    elif sum(dataclasses.astuple(preset.counts)) == 0:
+        raise ConfigError(f"{path}: key 'counts': a counts preset needs counts above 0")
+    return preset
+
+
+def _preset_path(name_or_path: str | os.PathLike, folder: Path, what: str, names) -> Path:
+    s = str(name_or_path)
+    path = Path(s)
+    if not (s.endswith(".toml") or os.sep in s or path.exists()):
+        path = folder / f"{s}.toml"
+        if not path.is_file():
+            raise ConfigError(f"{s}: no such {what} (presets: {', '.join(names())}; or give "
+                              f"a path to a .toml file)")
+    if not path.is_file():
+        raise ConfigError(f"{path}: {what} file not found")
+    return path
+
+
+def _read_toml(path: Path, what: str) -> dict:
+    try:
+        return tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read {what} file: {e}") from e
+
+
 # --------------------------------------------------------------------------- scene presets
 def scenes_dir() -> Path:
     """Folder of the shipped scene presets (``blender_scenes/`` of the checkout)."""
@@ -349,19 +475,8 @@ def load_scene(name_or_path: str | os.PathLike) -> SceneConfig:
 
     Raises ConfigError naming the file, key and value for anything that does not validate.
     """
-    s = str(name_or_path)
-    path = Path(s)
-    if not (s.endswith(".toml") or os.sep in s or path.exists()):
-        path = scenes_dir() / f"{s}.toml"
-        if not path.is_file():
-            raise ConfigError(f"{s}: no such scene preset (presets: "
-                              f"{', '.join(preset_names())}; or give a path to a .toml file)")
-    if not path.is_file():
-        raise ConfigError(f"{path}: scene file not found")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read scene file: {e}") from e
+    path = _preset_path(name_or_path, scenes_dir(), "scene preset", preset_names)
+    data = _read_toml(path, "scene")
     data.setdefault("name", path.stem)
     return from_dict(SceneConfig, data, str(path))
 
@@ -373,8 +488,11 @@ def scene_to_toml(scene: SceneConfig) -> str:
 
 __all__ = [
     "CODE_VERSIONS", "CameraConfig", "PoseConfig", "GeometryConfig", "MaterialConfig",
-    "LightConfig", "BackgroundConfig", "CyclesConfig", "SceneConfig", "BuildConfig",
-    "stable_hash", "geometry_key", "render_key", "to_dict", "from_dict", "replace",
-    "load_scene", "scene_to_toml", "scenes_dir", "preset_names",
+    "LightConfig", "BackgroundConfig", "CyclesConfig", "SceneConfig", "RenderWorkerConfig",
+    "BuildConfig", "stable_hash", "geometry_key", "render_key", "to_dict", "from_dict",
+    "replace", "replace_checked",
+    "load_scene", "scene_to_toml", "scenes_dir", "preset_names", "SplitPreset",
+    "SubsetFractions", "SubsetCounts", "load_split_preset", "splits_dir",
+    "split_preset_names",
 ]
 

@@ -1,10 +1,12 @@
 """Split presets and split files.
 
-Presets:
-- ``shapenet-13-42``: the 13 seen synsets (the paper's training classes) are split into
-  train/val/test per synset, 70/10/20; the 42 unseen synsets go entirely to test.
-- ``abc-30k``: 30,000 models, 20,000 train, 2,500 val, 7,500 test (the paper's ABC split);
-  a smaller set is split in the same proportions; a larger one keeps the first 30,000.
+Presets are data files in ``splits/`` (``shapenet-13-42.toml``, ``abc-30k.toml``), read and
+validated like scene presets (`config.load_split_preset`); copy one to define a split:
+- ``shapenet-13-42`` (kind "categories"): the 13 seen synsets (the paper's training classes)
+  are split into train/val/test per synset, 70/10/20; the 42 unseen synsets go to test.
+- ``abc-30k`` (kind "counts"): 30,000 models, 20,000 train, 2,500 val, 7,500 test (the
+  paper's ABC split); a smaller set is split in the same proportions; a larger one keeps the
+  first 30,000.
 
 Assignment depends on the model ids alone: each id is ranked by a hash of the preset name and
 the id, and the ranks are cut by exact counts (largest remainder). The same ids give the same
@@ -23,30 +25,22 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Iterable
 
+from .config import SplitPreset, load_split_preset, split_preset_names, to_dict
 from .errors import InputError
+from .fileio import write_json_atomic
 from .sources import Record
 
 log = logging.getLogger(__name__)
 
 SUBSETS = ("train", "val", "test")
 
+_SHAPENET = load_split_preset("shapenet-13-42")
 #: The 13 seen (training) and 42 unseen (test) ShapeNetCore.v2 synsets, as the original code
-#: lists them (reference/shapenet_classes.json).
-SHAPENET_SEEN_13 = (
-    "02691156", "02828884", "02933112", "02958343", "03001627", "03211117", "03636649",
-    "03691459", "04090263", "04256520", "04379243", "04401088", "04530566",
-)
-SHAPENET_UNSEEN_42 = (
-    "02747177", "02773838", "02801938", "02808440", "02818832", "02843684", "02871439",
-    "02876657", "02880940", "02924116", "02942699", "02946921", "02954340", "02992529",
-    "03046257", "03085013", "03207941", "03261776", "03325088", "03337140", "03467517",
-    "03513137", "03593526", "03624134", "03642806", "03710193", "03759954", "03761084",
-    "03790512", "03797390", "03928116", "03938244", "03948459", "03991062", "04004475",
-    "04074963", "04099429", "04225987", "04330267", "04460130", "04468005", "04554684",
-)
-SEEN_FRACTIONS = {"train": 0.7, "val": 0.1, "test": 0.2}
-ABC_COUNTS = {"train": 20_000, "val": 2_500, "test": 7_500}
-PRESETS = {"shapenet-13-42": "shapenet", "abc-30k": "abc"}
+#: lists them (reference/shapenet_classes.json), read from splits/shapenet-13-42.toml.
+SHAPENET_SEEN_13 = _SHAPENET.seen
+SHAPENET_UNSEEN_42 = _SHAPENET.unseen
+#: The shipped presets, and each source's default.
+PRESETS = tuple(split_preset_names())
 DEFAULT_PRESET = {"shapenet": "shapenet-13-42", "abc": "abc-30k"}
 
 
@@ -74,48 +68,59 @@ def _cut(ids: list[str], preset: str, counts: dict[str, int]) -> dict[str, list[
     return out
 
 
-def make_split(records: Iterable[Record], preset: str) -> dict[str, dict[str, list[str]]]:
-    """The split file (original JSON form) that ``preset`` gives for these records."""
-    if preset not in PRESETS:
-        raise InputError(f"unknown split preset '{preset}' (presets: {', '.join(PRESETS)})")
+def is_preset(split: str | Path) -> bool:
+    """Whether ``split`` names a split preset (a shipped name or a .toml file) rather than
+    a split file (JSON)."""
+    s = str(split)
+    return s in PRESETS or s.endswith(".toml")
+
+
+def make_split(records: Iterable[Record], preset: str | Path | SplitPreset
+               ) -> dict[str, dict[str, list[str]]]:
+    """The split file (original JSON form) that ``preset`` (a name, a .toml file or a
+    SplitPreset) gives for these records."""
+    if not isinstance(preset, SplitPreset):
+        try:
+            preset = load_split_preset(preset)
+        except InputError as e:
+            raise InputError(f"unknown split preset: {e}") from e
     by_cat: dict[str, list[str]] = defaultdict(list)
     for r in records:
         by_cat[r.category].append(r.model_id)
     split: dict[str, dict[str, list[str]]] = {s: {} for s in SUBSETS}
-    if preset == "shapenet-13-42":
+    if preset.kind == "categories":
+        fractions = to_dict(preset.fractions)
         for cat, ids in by_cat.items():
-            if cat in SHAPENET_SEEN_13:
-                parts = _cut(ids, preset, _counts(len(set(ids)), SEEN_FRACTIONS))
+            if cat in preset.seen:
+                parts = _cut(ids, preset.name, _counts(len(set(ids)), fractions))
             else:
-                if cat not in SHAPENET_UNSEEN_42:
-                    log.warning("synset %s is in neither the 13 seen nor the 42 unseen "
-                                "classes; its models go to test", cat)
+                if cat not in preset.unseen:
+                    log.warning("category %s is in neither the seen nor the unseen classes "
+                                "of %s; its models go to test", cat, preset.name)
                 parts = {"train": [], "val": [], "test": sorted(set(ids))}
             for s in SUBSETS:
                 if parts[s]:
                     split[s][cat] = parts[s]
-    else:  # abc-30k
+    else:  # counts: every model pooled, one category named after the source
         ids = [i for cat_ids in by_cat.values() for i in cat_ids]
-        n = min(len(set(ids)), sum(ABC_COUNTS.values()))
-        total = sum(ABC_COUNTS.values())
-        counts = (dict(ABC_COUNTS) if n == total
-                  else _counts(n, {k: v / total for k, v in ABC_COUNTS.items()}))
-        parts = _cut(ids, preset, counts)
+        want = to_dict(preset.counts)
+        total = sum(want.values())
+        n = min(len(set(ids)), total)
+        counts = (dict(want) if n == total
+                  else _counts(n, {k: v / total for k, v in want.items()}))
+        parts = _cut(ids, preset.name, counts)
         for s in SUBSETS:
             if parts[s]:
-                split[s]["abc"] = parts[s]
+                split[s][preset.source] = parts[s]
     return split
 
 
 def write_split(split: dict, path: str | Path) -> None:
-    """Write a split file deterministically (sorted keys and ids)."""
-    path = Path(path)
+    """Write a split file deterministically (sorted keys and ids), atomically."""
     canon = {s: {c: sorted(ids) for c, ids in sorted(split.get(s, {}).items())}
              for s in SUBSETS}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(canon, indent=1, sort_keys=True) + "\n")
-    tmp.replace(path)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, canon)
 
 
 def load_split(path: str | Path) -> dict[str, dict[str, list[str]] | list[str]]:
@@ -172,8 +177,8 @@ def resolve_split(records: list[Record], source: str, split: str | None) -> dict
             return {r.uid: "train" for r in records}
         return assign(records, make_split(records, DEFAULT_PRESET[source]),
                       where=DEFAULT_PRESET[source])
-    if split in PRESETS:
-        return assign(records, make_split(records, split), where=split)
+    if is_preset(split):
+        return assign(records, make_split(records, split), where=str(split))
     return assign(records, load_split(split), where=str(split))
 
 
@@ -185,4 +190,4 @@ def select(records: list[Record], subsets: dict[str, str], subset: str) -> list[
 
 
 __all__ = ["SUBSETS", "PRESETS", "DEFAULT_PRESET", "SHAPENET_SEEN_13", "SHAPENET_UNSEEN_42",
-           "make_split", "write_split", "load_split", "assign", "resolve_split", "select"]
+           "is_preset", "make_split", "write_split", "load_split", "assign", "resolve_split", "select"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -10,21 +11,42 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _fixtures() -> Path:
+def _fixtures() -> Path | None:
+    """SHAPEGEN_FIXTURES if set (a path that is not a folder means: none), else
+    ../shared/fixtures beside the checkout."""
     env = os.environ.get("SHAPEGEN_FIXTURES")
-    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "fixtures",
-                                                 Path("/work/shared/fixtures")]:
+    if env is not None:
+        return Path(env) if Path(env).is_dir() else None
+    for cand in (REPO.parent / "shared" / "fixtures", Path("/work/shared/fixtures")):
         if cand.is_dir():
             return cand
-    raise RuntimeError("fixture meshes not found: set SHAPEGEN_FIXTURES to shared/fixtures")
+    return None
 
 
-FIXTURES = _fixtures()
+#: The developers' fixture meshes (../shared/fixtures). Where they are absent the paths below
+#: point nowhere and every test that uses them is skipped (see pytest_collection_modifyitems);
+#: the tests that need none (pure functions, the merge logic, configs) still run.
+HAVE_FIXTURES = _fixtures() is not None
+FIXTURES = _fixtures() or REPO / ".no-fixtures"
 SHAPENET = FIXTURES / "shapenet" / "ShapeNetCore.v2"
 ABC = FIXTURES / "abc"
 BROKEN = FIXTURES / "broken"
 BACKGROUNDS = FIXTURES / "backgrounds"
 SAMPLES = REPO / "shapegen_data" / "samples"
+_FIXTURE_NAMES = ("FIXTURES", "SHAPENET", "ABC", "BROKEN", "BACKGROUNDS", "make_tree")
+_FIXTURE_FIXTURES = ("fixtures_dir", "tiny_dataset")
+
+
+def pytest_collection_modifyitems(config, items):
+    if HAVE_FIXTURES:
+        return
+    skip = pytest.mark.skip(reason="fixture meshes not found: set SHAPEGEN_FIXTURES to "
+                                   "shared/fixtures")
+    for item in items:
+        module = getattr(item, "module", None)
+        uses_paths = any(getattr(module, n, None) is globals()[n] for n in _FIXTURE_NAMES)
+        if uses_paths or set(getattr(item, "fixturenames", ())) & set(_FIXTURE_FIXTURES):
+            item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")
@@ -44,7 +66,6 @@ TINY_BUILD = dict(source="shapenet", views=2, resolution=32, samples=2, sdf_poin
 
 def make_tree(dst: Path, models=TINY_MODELS, root: Path = SHAPENET) -> Path:
     """Copy ShapeNet-layout models (with their textures) and taxonomy.json to ``dst``."""
-    import shutil
     for m in models:
         shutil.copytree(root / m, dst / m, dirs_exist_ok=True)
     if (root / "taxonomy.json").exists():

@@ -287,7 +287,8 @@ def test_killed_build_resumes_to_identical_arrays(tmp_path):
 def test_replanning_after_a_kill_never_reuses_a_shard_path(tmp_path):
     """A killed run left a plan; the rerun brings new objects: every unit gets its own path."""
     from shapegen_data.config import BuildConfig
-    from shapegen_data.pipeline.build import make_stage_geometry, plan_units
+    from shapegen_data.pipeline.build import make_stage_geometry
+    from shapegen_data.pipeline.merge import plan_units
     from shapegen_data.pipeline.units import ObjectSpec
     from shapegen_data.shards.index import DatasetState
 
@@ -302,7 +303,7 @@ def test_replanning_after_a_kill_never_reuses_a_shard_path(tmp_path):
         first = plan_units(st, stage, [spec(u) for u in "abcdef"], 2, cfg, "/")
         assert [u.shard_path for u in first] == [f"geometry/shard-0000{i}.h5" for i in range(3)]
         st.add_shard({"path": first[0].shard_path, "sha256": "", "bytes": 0, "objects": 2})
-        st.index["plans"]["geometry"]["units"].pop(0)  # unit 0 finished, then the kill
+        st.finish_unit("geometry", first[0].shard_path)  # unit 0 finished, then the kill
         again = plan_units(st, stage, [spec(u) for u in "cdefgh"], 2, cfg, "/")
     paths = [u.shard_path for u in again]
     assert len(set(paths)) == len(paths)

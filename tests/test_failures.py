@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from shapegen_data.pipeline import build_dataset
-from shapegen_data.pipeline.build import MAX_ATTEMPTS
+from shapegen_data.pipeline.merge import MAX_ATTEMPTS
 from shapegen_data.shards import open_dataset
 
 pytestmark = pytest.mark.slow

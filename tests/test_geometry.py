@@ -17,6 +17,7 @@ import scipy.sparse as sp
 import trimesh
 from scipy.sparse.csgraph import connected_components
 
+from conftest import FIXTURES, HAVE_FIXTURES
 from shapegen_data.config import GeometryConfig
 from shapegen_data.errors import MeshError
 from shapegen_data.geometry import compute_geometry
@@ -29,15 +30,9 @@ from shapegen_data.geometry.watertight import effective_offset, offset_surface
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _fixtures() -> Path:
-    for cand in (os.environ.get("SHAPEGEN_FIXTURES"), REPO.parent / "shared" / "fixtures",
-                 Path("/work/shared/fixtures")):
-        if cand and Path(cand).is_dir():
-            return Path(cand)
-    pytest.skip("fixture meshes not found (set SHAPEGEN_FIXTURES)")
-
-
-FIX = _fixtures()
+if not HAVE_FIXTURES:
+    pytest.skip("fixture meshes not found (set SHAPEGEN_FIXTURES)", allow_module_level=True)
+FIX = FIXTURES
 SHAPENET = FIX / "shapenet" / "ShapeNetCore.v2"
 CAR = SHAPENET / "02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
 SHIP = SHAPENET / "04530566/5ab59d297f4534876dad87cc54a5dfee/models/model_normalized.obj"

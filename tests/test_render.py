@@ -19,7 +19,7 @@ from skimage.draw import polygon
 
 from shapegen_data import camera as C
 from shapegen_data.config import CameraConfig, PoseConfig, load_scene, replace
-from shapegen_data.errors import RenderError
+from shapegen_data.errors import MeshError, RenderError
 from shapegen_data.geometry.normalize import load_normalized
 from shapegen_data.geometry.sdf import unsigned_distance
 from shapegen_data.render import RenderJob, RenderWorker
@@ -295,11 +295,13 @@ def test_a_hang_times_out_and_the_next_object_renders(worker):
     assert r["mask"].sum() > 100
 
 
-def test_bad_mesh_raises_render_error_and_worker_goes_on(worker, tmp_path):
+def test_bad_mesh_raises_mesh_error_and_worker_goes_on(worker, tmp_path):
+    """An object Blender cannot load is an input failure (MeshError, remembered by the
+    build), not a render failure, and the same child renders the next object."""
     bad = tmp_path / "empty.obj"
     bad.write_text("# nothing\n")
     pid = worker.info["pid"]
-    with pytest.raises(RenderError, match="no faces"):
+    with pytest.raises(MeshError, match="no faces"):
         worker.render(RenderJob("empty", str(bad), str(tmp_path), (0, 0, 0), 1.0, 0))
     r = worker.render(job_for(TABLE, "after-bad")[0])
     assert worker.info["pid"] == pid and r["mask"].sum() > 100

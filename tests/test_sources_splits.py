@@ -172,3 +172,54 @@ def test_split_file_forms_and_missing_models(tmp_path: Path, caplog):
         splits.load_split(tmp_path / "bad.json")
     with pytest.raises(InputError, match="missing.json"):
         splits.load_split(tmp_path / "missing.json")
+
+
+# ----------------------------------------------------------------------------- split presets
+def test_split_presets_are_data_files_in_splits_folder():
+    from shapegen_data.config import load_split_preset, splits_dir
+    repo = Path(__file__).resolve().parents[1]
+    assert splits_dir() == repo / "splits"
+    pkg = repo / "shapegen_data" / "presets" / "splits"  # what an installed package reads
+    for p in sorted((repo / "splits").glob("*.toml")):
+        assert (pkg / p.name).read_text() == p.read_text(), f"{pkg / p.name} differs"
+    sn = load_split_preset("shapenet-13-42")
+    ref = json.loads((repo.parent / "shared" / "reference" / "shapenet_classes.json")
+                     .read_text()) if (repo.parent / "shared" / "reference").is_dir() else None
+    if ref is not None:
+        assert list(sn.seen) == ref["seen_13"] and list(sn.unseen) == ref["unseen_42"]
+    abc = load_split_preset("abc-30k")
+    assert (abc.counts.train, abc.counts.val, abc.counts.test) == (20_000, 2_500, 7_500)
+
+
+def test_a_copied_split_preset_defines_a_split(tmp_path):
+    from shapegen_data.config import splits_dir
+    from shapegen_data.sources import Record
+    mine = tmp_path / "halves.toml"
+    mine.write_text((splits_dir() / "abc-30k.toml").read_text()
+                    .replace('name = "abc-30k"', 'name = "halves"')
+                    .replace("counts = { train = 20000, val = 2500, test = 7500 }",
+                             "counts = { train = 5, val = 0, test = 5 }"))
+    recs = [Record(uid=f"abc_{i:04d}", dataset="abc", category="abc", model_id=f"{i:04d}",
+                   path=tmp_path / f"{i}.obj", rel_path=f"{i}.obj", category_name="abc")
+            for i in range(10)]
+    s = splits.make_split(recs, mine)
+    assert [len(s[k].get("abc", [])) for k in ("train", "val", "test")] == [5, 0, 5]
+    assert splits.resolve_split(recs, "abc", str(mine)) == splits.assign(recs, s)
+
+
+@pytest.mark.parametrize("body,key", [
+    ('kind = "categories"\nseen = ["a"]\nfractions = { train = 0.5, val = 0.1, test = 0.1 }',
+     "fractions"),
+    ('kind = "categories"\nseen = ["a"]\nunseen = ["a"]', "unseen"),
+    ('kind = "sideways"', "kind"),
+    ('kind = "counts"\ncounts = { train = -1 }', "counts.train"),
+    ('colour = "red"', "colour"),
+])
+def test_invalid_split_presets_name_file_and_key(tmp_path, body, key):
+    from shapegen_data.config import load_split_preset
+    from shapegen_data.errors import ConfigError
+    p = tmp_path / "bad.toml"
+    p.write_text(body + "\n")
+    with pytest.raises(ConfigError) as e:
+        load_split_preset(p)
+    assert str(p) in str(e.value) and key in str(e.value)

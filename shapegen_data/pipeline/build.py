@@ -20,50 +20,27 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from tqdm import tqdm
+
 from .. import __version__
-from ..config import (BuildConfig, CameraConfig, GeometryConfig, PoseConfig, SceneConfig,
-                      from_dict, geometry_key, load_scene, render_key, replace, stable_hash,
-                      to_dict)
+from ..config import (BuildConfig, CameraConfig, PoseConfig, SceneConfig, from_dict,
+                      geometry_key, load_scene, render_key, replace, replace_checked,
+                      stable_hash, to_dict)
 from ..errors import InputError
 from ..fileio import file_sha256
+from ..render.backgrounds import resolve_backgrounds
 from ..shards.index import DatasetState
-from ..shards.schema import GEOMETRY_DIR, RENDERS_DIR, shard_name
+from ..shards.schema import GEOMETRY_DIR, RENDERS_DIR
 from ..sources import Record, discover, safe_name
 from ..splits import resolve_split, select
+from .executors import make_executor
+from .merge import merge_pending, merge_unit, plan_units
+from .stage import Stage
 from .units import ObjectSpec, UnitResult, UnitSpec
 
 log = logging.getLogger(__name__)
 
 STAGES = ("geometry", "render")
-
-#: Tries of an object whose failures are transient (crashes, hangs, lost workers) before the
-#: failure is remembered like an input failure (until `build --retry-failed`).
-MAX_ATTEMPTS = 3
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One stage of a build: geometry, or the render set of one scene."""
-
-    kind: str                   # "geometry" | "render"
-    name: str                   # "geometry" or the render set's name
-    directory: str              # "geometry" or "renders/<name>"
-    key: str                    # configuration hash of the stage
-    scene: SceneConfig | None = None
-    backgrounds: tuple[str, ...] = ()
-
-    @property
-    def plan_name(self) -> str:
-        return "geometry" if self.kind == "geometry" else f"render:{self.name}"
-
-    def object_key(self, source_sha256: str) -> str:
-        return stable_hash(self.key, source_sha256)
-
-    def is_done(self, entry: dict, key: str) -> bool:
-        if self.kind == "geometry":
-            return bool(entry.get("geometry")) and entry.get("geometry_key") == key
-        return bool(entry.get("renders", {}).get(self.name)) and \
-            entry.get("render_keys", {}).get(self.name) == key
 
 
 @dataclass
@@ -88,19 +65,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-def list_backgrounds(directory: str | Path | None) -> tuple[str, ...]:
-    """Image files under ``directory`` (SUN397-style nested folders), sorted; the bundled
-    photos when None. InputError names the folder when it is missing or holds none."""
-    from ..render.backgrounds import bundled_backgrounds, list_photos
-    d = Path(directory) if directory else bundled_backgrounds()
-    if not d.is_dir():
-        raise InputError(f"{d}: background folder not found")
-    files = tuple(str(p) for p in list_photos(d))
-    if not files:
-        raise InputError(f"{d}: no background photos (.jpg, .png, ...) found")
-    return files
-
-
 def _backgrounds_fingerprint(files: tuple[str, ...]) -> list:
     # Names and sizes: cheap for 100K photos, and a changed photo almost always changes size.
     return [[Path(f).name, os.path.getsize(f)] for f in files]
@@ -115,7 +79,7 @@ def make_stage_render(cfg: BuildConfig, scene: SceneConfig, name: str,
     bgs: tuple[str, ...] = ()
     key = render_key(cfg, scene)
     if scene.background.mode == "photos":
-        bgs = list_backgrounds(scene.background.directory or backgrounds_dir)
+        bgs = resolve_backgrounds(scene.background.directory or backgrounds_dir)
         key = stable_hash(key, _backgrounds_fingerprint(bgs))
     return Stage("render", name, f"{RENDERS_DIR}/{name}", key, scene, bgs)
 
@@ -132,88 +96,9 @@ def _source_sha(state: DatasetState, rec: Record) -> str:
     return sha
 
 
-def _progress(total: int, desc: str):
-    from tqdm import tqdm
+def _progress(total: int, desc: str) -> tqdm:
     return tqdm(total=total, desc=desc, unit="obj", dynamic_ncols=True, disable=None,
                 file=sys.stderr, smoothing=0.1)
-
-
-# --------------------------------------------------------------------------- planning
-def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec], shard_size: int,
-               cfg: BuildConfig, root: str) -> list[UnitSpec]:
-    """Cut the pending objects into units of one shard each, reusing the plan a killed run
-    left (so a resumed build has the same shards as an uninterrupted one)."""
-    by_uid = {o.uid: o for o in pending}
-    plan = state.index["plans"].get(stage.plan_name)
-    units: list[tuple[str, list[str]]] = []
-    if plan and plan.get("key") == stage.key:
-        planned = {u for unit in plan["units"] for u in unit["uids"]}
-        for unit in plan["units"]:
-            uids = [u for u in unit["uids"] if u in by_uid]
-            if uids:
-                units.append((unit["path"], uids))
-        rest = [o.uid for o in pending if o.uid not in planned]
-    else:
-        rest = [o.uid for o in pending]
-    if rest:
-        # Number new units after every listed shard and every unit of any plan (the old one
-        # included, whose unfinished units are reused above), so no path is given twice.
-        start = state.next_shard_number(stage.directory)
-        state.index["plans"].pop(stage.plan_name, None)
-        rest.sort()
-        for i in range(0, len(rest), shard_size):
-            units.append((f"{stage.directory}/{shard_name(start + i // shard_size)}",
-                          rest[i:i + shard_size]))
-    state.index["plans"][stage.plan_name] = {
-        "key": stage.key, "units": [{"path": p, "uids": u} for p, u in units]}
-    state.save()
-    return [UnitSpec(stage=stage.kind, out=str(state.out), shard_path=p, stage_key=stage.key,
-                     objects=tuple(by_uid[u] for u in uids), config=cfg, root=root,
-                     scene=stage.scene, scene_name=stage.name if stage.kind == "render"
-                     else None, backgrounds=stage.backgrounds)
-            for p, uids in units]
-
-
-def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
-    """Record a finished unit in the index (the same merge for every executor) and save."""
-    for uid, summary in res.done.items():
-        entry = state.objects[uid]
-        if stage.kind == "geometry":
-            entry["geometry"] = res.shard_path
-            entry["geometry_key"] = res.keys[uid]
-            entry["norm_center"] = summary["norm_center"]
-            entry["norm_scale"] = summary["norm_scale"]
-        else:
-            entry.setdefault("renders", {})[stage.name] = res.shard_path
-            entry.setdefault("render_keys", {})[stage.name] = res.keys[uid]
-        state.clear_failure(uid, stage.plan_name)
-    transient = set(res.transient)
-    for uid, error in res.failed.items():
-        # A failed recompute must not leave the old output standing in for the new.
-        entry = state.objects[uid]
-        if stage.kind == "geometry":
-            for k in ("geometry", "geometry_key", "norm_center", "norm_scale"):
-                entry.pop(k, None)
-        else:
-            entry.get("renders", {}).pop(stage.name, None)
-            entry.get("render_keys", {}).pop(stage.name, None)
-        # Input failures keep their key (skipped while the input is the same); failures of
-        # the machinery get none, so the next run tries again, until MAX_ATTEMPTS.
-        prev = state.failure(uid, stage.plan_name) or {}
-        cls = "transient" if uid in transient else "input"
-        attempts = int(prev.get("attempts", 0)) + 1 if prev.get("class") == cls else 1
-        remembered = cls == "input" or attempts >= MAX_ATTEMPTS
-        state.record_failure(uid, stage.plan_name, error,
-                             res.keys.get(uid, "") if remembered else "",
-                             cls=cls, attempts=attempts)
-    if res.entry is not None:
-        state.add_shard(res.entry)
-    plan = state.index["plans"].get(stage.plan_name)
-    if plan:
-        plan["units"] = [u for u in plan["units"] if u["path"] != res.shard_path]
-        if not plan["units"]:
-            del state.index["plans"][stage.plan_name]
-    state.save()
 
 
 # --------------------------------------------------------------------------- running
@@ -276,11 +161,6 @@ def _reason(error: str) -> str:
     return error.split(": ", 1)[-1][:80]
 
 
-def _make_executor(name: str, cfg: BuildConfig, **kw):
-    from .executors import make_executor
-    return make_executor(name, cfg, **kw)
-
-
 def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[str, str]
                      ) -> list[Record]:
     """Index entries for the records, with their source hashes; -> the records whose source
@@ -332,8 +212,7 @@ def _with_samples(scene: SceneConfig, samples: int | None) -> SceneConfig:
     """The scene with --samples applied, validated like a preset value."""
     if samples is None:
         return scene
-    return from_dict(SceneConfig, to_dict(replace(scene, **{"cycles.samples": samples})),
-                     "--samples")
+    return replace_checked(scene, "--samples", **{"cycles.samples": samples})
 
 
 def _parse_stages(stages: str) -> set[str]:
@@ -358,17 +237,16 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
     todo = _parse_stages(stages)
-    try:
-        geometry = replace(GeometryConfig(), sdf_points=sdf_points,
-                           surface_points=surface_points, iou_points=iou_points,
-                           grid_resolution=grid_resolution, **(geometry_overrides or {}))
-        cfg = BuildConfig(seed=seed, geometry=geometry,
-                          camera=replace(CameraConfig(), resolution=resolution),
-                          poses=replace(PoseConfig(), dof=int(dof), views=views),
-                          shard_size=shard_size, workers=workers, device=device)
-        cfg = from_dict(BuildConfig, to_dict(cfg), "command line")  # validate every value
-    except TypeError as e:
-        raise InputError(f"bad option: {e}") from e
+    # every value validated as a preset value is (ConfigError names the key and the value)
+    cfg = replace_checked(
+        BuildConfig(), "command line", seed=seed, shard_size=shard_size, workers=workers,
+        device=device, **{"geometry.sdf_points": sdf_points,
+                          "geometry.surface_points": surface_points,
+                          "geometry.iou_points": iou_points,
+                          "geometry.grid_resolution": grid_resolution,
+                          "camera.resolution": resolution, "poses.dof": int(dof),
+                          "poses.views": views},
+        **{f"geometry.{k}": v for k, v in (geometry_overrides or {}).items()})
     scene_cfgs = [_with_samples(load_scene(s), samples) for s in (scenes or ("basic", "lrbg"))]
     if limit is not None and limit < 1:
         raise InputError(f"--limit {limit}: expected a positive number of objects")
@@ -383,13 +261,11 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
     if not chosen:
         raise InputError(f"{root}: no objects in subset '{subset}' of the split")
     root_s = str(Path(root).resolve())
-    from .slurm_executor import merge_pending  # submitit is imported only by its executor
     with DatasetState(out) as state:
         if merge_only:  # SLURM tasks may still be writing: leave their temporaries alone
             n = merge_pending(state)
             echo(f"merged {n} finished unit(s) into {state.out / 'index.json'}; "
-                 f"{sum(len(p['units']) for p in state.index['plans'].values())} still "
-                 f"pending")
+                 f"{state.pending_units()} still pending")
             return 0
         if merge_pending(state):  # finished SLURM tasks of a driver that is gone
             echo("merged the saved results of finished tasks of an earlier run")
@@ -415,8 +291,8 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
         if unreadable:
             reports.append(StageReport("source", failed=unreadable,
                                        reasons=Counter({"unreadable source": unreadable})))
-        with _make_executor(executor, cfg, ray_address=ray_address,
-                            **(executor_options or {})) as ex:
+        with make_executor(executor, cfg, ray_address=ray_address,
+                           **(executor_options or {})) as ex:
             for st in stage_list:
                 reports.append(run_stage(state, st, chosen, cfg, root_s, ex, echo,
                                          retry_failed))
@@ -478,8 +354,8 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
         st = make_stage_render(cfg, scene_cfg, name, backgrounds)
         index["renders"][name] = _render_entry(cfg, scene_cfg, st)
         state.save()
-        with _make_executor(executor, cfg, ray_address=ray_address,
-                            **(executor_options or {})) as ex:
+        with make_executor(executor, cfg, ray_address=ray_address,
+                           **(executor_options or {})) as ex:
             rep = run_stage(state, st, recs, cfg, str(root), ex, echo, retry_failed)
         rep.failed += problems
         if problems:

@@ -1,9 +1,9 @@
 """Executors: who runs the units. All run `run_unit` per shard and hand each result to the
 driver's merge, so outputs are identical whichever runs them.
 
-- local (default): geometry on a pool of spawned processes (all cores); rendering on
+- local (default, here): geometry on a pool of spawned processes (all cores); rendering on
   persistent Blender workers (one per GPU, or one CPU worker using every core).
-- ray, slurm: see `pipeline/ray_executor.py` and `pipeline/slurm_executor.py`.
+- ray, slurm: `ray_executor.py` and `slurm_executor.py`.
 """
 
 from __future__ import annotations
@@ -13,13 +13,15 @@ import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from ..config import BuildConfig
-from ..errors import InputError, MeshError
-from .units import (ObjectResult, ObjectSpec, Transient, UnitResult, UnitSpec,
-                    geometry_object, geometry_results, render_results, run_unit)
+from ..errors import InputError
+from .ray_executor import RayExecutor
+from .slurm_executor import SlurmExecutor
+from .stage import Stage
+from .units import (ObjectResult, Transient, UnitResult, UnitSpec, geometry_object,
+                    geometry_results, make_render_workers, render_unit_results, run_unit)
 
 log = logging.getLogger(__name__)
 
@@ -31,54 +33,12 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
-def with_normalization(o: ObjectSpec) -> ObjectSpec | str:
-    """The object with its normalized frame filled in (from the mesh when the geometry stage
-    did not record it), or an error message."""
-    if o.norm_center is not None:
-        return o
-    from dataclasses import replace
-
-    from ..geometry.normalize import load_normalized
-    try:
-        _, center, scale = load_normalized(o.path)  # MeshError names the file
-    except MeshError as e:
-        return str(e)
-    return replace(o, norm_center=tuple(float(c) for c in center), norm_scale=float(scale))
-
-
-def render_unit_results(spec: UnitSpec, workers: list[Any]) -> Iterator[ObjectResult]:
-    """render_results over the unit's objects, normalizing those that need it first."""
-    ready = []
-    for o in spec.objects:
-        n = with_normalization(o)
-        if isinstance(n, str):
-            yield o.uid, None, n
-        else:
-            ready.append(n)
-    yield from render_results(ready, workers, spec.config.seed, spec.root)
-
-
-def make_render_workers(spec_scene, cfg: BuildConfig, out: str, name: str,
-                        backgrounds: tuple[str, ...], options: dict | None = None) -> list[Any]:
-    """Persistent render workers for one scene: one per GPU, or one CPU worker."""
-    from ..render.devices import plan_devices
-    from ..render.worker import RenderWorker
-    logs = Path(out) / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    devices = plan_devices(cfg.device)
-    return [RenderWorker(spec_scene, cfg.camera, cfg.poses, device=dev,
-                         backgrounds=[Path(b) for b in backgrounds],
-                         log_path=logs / f"blender-{name}-{i}.log", **(options or {}))
-            for i, dev in enumerate(devices)]
-
-
 class LocalExecutor:
     """Process pool for geometry, persistent Blender workers for rendering, on this machine."""
 
-    def __init__(self, cfg: BuildConfig, render_options: dict | None = None, **_: Any):
+    def __init__(self, cfg: BuildConfig):
         self.cfg = cfg
         self.workers = cfg.workers or cpu_count()
-        self.render_options = render_options or {}
         self._pool: ProcessPoolExecutor | None = None
 
     def _geometry_pool(self) -> ProcessPoolExecutor:
@@ -100,7 +60,7 @@ class LocalExecutor:
                 self._reset_pool()
                 yield o.uid, None, Transient(f"{o.path}: the geometry worker process crashed")
 
-    def run(self, stage, units: list[UnitSpec], on_object: Callable[[str, bool], None],
+    def run(self, stage: Stage, units: list[UnitSpec], on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
         if stage.kind == "geometry":
             for spec in units:
@@ -114,8 +74,7 @@ class LocalExecutor:
                     res = run_unit(spec, self._isolated(spec), on_object)
                 on_unit(spec, res)
             return
-        workers = make_render_workers(stage.scene, self.cfg, units[0].out, stage.name,
-                                      stage.backgrounds, self.render_options)
+        workers = make_render_workers(stage, self.cfg, units[0].out, stage.name)
         try:
             for spec in units:
                 on_unit(spec, run_unit(spec, render_unit_results(spec, workers), on_object))
@@ -135,14 +94,17 @@ class LocalExecutor:
         self.close()
 
 
-def make_executor(name: str, cfg: BuildConfig, ray_address: str | None = None, **kw: Any):
-    """The executor called ``name`` ('local', 'ray' or 'slurm'); ``kw`` are its options."""
+def make_executor(name: str, cfg: BuildConfig, ray_address: str | None = None,
+                  **options: Any) -> LocalExecutor | RayExecutor | SlurmExecutor:
+    """The executor called ``name`` ('local', 'ray' or 'slurm'); ``options`` are its own
+    keyword arguments (an unknown one is an error, not ignored)."""
     if name == "local":
-        return LocalExecutor(cfg, **kw)
+        return LocalExecutor(cfg, **options)
     if name == "ray":
-        from .ray_executor import RayExecutor
-        return RayExecutor(cfg, ray_address=ray_address, **kw)
+        return RayExecutor(cfg, ray_address=ray_address, **options)
     if name == "slurm":
-        from .slurm_executor import SlurmExecutor
-        return SlurmExecutor(cfg, **kw)
+        return SlurmExecutor(cfg, **options)
     raise InputError(f"unknown executor '{name}' (expected local, ray or slurm)")
+
+
+__all__ = ["LocalExecutor", "make_executor", "cpu_count"]

@@ -18,13 +18,16 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 import time
 from typing import Any, Callable
 
-from ..config import BuildConfig
+from ..config import BuildConfig, replace
 from ..errors import InputError, ShapegenError
-from .units import UnitResult, UnitSpec, geometry_results, run_unit
+from .stage import Stage
+from .units import (UnitResult, UnitSpec, geometry_results, make_render_workers,
+                    render_unit_results, run_unit, with_cpu_threads)
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +99,6 @@ class _Heartbeat:
                 self.cause = self._diagnose()
                 found = time.monotonic()
             elif not self.acknowledged and time.monotonic() - found > self.GRACE_S:
-                import sys
                 sys.stdout.flush()
                 print(f"shapegen: failed: {self.cause}", file=sys.stderr, flush=True)
                 os._exit(1)
@@ -125,15 +127,10 @@ def geometry_unit_task(spec: UnitSpec) -> UnitResult:
 
 
 class RenderActorBody:
-    """Body of the Ray render actor: a persistent Blender worker for one scene."""
+    """Body of the Ray render actor: persistent Blender workers for one render stage."""
 
-    def __init__(self, scene, cfg: BuildConfig, out: str, name: str, backgrounds, index: int,
-                 device: str, options: dict | None = None):
-        from dataclasses import replace
-
-        from .executors import make_render_workers
-        self.workers = make_render_workers(scene, replace(cfg, device=device), out,
-                                           f"{name}-ray{index}", backgrounds, options)
+    def __init__(self, stage: Stage, cfg: BuildConfig, out: str, index: int):
+        self.workers = make_render_workers(stage, cfg, out, f"{stage.name}-ray{index}")
 
     def pid(self) -> int:
         return os.getpid()
@@ -144,7 +141,6 @@ class RenderActorBody:
         return ray.get_runtime_context().get_node_id()
 
     def run(self, spec: UnitSpec) -> UnitResult:
-        from .executors import render_unit_results
         return run_unit(spec, render_unit_results(spec, self.workers))
 
     def close(self) -> None:
@@ -157,12 +153,10 @@ class RayExecutor:
     machine) and otherwise starts a local one, which it shuts down again when closed."""
 
     def __init__(self, cfg: BuildConfig, ray_address: str | None = None,
-                 render_options: dict | None = None, num_cpus: int | None = None,
-                 render_cpus: int | None = None, stall_timeout_s: float | None = None,
-                 **_: Any):
+                 num_cpus: int | None = None, render_cpus: int | None = None,
+                 stall_timeout_s: float | None = None):
         self.ray = _import_ray()
         self.cfg = cfg
-        self.render_options = render_options or {}
         self.render_cpus = render_cpus
         self.stall_s = float(stall_timeout_s or os.environ.get("SHAPEGEN_RAY_STALL_S")
                              or STALL_S)
@@ -224,16 +218,14 @@ class RayExecutor:
         try:
             res = self.ray.get(ref)
         except Exception as e:  # noqa: BLE001 - RayTaskError, WorkerCrashedError, ...
-            msg = f"ray task for {spec.shard_path} failed: {type(e).__name__}: {e}"
-            res = UnitResult(shard_path=spec.shard_path, entry=None,
-                             failed={o.uid: msg.splitlines()[0] for o in spec.objects},
-                             keys={o.uid: o.key for o in spec.objects},
-                             transient=[o.uid for o in spec.objects])
+            res = UnitResult.lost(spec, f"ray task for {spec.shard_path} failed: "
+                                        f"{type(e).__name__}: {e}")
         for o in spec.objects:
             on_object(o.uid, o.uid in res.done)
         on_unit(spec, res)
 
-    def run(self, stage, units: list[UnitSpec], on_object: Callable[[str, bool], None],
+    def run(self, stage: Stage, units: list[UnitSpec],
+            on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
         ray = self.ray
         self._check()
@@ -267,26 +259,25 @@ class RayExecutor:
                         pass
                     ray.kill(a)
 
-    def _render_actors(self, stage, units: list[UnitSpec]) -> list:
+    def _render_actors(self, stage: Stage, units: list[UnitSpec]) -> list:
         """One actor per GPU on GPU clusters; on CPU clusters one per node (or per
         render_cpus cores), pinned to that node and using its cores."""
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
         ray = self.ray
 
-        def make(i: int, device: str, options: dict, **ray_opts):
+        def make(i: int, cfg: BuildConfig, **ray_opts):
             cls = ray.remote(max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES,
                              **ray_opts)(RenderActorBody)
-            return cls.remote(stage.scene, self.cfg, units[0].out, stage.name,
-                              stage.backgrounds, i, device, options)
+            return cls.remote(stage, cfg, units[0].out, i)
 
         if self.gpus:
-            return [make(i, "gpu", self.render_options, num_gpus=1)
-                    for i in range(min(self.gpus, len(units)))]
+            gpu_cfg = replace(self.cfg, device="gpu")
+            return [make(i, gpu_cfg, num_gpus=1) for i in range(min(self.gpus, len(units)))]
         actors = []
         for i, (node, cpus) in enumerate(self._cpu_actor_slots()[:len(units)]):
             strategy = NodeAffinitySchedulingStrategy(node_id=node, soft=False)
-            actors.append(make(i, "cpu", {**self.render_options, "threads": cpus},
-                               num_cpus=cpus, scheduling_strategy=strategy))
+            actors.append(make(i, with_cpu_threads(self.cfg, cpus), num_cpus=cpus,
+                               scheduling_strategy=strategy))
         refs = {a.node.remote(): a for a in actors}
         progress = [time.monotonic()]
         while refs:

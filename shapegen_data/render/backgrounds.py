@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..errors import InputError
 from .post import srgb_decode
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -23,6 +24,19 @@ def list_photos(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     return sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES
                   and p.is_file())
+
+
+def resolve_backgrounds(directory: str | Path | None) -> tuple[str, ...]:
+    """The photo files a photo scene draws from: every image under ``directory`` (sorted),
+    the bundled photos when None. The one place a background folder is resolved; InputError
+    names the folder when it is missing or holds none."""
+    d = Path(directory) if directory else bundled_backgrounds()
+    if not d.is_dir():
+        raise InputError(f"{d}: background folder not found")
+    files = tuple(str(p) for p in list_photos(d))
+    if not files:
+        raise InputError(f"{d}: no background photos (.jpg, .png, ...) found")
+    return files
 
 
 def photo_sizes(paths: list[Path]) -> list[tuple[int, int]]:
@@ -59,4 +73,4 @@ class PhotoCache:
         return srgb_decode(np.asarray(img, dtype=np.float32) / 255.0).astype(np.float32)
 
 
-__all__ = ["bundled_backgrounds", "list_photos", "photo_sizes", "PhotoCache", "IMAGE_SUFFIXES"]
+__all__ = ["bundled_backgrounds", "list_photos", "resolve_backgrounds", "photo_sizes", "PhotoCache", "IMAGE_SUFFIXES"]

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..config import CameraConfig, PoseConfig, SceneConfig
 from ..errors import MeshError, RenderError
-from .backgrounds import bundled_backgrounds, list_photos, photo_sizes
+from .backgrounds import photo_sizes, resolve_backgrounds
 from .job import RenderJob
 from .plan import plan_attrs, plan_object
 
@@ -57,8 +57,7 @@ class RenderWorker:
         self.photo_sizes: list[tuple[int, int]] = []
         if scene.background.mode == "photos":
             if backgrounds is None:
-                folder = scene.background.directory or bundled_backgrounds()
-                backgrounds = list_photos(folder)
+                backgrounds = resolve_backgrounds(scene.background.directory)
             self.photos = sorted(Path(p) for p in backgrounds)
             if not self.photos:
                 raise RenderError(f"scene {scene.name}: no background photos found")

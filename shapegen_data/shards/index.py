@@ -62,6 +62,34 @@ class DatasetState:
                     nums.append(int(Path(unit["path"]).stem.split("-")[1]))
         return max(nums, default=-1) + 1
 
+    # ----------------------------------------------------------------- plans
+    def plan(self, name: str) -> dict | None:
+        """The unit plan of stage ``name`` (geometry | render:<scene>) a run left: {key,
+        units: [{path, uids}]}, or None."""
+        return self.index["plans"].get(name)
+
+    def plans(self) -> list[tuple[str, dict]]:
+        """(stage name, plan) of every plan with units still to finish (a copy)."""
+        return [(n, {"key": p["key"], "units": [dict(u) for u in p["units"]]})
+                for n, p in sorted(self.index["plans"].items())]
+
+    def pending_units(self) -> int:
+        return sum(len(p["units"]) for p in self.index["plans"].values())
+
+    def set_plan(self, name: str, key: str, units: list[tuple[str, list[str]]]) -> None:
+        """Replace stage ``name``'s plan by ``units``, (shard path, uids) each."""
+        self.index["plans"][name] = {"key": key,
+                                     "units": [{"path": p, "uids": list(u)} for p, u in units]}
+
+    def finish_unit(self, name: str, shard_path: str) -> None:
+        """Strike a finished unit from stage ``name``'s plan (the plan goes when empty)."""
+        plan = self.index["plans"].get(name)
+        if plan:
+            plan["units"] = [u for u in plan["units"] if u["path"] != shard_path]
+            if not plan["units"]:
+                del self.index["plans"][name]
+
+    # ----------------------------------------------------------------- shards
     def add_shard(self, entry: dict) -> None:
         """List a finished shard (replacing any entry of the same path)."""
         self.index["shards"] = [s for s in self.index["shards"] if s["path"] != entry["path"]]

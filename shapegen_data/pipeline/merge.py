@@ -1,0 +1,110 @@
+"""Planning and merging: the driver's side of every executor.
+
+`plan_units` cuts a stage's pending objects into units of one shard each (reusing the plan a
+killed run left, so a resumed build has the same shards); `merge_unit` records a finished
+unit in the index; `merge_pending` merges the saved results of units that finished while no
+driver was there (SLURM array tasks). The index itself (plans, failures, shards) belongs to
+`shards.index.DatasetState`; this file only says what to record.
+"""
+
+from __future__ import annotations
+
+from ..config import BuildConfig
+from ..shards.index import DatasetState
+from ..shards.schema import shard_name
+from .stage import Stage
+from .units import ObjectSpec, UnitResult, UnitSpec, load_result, result_path
+
+#: Tries of an object whose failures are transient (crashes, hangs, lost workers) before the
+#: failure is remembered like an input failure (until `build --retry-failed`).
+MAX_ATTEMPTS = 3
+
+
+def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec], shard_size: int,
+               cfg: BuildConfig, root: str) -> list[UnitSpec]:
+    """Cut the pending objects into units of one shard each, reusing the plan a killed run
+    left (so a resumed build has the same shards as an uninterrupted one)."""
+    by_uid = {o.uid: o for o in pending}
+    plan = state.plan(stage.plan_name)
+    units: list[tuple[str, list[str]]] = []
+    if plan and plan.get("key") == stage.key:
+        planned = {u for unit in plan["units"] for u in unit["uids"]}
+        for unit in plan["units"]:
+            uids = [u for u in unit["uids"] if u in by_uid]
+            if uids:
+                units.append((unit["path"], uids))
+        rest = [o.uid for o in pending if o.uid not in planned]
+    else:
+        rest = [o.uid for o in pending]
+    if rest:
+        # Number new units after every listed shard and every unit of any plan (the old one
+        # included, whose unfinished units are reused above), so no path is given twice.
+        start = state.next_shard_number(stage.directory)
+        rest.sort()
+        for i in range(0, len(rest), shard_size):
+            units.append((f"{stage.directory}/{shard_name(start + i // shard_size)}",
+                          rest[i:i + shard_size]))
+    state.set_plan(stage.plan_name, stage.key, units)
+    state.save()
+    return [UnitSpec(stage=stage, out=str(state.out), shard_path=p,
+                     objects=tuple(by_uid[u] for u in uids), config=cfg, root=root)
+            for p, uids in units]
+
+
+def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
+    """Record a finished unit in the index (the same merge for every executor) and save."""
+    for uid, summary in res.done.items():
+        entry = state.objects[uid]
+        if stage.kind == "geometry":
+            entry["geometry"] = res.shard_path
+            entry["geometry_key"] = res.keys[uid]
+            entry["norm_center"] = summary["norm_center"]
+            entry["norm_scale"] = summary["norm_scale"]
+        else:
+            entry.setdefault("renders", {})[stage.name] = res.shard_path
+            entry.setdefault("render_keys", {})[stage.name] = res.keys[uid]
+        state.clear_failure(uid, stage.plan_name)
+    transient = set(res.transient)
+    for uid, error in res.failed.items():
+        # A failed recompute must not leave the old output standing in for the new.
+        entry = state.objects[uid]
+        if stage.kind == "geometry":
+            for k in ("geometry", "geometry_key", "norm_center", "norm_scale"):
+                entry.pop(k, None)
+        else:
+            entry.get("renders", {}).pop(stage.name, None)
+            entry.get("render_keys", {}).pop(stage.name, None)
+        # Input failures keep their key (skipped while the input is the same); failures of
+        # the machinery get none, so the next run tries again, until MAX_ATTEMPTS.
+        prev = state.failure(uid, stage.plan_name) or {}
+        cls = "transient" if uid in transient else "input"
+        attempts = int(prev.get("attempts", 0)) + 1 if prev.get("class") == cls else 1
+        remembered = cls == "input" or attempts >= MAX_ATTEMPTS
+        state.record_failure(uid, stage.plan_name, error,
+                             res.keys.get(uid, "") if remembered else "",
+                             cls=cls, attempts=attempts)
+    if res.entry is not None:
+        state.add_shard(res.entry)
+    state.finish_unit(stage.plan_name, res.shard_path)
+    state.save()
+
+
+def merge_pending(state: DatasetState) -> int:
+    """Merge the saved results of planned units whose tasks finished; -> units merged."""
+    merged = 0
+    for plan_name, plan in state.plans():
+        stage = Stage.from_plan_name(plan_name, plan["key"])
+        for unit in list(plan["units"]):
+            path = result_path(state.out, unit["path"])
+            if not path.is_file():
+                continue
+            res = load_result(path)
+            if res.entry is not None and not (state.out / res.shard_path).is_file():
+                continue
+            merge_unit(state, stage, res)
+            path.unlink(missing_ok=True)
+            merged += 1
+    return merged
+
+
+__all__ = ["MAX_ATTEMPTS", "plan_units", "merge_unit", "merge_pending"]
