@@ -300,9 +300,9 @@ def test_bad_mesh_raises_mesh_error_and_worker_goes_on(worker, tmp_path):
     build), not a render failure, and the same child renders the next object."""
     bad = tmp_path / "empty.obj"
     bad.write_text("# nothing\n")
-    pid = worker.info["pid"]
     with pytest.raises(MeshError, match="no faces"):
         worker.render(RenderJob("empty", str(bad), str(tmp_path), (0, 0, 0), 1.0, 0))
+    pid = worker.info["pid"]  # the child that met the bad mesh
     r = worker.render(job_for(TABLE, "after-bad")[0])
     assert worker.info["pid"] == pid and r["mask"].sum() > 100
 
