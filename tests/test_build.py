@@ -126,6 +126,22 @@ def test_verify_names_shard_and_object_for_inconsistent_arrays(tiny_dataset, tmp
     assert any(rel in p and uid in p and "back-projected" in p for p in problems), problems
 
 
+def test_verify_takes_the_depth_tolerance_from_the_objects_attrs(tiny_dataset, tmp_path):
+    """No default stands in for the offset and grid spacing: an object without them fails."""
+    bad = _copy(tiny_dataset, tmp_path / "bad3")
+    idx = json.loads((bad / "index.json").read_text())
+    uid = sorted(idx["objects"])[0]
+    rel = idx["objects"][uid]["geometry"]
+    with h5py.File(bad / rel, "r+") as f:
+        del f[f"objects/{uid}"].attrs["grid_spacing"]
+    for s in idx["shards"]:
+        if s["path"] == rel:
+            s["sha256"], s["bytes"] = file_sha256(bad / rel), (bad / rel).stat().st_size
+    (bad / "index.json").write_text(json.dumps(idx))
+    problems = verify_dataset(bad)
+    assert any(uid in p and "'grid_spacing' missing" in p for p in problems), problems
+
+
 def test_inspect_counts_and_preview(tiny_dataset, tmp_path):
     png = tmp_path / "sheet.png"
     r = CliRunner().invoke(main, ["inspect", str(tiny_dataset), "--json", "--preview", str(png)])

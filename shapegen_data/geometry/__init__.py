@@ -28,35 +28,12 @@ from .sampling import SDFNET_POINTS, sample_iou_points, sample_sdf
 from .simplify import simplify_to_budget
 from .surface import sample_surface
 from .validate import InvalidMesh, validate_closed_manifold
-from .watertight import WatertightError, effective_offset, grid_spacing, offset_surface
+from .watertight import (WatertightError, alpha_wrap, effective_offset, grid_spacing,
+                         merge_by_position, offset_surface)
 
 STAGE = "geometry"
 FIDELITY_SAMPLES = 20_000
 FIDELITY_DISTANCE = 0.01  # issue 3: >= 97 % of the watertight surface within this of the source
-
-
-def _merge_by_position(vertices: np.ndarray, faces: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices that share a position become one (OBJ splits them at UV and normal seams)."""
-    uniq, inverse = np.unique(np.asarray(vertices, dtype=np.float64), axis=0,
-                              return_inverse=True)
-    f = inverse.reshape(-1)[np.asarray(faces, dtype=np.int64)]
-    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
-    return uniq, f[keep]
-
-
-def _alpha_wrap(vertices, faces, offset: float, resolution: int):
-    """pymeshlab's alpha wrap (CGAL 3D Alpha Wrapping), alpha about two grid cells."""
-    import pymeshlab  # noqa: PLC0415
-
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, dtype=np.float64),
-                               np.asarray(faces, dtype=np.int32)))
-    alpha = 2 * grid_spacing(resolution)
-    ms.generate_alpha_wrap(alpha=pymeshlab.PureValue(alpha), offset=pymeshlab.PureValue(offset))
-    m = ms.current_mesh()
-    return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(),
-                                                                        dtype=np.int64)
 
 
 def _compact(vertices, faces):
@@ -96,22 +73,30 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     src_f = np.asarray(mesh.faces, dtype=np.int64)
     lap("load")
 
+    # The offset each method actually used is what attrs records (verify's tolerance and
+    # the report read it): udf thickens it on coarse grids, alpha wrap takes it as given,
+    # "none" keeps the source surface itself.
+    if cfg.watertight == "udf":
+        offset = effective_offset(cfg.offset, cfg.grid_resolution)
+    elif cfg.watertight == "alpha_wrap":
+        offset = float(cfg.offset)
+    elif cfg.watertight == "none":
+        offset = 0.0
+    else:
+        raise MeshError(f"{path}: unknown watertight method {cfg.watertight!r}")
     attrs: dict = {"norm_center": np.asarray(center, dtype=np.float64),
                    "norm_scale": float(scale), "source_sha256": sha,
                    "source_faces": int(len(src_f)), "watertight_method": cfg.watertight,
-                   "watertight_offset": effective_offset(cfg.offset, cfg.grid_resolution),
-                   "grid_resolution": int(cfg.grid_resolution)}
+                   "watertight_offset": offset, "grid_resolution": int(cfg.grid_resolution),
+                   "grid_spacing": grid_spacing(cfg.grid_resolution)}
     stats: dict = {}
     try:
         if cfg.watertight == "udf":
-            wv, wf = offset_surface(src_v, src_f, attrs["watertight_offset"],
-                                    cfg.grid_resolution, stats=stats)
+            wv, wf = offset_surface(src_v, src_f, offset, cfg.grid_resolution, stats=stats)
         elif cfg.watertight == "alpha_wrap":
-            wv, wf = _alpha_wrap(src_v, src_f, cfg.offset, cfg.grid_resolution)
-        elif cfg.watertight == "none":
-            wv, wf = _merge_by_position(src_v, src_f)
+            wv, wf = alpha_wrap(src_v, src_f, offset, cfg.grid_resolution)
         else:
-            raise MeshError(f"{path}: unknown watertight method {cfg.watertight!r}")
+            wv, wf = merge_by_position(src_v, src_f)
     except MemoryError as e:
         raise MeshError(f"{path}: out of memory making the mesh watertight") from e
     except (WatertightError, ValueError, RuntimeError) as e:  # incl. skimage, pymeshlab

@@ -23,8 +23,11 @@ import numpy as np
 import scipy.ndimage as ndi
 
 from .distance import MeshDistance
+from .sampling import CUBE_HALF
 
-GRID_HALF = 0.6  # half side of the grid cube (normalized units), as the original's 1.2 cube
+#: Half side of the grid cube (normalized units): the paper's cube of side 1.2, defined once
+#: in sampling.py (the original's 256^3 grid and its uniform samples share it).
+GRID_HALF = CUBE_HALF
 MIN_OFFSET_CELLS = 0.6  # offset >= 0.6 h: every sheet has grid nodes within the offset
 
 
@@ -179,5 +182,33 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
     return mv, mf
 
 
+def merge_by_position(vertices: np.ndarray, faces: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Watertight method "none": the source as it is, with vertices that share a position
+    made one (OBJ splits them at UV and normal seams) and collapsed faces dropped."""
+    uniq, inverse = np.unique(np.asarray(vertices, dtype=np.float64), axis=0,
+                              return_inverse=True)
+    f = inverse.reshape(-1)[np.asarray(faces, dtype=np.int64)]
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
+    return uniq, f[keep]
+
+
+def alpha_wrap(vertices: np.ndarray, faces: np.ndarray, offset: float, resolution: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Watertight method "alpha_wrap": pymeshlab's alpha wrap (CGAL 3D Alpha Wrapping) at
+    ``offset``, alpha about two grid cells -> (vertices (V, 3) f64, faces (F, 3) int64)."""
+    # pymeshlab costs 0.9 s to import and only this option uses it: imported when used.
+    import pymeshlab  # noqa: PLC0415
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(vertices, dtype=np.float64),
+                               np.asarray(faces, dtype=np.int32)))
+    alpha = 2 * grid_spacing(resolution)
+    ms.generate_alpha_wrap(alpha=pymeshlab.PureValue(alpha), offset=pymeshlab.PureValue(offset))
+    m = ms.current_mesh()
+    return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(),
+                                                                        dtype=np.int64)
+
+
 __all__ = ["GRID_HALF", "WatertightError", "grid_spacing", "effective_offset",
-           "surface_lattice", "offset_surface"]
+           "surface_lattice", "offset_surface", "merge_by_position", "alpha_wrap"]

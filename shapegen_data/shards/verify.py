@@ -164,9 +164,14 @@ def verify_dataset(out: str | Path, pixels: int = 2000, seed: int = 0) -> list[s
                 g = f[grp]
                 if is_geometry:
                     ps = _check_geometry(g, where)
+                    missing = [a for a in ("watertight_offset", "grid_spacing")
+                               if a not in g.attrs]
+                    if missing:  # the depth check's tolerance comes from the object itself
+                        ps.append(f"{where}: attribute '{missing[0]}' missing (written by "
+                                  f"the geometry stage; rebuild the object's geometry)")
                     if not ps:
-                        tol = DEPTH_TOLERANCE + float(g.attrs.get("watertight_offset", 0.003)) \
-                            + float(g.attrs.get("grid_spacing", 1.2 / 256))
+                        tol = DEPTH_TOLERANCE + float(g.attrs["watertight_offset"]) \
+                            + float(g.attrs["grid_spacing"])
                         meshes[uid] = (g["mesh_vertices"][()], g["mesh_faces"][()], tol)
                 else:
                     ps = _check_render(g, where, meshes.get(uid), pixels, rng)
