@@ -8,6 +8,7 @@ the input is returned when no budget below its own size holds.
 
 from __future__ import annotations
 
+import fast_simplification
 import numpy as np
 
 from .distance import MeshDistance
@@ -33,7 +34,6 @@ def simplify_to_budget(vertices: np.ndarray, faces: np.ndarray, budget: int, tol
     comes back unchanged when no smaller budget holds. info: simplified (bool), faces_before,
     simplify_max_error, simplify_mean_error (of the accepted result), and report (the
     manifold_report of the accepted result)."""
-    import fast_simplification  # noqa: PLC0415
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)

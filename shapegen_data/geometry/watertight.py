@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.ndimage as ndi
+from skimage.measure import marching_cubes
 
 from .distance import MeshDistance
 from .sampling import CUBE_HALF
@@ -97,7 +98,6 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
     yet validated. ``stats`` (optional dict) receives band and grid sizes. Raises
     WatertightError when no grid node lies within the offset.
     """
-    from skimage.measure import marching_cubes  # noqa: PLC0415 (import cost ~0.3 s)
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)

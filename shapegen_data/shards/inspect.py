@@ -9,6 +9,8 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from matplotlib import colormaps
+from PIL import Image, ImageDraw
 
 from ..errors import InputError
 from .reader import open_dataset
@@ -63,7 +65,6 @@ def object_detail(out: str | Path, uid: str) -> dict:
 
 
 def _depth_colors(depth: np.ndarray) -> np.ndarray:
-    from matplotlib import colormaps
     on = depth > 0
     img = np.ones(depth.shape + (3,))
     if on.any():
@@ -76,7 +77,6 @@ def _depth_colors(depth: np.ndarray) -> np.ndarray:
 def write_preview(out: str | Path, path: str | Path, objects: int = 4, views: int = 3,
                   scene: str | None = None) -> Path:
     """A PNG grid: one row per (object, view), columns RGB | depth | normals | mask."""
-    from PIL import Image, ImageDraw
     ds = open_dataset(out)
     scenes = [scene] if scene else ds.scenes
     rows = []

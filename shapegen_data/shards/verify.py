@@ -16,6 +16,7 @@ import numpy as np
 from ..camera import back_project
 from ..errors import ShardError
 from ..fileio import file_sha256
+from ..geometry.sdf import unsigned_distance
 from .reader import read_index
 from .schema import (GEOMETRY, GEOMETRY_ATTRS, RENDER_OTHER, RENDER_REQUIRED, RENDER_VIEWS,
                      SCHEMA, check_shape, object_group)
@@ -85,7 +86,6 @@ def _check_render(g: h5py.Group, where: str, mesh: tuple | None, pixels: int,
     if (np.abs(normal[~on]).max(initial=0) > 0) or (depth[~on].max(initial=0) > 0):
         problems.append(f"{where}: depth or normals nonzero off the object")
     if mesh is not None and pixels > 0 and on.any():
-        from ..geometry.sdf import unsigned_distance
         K, w2c = g["K"][()].astype(np.float64), g["world_to_camera"][()].astype(np.float64)
         pts = []
         per_view = max(1, pixels // max(1, len(depth)))

@@ -6,7 +6,7 @@ import re
 from pathlib import Path
 
 from ..errors import InputError
-from . import Record, safe_name
+from .record import Record, safe_name
 
 _CHUNK = re.compile(r"^abc_\d{4}_obj_v\d{2}$")
 _OBJ = re.compile(r"^(?P<id>\d+)_(?P<hash>[0-9a-f]+)_trimesh_(?P<part>\d+)\.obj$")

@@ -6,7 +6,7 @@ import hashlib
 from pathlib import Path
 
 from ..errors import InputError
-from . import Record, safe_name
+from .record import Record, safe_name
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 

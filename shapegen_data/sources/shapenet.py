@@ -8,7 +8,7 @@ import re
 from pathlib import Path
 
 from ..errors import InputError
-from . import Record, safe_name
+from .record import Record, safe_name
 
 log = logging.getLogger(__name__)
 _SYNSET = re.compile(r"^\d{8}$")
