@@ -20,6 +20,10 @@ RUN python3.11 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /src
 COPY . /src
-RUN pip install --no-cache-dir --upgrade pip && pip install --no-cache-dir ".[train,ray,slurm]"
+# The locked versions (requirements.lock) as constraints, all but torch: a GPU image wants the
+# CUDA build the index gives for this platform, not the lock's CPU build.
+RUN grep -vE '^(torch|pip)==' requirements.lock > /tmp/constraints.txt \
+    && pip install --no-cache-dir "$(grep -E '^pip==' requirements.lock)" \
+    && pip install --no-cache-dir -c /tmp/constraints.txt ".[train,ray,slurm]"
 ENTRYPOINT ["shapegen"]
 CMD ["--help"]
