@@ -345,6 +345,52 @@ def eval_(out, as_json, **opts):
     return eval_command(out, as_json=as_json, echo=click.echo, **opts)
 
 
+# --------------------------------------------------------------------------- report / export
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--out", "dest", required=True, type=click.Path(path_type=Path),
+              help="Folder for the site (index.html and the rest; opens from disk).")
+@click.option("--workers", type=int, default=0, help="Worker processes (0: one per core).")
+@click.option("--tile", type=int, default=96, show_default=True,
+              help="Pixels per image in the view sheets.")
+@click.option("--mesh-faces", type=int, default=10_000, show_default=True,
+              help="Faces per mesh in the 3D view (decimated for display only).")
+@click.option("--points", type=int, default=4000, show_default=True,
+              help="Surface points in the 3D view.")
+@click.option("--page-size", type=int, default=200, show_default=True,
+              help="Objects per listing page.")
+@click.option("--no-source", is_flag=True, help="Leave the source meshes out of the 3D view.")
+@_run
+def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source):
+    """Write a static HTML site of dataset OUT: overview, failures, shard listings and a page
+    per object (every view of each scene, a 3D view of the watertight and source meshes)."""
+    from .report import ReportOptions, write_report
+    _require_dataset(out)
+    opts = ReportOptions(tile=tile, mesh_faces=mesh_faces, points=points, page_size=page_size,
+                         source=not no_source)
+    return write_report(out, dest, workers=workers, options=opts, echo=click.echo)
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--layout", type=click.Choice(["sdfnet-original"]), required=True,
+              help="sdfnet-original: the files the original SDFNet code reads.")
+@click.option("--scene", required=True, help="Render set to export (e.g. lrbg).")
+@click.option("--out", "dest", required=True, type=click.Path(path_type=Path),
+              help="Folder to write.")
+@click.option("--subset", type=click.Choice(["train", "val", "test", "all"]), default="all",
+              show_default=True)
+@click.option("--workers", type=int, default=0, help="Worker processes (0: one per core).")
+@_run
+def export(out, layout, scene, dest, subset, workers):
+    """Write one render set and the geometry of OUT in another code's on-disk layout; objects
+    whose geometry or render failed are left out and listed in DIR/excluded.json."""
+    from .export import export_sdfnet_original
+    _require_dataset(out)
+    return export_sdfnet_original(out, dest, scene, subset=subset, workers=workers,
+                                  echo=click.echo)
+
+
 # --------------------------------------------------------------------------- demo
 @main.command()
 @click.option("--out", type=click.Path(path_type=Path), default=Path("demo_out"),

@@ -1,0 +1,492 @@
+"""`shapegen report OUT --out DIR`: a static site of a dataset that opens from disk.
+
+Layout of DIR:
+    index.html                     overview: counts per category and split, size, failures,
+                                   histograms of geometry attributes and render timings
+    failures-<n>.html              every failure (stage, class, cause), paginated
+    shards/<kind>-<stem>-<n>.html  the objects of one shard, paginated, with thumbnails
+    objects/<uid>.html             one object: geometry attributes, 3D view, each scene's
+                                   views (RGB, depth with its scale, normals, mask, angles,
+                                   lights)
+    objects/<uid>/                 thumb.jpg, <scene>.jpg (a sheet of every view), mesh.js
+    assets/                        three.js (MIT, LICENSE-three.txt), viewer.js, report.css
+
+Object pages are written by worker processes, each with its own reader (``open_dataset``);
+the overview and listings are written last from what the workers return.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import time
+from collections import Counter, defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..errors import InputError
+from ..shards import open_dataset
+from . import images, meshdata
+from .pages import card, esc, light_text, page, pager, table
+
+log = logging.getLogger(__name__)
+
+ASSETS = Path(__file__).resolve().parent / "assets"
+ASSET_FILES = ("three.report.min.js", "LICENSE-three.txt", "viewer.js", "report.css")
+#: Geometry attributes shown as histograms on the overview: (attr, title, log axis).
+GEOMETRY_HISTOGRAMS = (("fidelity_within_0_01", "watertight fidelity: share of samples "
+                        "within 0.01 of the source", False),
+                       ("fidelity_mean", "watertight fidelity: mean distance to the source",
+                        False),
+                       ("watertight_offset", "watertight offset", False),
+                       ("mesh_faces", "watertight mesh faces", True),
+                       ("source_faces", "source mesh faces", True))
+#: Render group arrays that are not per-view extras (everything else with V rows is shown).
+_KNOWN_RENDER = {"rgb", "depth", "normal", "mask", "albedo", "K", "world_to_camera",
+                 "azimuth", "elevation", "object_rotation"}
+
+
+@dataclass(frozen=True)
+class ReportOptions:
+    """tile: pixels per image in the view sheets; mesh_faces: faces shown per mesh (display
+    decimation); points: surface points shown; page_size: objects per listing page."""
+
+    tile: int = 96
+    mesh_faces: int = 10_000
+    points: int = 4000
+    page_size: int = 200
+    source: bool = True
+
+
+def safe_name(uid: str) -> str:
+    """A file name for ``uid`` (uids are HDF5-safe already; this keeps any odd one safe)."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", uid) or "_"
+
+
+# --------------------------------------------------------------------------- one object
+def _source_mesh(root: str | None, info: dict, attrs: dict) -> tuple[tuple | None, str]:
+    """The source mesh in the normalized frame -> ((vertices, faces) or None, note)."""
+    from ..geometry.normalize import load_mesh
+    rel = attrs.get("source_path") or info.get("source_path")
+    if not root or not rel:
+        return None, "source mesh: not recorded in the dataset"
+    path = Path(root) / rel
+    if not path.is_file():
+        return None, f"source mesh not found at {path}"
+    try:
+        m = load_mesh(path)
+    except Exception as e:  # noqa: BLE001 - the page says why; the report goes on
+        return None, f"source mesh unreadable: {e}"
+    c = np.asarray(attrs.get("norm_center", info.get("norm_center")), np.float64)
+    s = float(attrs.get("norm_scale", info.get("norm_scale")))
+    v = (np.asarray(m.vertices, np.float64) - c) / s
+    return (v.astype(np.float32), np.asarray(m.faces, np.int32)), ""
+
+
+def _per_view_extras(r: dict, v: int, n: int) -> dict:
+    """Per-view records beyond the images: the ``lights`` attribute (the plan's draws) and
+    any per-view array a newer writer adds (a light record, say); absent ones are skipped."""
+    out = {}
+    attrs = r.get("attrs", {})
+    for key in ("lights", "light"):
+        rec = attrs.get(key)
+        if isinstance(rec, list) and len(rec) == n:
+            out[key] = rec[v]
+    for k, a in r.items():
+        if k in _KNOWN_RENDER or k == "attrs" or not isinstance(a, np.ndarray):
+            continue
+        if a.ndim >= 1 and a.shape[0] == n and a.size <= n * 64:
+            out[k] = a[v].tolist()
+    return out
+
+
+def _scene_section(ds, uid: str, scene: str, obj_dir: Path, opts: ReportOptions,
+                   row: dict) -> str:
+    r = ds.renders(uid, scene)
+    n = int(r["rgb"].shape[0])
+    sheet = obj_dir / f"{safe_name(scene)}.jpg"
+    tile, ranges = images.view_sheet(r["rgb"], r["depth"], r["normal"], r["mask"], opts.tile,
+                                     sheet)
+    if "thumb" not in row:
+        images.thumbnail(r["rgb"][0], 112, obj_dir / "thumb.jpg")
+        row["thumb"] = "thumb.jpg"
+    attrs = r.get("attrs", {})
+    # Render seconds: the shard's attribute where a writer keeps it, else the index entry's.
+    timing = attrs.get("timing")
+    if not isinstance(timing, dict):
+        timing = ds.info(uid).get("render_timing", {}).get(scene, {})
+    row.setdefault("timing", {})[scene] = {k: float(v) for k, v in timing.items()
+                                           if isinstance(v, (int, float))}
+    row.setdefault("views", {})[scene] = n
+    src = f"{safe_name(row['file'])}/{sheet.name}"
+    rows = []
+    for v in range(n):
+        strip = (f'<div class="strip" style="width:{4 * tile}px;height:{tile}px">'
+                 f'<img src="{esc(src)}" alt="{esc(scene)} view {v}" '
+                 f'style="margin-top:-{v * tile}px"></div>')
+        lo, hi = ranges[v]
+        scale = (f'{lo:.3f} <span class="scale" title="near (yellow) to far (purple)"></span>'
+                 f' {hi:.3f}' if hi > 0 else '<span class="muted">no object pixels</span>')
+        extras = _per_view_extras(r, v, n)
+        lights = "".join(f"<pre class=light>{esc(k)}: {esc(light_text(x))}</pre>"
+                         for k, x in extras.items())
+        rows.append([v, ("raw", strip), f"{float(r['azimuth'][v]):.2f}",
+                     f"{float(r['elevation'][v]):.2f}", ("raw", scale),
+                     ("raw", lights or '<span class="muted">none recorded</span>')])
+    K = np.asarray(r["K"])
+    t = ", ".join(f"{k} {v:.2f} s" for k, v in row["timing"][scene].items())
+    head = (f'<h2 id="scene-{esc(scene)}">scene {esc(scene)}</h2><p>{n} views of '
+            f'{r["rgb"].shape[1]}×{r["rgb"].shape[2]} px; focal length {K[0, 0]:.1f} px; '
+            f'render time: {esc(t) or "not recorded"}. Columns: RGB | depth (planar z, '
+            f'colour over the view\'s own min to max) | normals (camera frame) | mask.</p>')
+    return head + table(["view", "RGB | depth | normals | mask", "azimuth °", "elevation °",
+                         "depth min … max", "light record"], rows, cls="views")
+
+
+def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | None = None
+                ) -> dict:
+    """Write objects/<uid>.html and its files; -> the row the overview and listings use."""
+    info = ds.info(uid)
+    fname = safe_name(uid)
+    obj_dir = dest / "objects" / fname
+    obj_dir.mkdir(parents=True, exist_ok=True)
+    row: dict = {"uid": uid, "file": fname, "category": info.get("category"),
+                 "category_name": info.get("category_name"), "split": info.get("split"),
+                 "shard": info.get("geometry") or next(iter(info.get("renders", {}).values()),
+                                                       None),
+                 "failed_stages": sorted(ds.index.get("failures", {}).get(uid, {})),
+                 "listing": listing}
+    parts, errors = [], []
+    geo_html = '<p class="muted">no geometry (see the failures below)</p>'
+    viewer = ""
+    if info.get("geometry"):
+        try:
+            g = ds.geometry(uid, ("mesh_vertices", "mesh_faces", "surface_points"))
+            attrs = g["attrs"]
+            row["attrs"] = {k: attrs[k] for k, *_ in GEOMETRY_HISTOGRAMS if k in attrs
+                            and isinstance(attrs[k], (int, float))}
+            wt = meshdata.mesh_entry(g["mesh_vertices"], g["mesh_faces"], opts.mesh_faces)
+            src, note = (_source_mesh(ds.index.get("root"), info, attrs) if opts.source
+                         else (None, "source mesh: left out (--no-source)"))
+            src_entry = meshdata.mesh_entry(*src, opts.mesh_faces) if src else None
+            sp = g["surface_points"]
+            rng = np.random.default_rng(0)
+            pts = sp[np.sort(rng.choice(len(sp), min(opts.points, len(sp)), replace=False))]
+            meshdata.write_mesh_script(obj_dir / "mesh.js", wt, src_entry, pts, note)
+            shown = [f"watertight {wt['faces']:,} of {wt['faces_total']:,} faces"]
+            if src_entry:
+                shown.append(f"source {src_entry['faces']:,} of {src_entry['faces_total']:,}")
+            shown.append(f"{len(pts):,} of {len(sp):,} surface points")
+            viewer = (
+                '<h2>3D view</h2><div class="toggles">'
+                '<label><input type="checkbox" data-part="watertight" checked> watertight</label>'
+                '<label><input type="checkbox" data-part="source" checked> source</label>'
+                '<label><input type="checkbox" data-part="points" checked> surface points'
+                '</label><label><input type="checkbox" data-layout="beside" checked> side by '
+                f'side</label></div><div id="viewer" class="viewer"></div>'
+                f'<p class="muted">{esc("; ".join(shown))}. {esc(note)} Drag to turn, '
+                'scroll to zoom. Normalized object frame (longest side 1, +y up).</p>'
+                f'<script src="{esc(fname)}/mesh.js"></script>'
+                '<script>shapegenViewer("viewer");</script>')
+            keys = sorted(k for k, v in attrs.items() if isinstance(v, (int, float, str))
+                          and k not in ("source_sha256",))
+            geo_html = table(["attribute", "value"],
+                             [[k, f"{attrs[k]:.6g}" if isinstance(attrs[k], float)
+                               else attrs[k]] for k in keys])
+        except Exception as e:  # noqa: BLE001 - one broken object must not stop the report
+            errors.append(f"geometry: {type(e).__name__}: {e}")
+    parts.append(f"<h2>geometry</h2>{geo_html}{viewer}")
+    for scene in sorted(info.get("renders", {})):
+        try:
+            parts.append(_scene_section(ds, uid, scene, obj_dir, opts, row))
+        except Exception as e:  # noqa: BLE001
+            errors.append(f"scene {scene}: {type(e).__name__}: {e}")
+    fails = ds.index.get("failures", {}).get(uid, {})
+    if fails:
+        parts.append("<h2>failures</h2>" + table(
+            ["stage", "cause"], [[st, f.get("error", "")] for st, f in sorted(fails.items())]))
+    if errors:
+        row["report_errors"] = errors
+        parts.append('<h2 class="err">could not be shown</h2>'
+                     + "".join(f"<p class=err>{esc(e)}</p>" for e in errors))
+    shard_link = (f'<a href="../{esc(row["listing"])}">{esc(str(row["shard"]))}</a>'
+                  if row.get("listing") else esc(str(row["shard"])))
+    head = (f"<h1>{esc(uid)}</h1><p>{esc(str(info.get('dataset', '')))} · category "
+            f"{esc(str(info.get('category', '')))} {esc(str(info.get('category_name') or ''))}"
+            f" · split {esc(str(info.get('split', '')))} · shard {shard_link} · source "
+            f"{esc(str(info.get('source_path', '')))}</p>")
+    (dest / "objects" / f"{fname}.html").write_text(
+        page(uid, head + "".join(parts), depth=1,
+             scripts=["../assets/three.report.min.js", "../assets/viewer.js"]))
+    return row
+
+
+# --------------------------------------------------------------------------- workers
+_WORKER: dict = {}
+
+
+def _init_worker(out: str, dest: str, opts: dict, listing: dict) -> None:
+    _WORKER.update(ds=open_dataset(out), dest=Path(dest), opts=ReportOptions(**opts),
+                   listing=listing)
+
+
+def _run_chunk(uids: list[str]) -> list[dict]:
+    ds, dest, opts = _WORKER["ds"], _WORKER["dest"], _WORKER["opts"]
+    rows = []
+    for uid in uids:
+        rows.append(_one(ds, uid, dest, opts, _WORKER["listing"]))
+    return rows
+
+
+def _one(ds, uid, dest, opts, listing) -> dict:
+    try:
+        return object_page(ds, uid, dest, opts, listing.get(uid))
+    except Exception as e:  # noqa: BLE001 - an unreadable shard: listed, the rest goes on
+        info = ds.objects.get(uid, {})
+        return {"uid": uid, "file": safe_name(uid), "category": info.get("category"),
+                "split": info.get("split"), "shard": info.get("geometry"),
+                "listing": listing.get(uid), "failed_stages": [],
+                "report_errors": [f"{type(e).__name__}: {e}"]}
+
+
+# --------------------------------------------------------------------------- whole site
+def _failures(out: Path, index: dict) -> list[dict]:
+    """Failure records: failures.jsonl (uid, stage, error, class, attempts) where readable,
+    else the index's."""
+    path = out / "failures.jsonl"
+    recs = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                recs.append(json.loads(line))
+            except ValueError:
+                continue
+    if not recs:
+        for uid, stages in index.get("failures", {}).items():
+            for st, f in stages.items():
+                recs.append({"uid": uid, "stage": st, "error": f.get("error", "")})
+    return sorted(recs, key=lambda r: (str(r.get("stage")), str(r.get("uid"))))
+
+
+def _listing_pages(ds, opts: ReportOptions) -> dict[str, list[list[str]]]:
+    """shard path -> pages of uids: every object under its geometry shard, or its first
+    render shard, or 'no shard' when every stage failed."""
+    by_shard: dict[str, list[str]] = defaultdict(list)
+    for uid in sorted(ds.objects):
+        o = ds.objects[uid]
+        shard = o.get("geometry") or next(iter(sorted(o.get("renders", {}).values())), None)
+        by_shard[shard or "no shard"].append(uid)
+    return {s: [u[i:i + opts.page_size] for i in range(0, len(u), opts.page_size)]
+            for s, u in sorted(by_shard.items())}
+
+
+def _listing_name(shard: str, n: int) -> str:
+    stem = safe_name(shard.replace("/", "-").removesuffix(".h5"))
+    return f"shards/{stem}-{n}.html"
+
+
+def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
+                 options: ReportOptions | None = None, progress: bool | None = None,
+                 echo: Callable[[str], None] = print) -> int:
+    """Write the report of dataset ``out`` into ``dest``; -> exit status (1 if some object
+    could not be shown, its page says why)."""
+    from tqdm import tqdm
+    out, dest = Path(out), Path(dest)
+    opts = options or ReportOptions()
+    if not (out / "index.json").is_file():
+        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    t0 = time.perf_counter()
+    ds = open_dataset(out)
+    dest.mkdir(parents=True, exist_ok=True)
+    (dest / "assets").mkdir(exist_ok=True)
+    (dest / "shards").mkdir(exist_ok=True)
+    (dest / "objects").mkdir(exist_ok=True)
+    for name in ASSET_FILES:
+        shutil.copyfile(ASSETS / name, dest / "assets" / name)
+
+    listings = _listing_pages(ds, opts)
+    listing_of = {u: _listing_name(s, k + 1) for s, pages_ in listings.items()
+                  for k, p in enumerate(pages_) for u in p}
+    uids = [u for u in sorted(ds.objects) if ds.objects[u].get("geometry")
+            or ds.objects[u].get("renders")]
+    n_workers = workers or min(os.cpu_count() or 1, 8)
+    chunk = max(1, min(16, math.ceil(len(uids) / max(n_workers * 4, 1))))
+    chunks = [uids[i:i + chunk] for i in range(0, len(uids), chunk)]
+    rows: list[dict] = []
+    bar = tqdm(total=len(uids), desc="report", unit="obj", dynamic_ncols=True,
+               disable=None if progress is None else not progress)
+    if n_workers <= 1 or len(chunks) <= 1:
+        for u in uids:
+            rows.append(_one(ds, u, dest, opts, listing_of))
+            bar.update(1)
+    else:
+        import multiprocessing as mp
+        ctx = mp.get_context("spawn")  # no inherited h5py handles or threads
+        with ctx.Pool(n_workers, initializer=_init_worker,
+                      initargs=(str(out), str(dest), asdict(opts), listing_of)) as pool:
+            for part in pool.imap_unordered(_run_chunk, chunks):
+                rows.extend(part)
+                bar.update(len(part))
+    bar.close()
+    ds.close()
+    by_uid = {r["uid"]: r for r in rows}
+    for uid in ds.objects:  # objects that failed every stage: a card, no page
+        if uid not in by_uid:
+            o = ds.objects[uid]
+            by_uid[uid] = {"uid": uid, "file": safe_name(uid), "category": o.get("category"),
+                           "split": o.get("split"), "shard": None,
+                           "failed_stages": sorted(ds.index.get("failures", {}).get(uid, {})),
+                           "listing": listing_of.get(uid), "no_page": True}
+    fails = _failures(out, ds.index)
+    _write_listings(dest, listings, by_uid)
+    _write_failures(dest, fails, by_uid, opts)
+    _write_overview(dest, out, ds, by_uid, listings, fails, time.perf_counter() - t0)
+    for uid in by_uid:
+        if by_uid[uid].get("no_page"):
+            _write_stub(dest, by_uid[uid], ds.index.get("failures", {}).get(uid, {}))
+    broken = [r for r in by_uid.values() if r.get("report_errors")]
+    for r in broken[:10]:
+        echo(f"report: {r['uid']}: {'; '.join(r['report_errors'])}")
+    echo(f"report: {len(uids)} object pages, {len(fails)} failures, "
+         f"{sum(len(p) for p in listings.values())} listing pages in "
+         f"{time.perf_counter() - t0:.1f} s -> {dest / 'index.html'}")
+    return 1 if broken else 0
+
+
+def _write_stub(dest: Path, row: dict, fails: dict) -> None:
+    body = (f"<h1>{esc(row['uid'])}</h1><p>category {esc(str(row.get('category')))} · split "
+            f"{esc(str(row.get('split')))}: nothing was built for this object.</p>"
+            + table(["stage", "cause"], [[s, f.get("error", "")] for s, f in
+                                         sorted(fails.items())]))
+    (dest / "objects" / f"{row['file']}.html").write_text(page(row["uid"], body, depth=1))
+
+
+def _write_listings(dest: Path, listings: dict, by_uid: dict) -> None:
+    for shard, pages_ in listings.items():
+        for k, uids in enumerate(pages_):
+            name = _listing_name(shard, k + 1)
+            prefix = Path(_listing_name(shard, 1)).name.removesuffix("1.html")
+            cards = "".join(card(by_uid[u], up="../") for u in uids if u in by_uid)
+            body = (f"<h1>shard {esc(shard)}</h1><p>{sum(len(p) for p in pages_)} objects"
+                    f"</p>{pager(prefix, k + 1, len(pages_))}<div class=cards>{cards}</div>"
+                    f"{pager(prefix, k + 1, len(pages_))}")
+            (dest / name).write_text(page(f"shard {shard}", body, depth=1))
+
+
+def _write_failures(dest: Path, fails: list[dict], by_uid: dict, opts: ReportOptions) -> None:
+    per = max(opts.page_size * 2, 1)
+    chunks = [fails[i:i + per] for i in range(0, len(fails), per)] or [[]]
+    for k, recs in enumerate(chunks):
+        rows = []
+        for f in recs:
+            uid = str(f.get("uid"))
+            link = (f'<a href="objects/{esc(safe_name(uid))}.html">{esc(uid)}</a>'
+                    if uid in by_uid else esc(uid))
+            rows.append([("raw", link), f.get("stage"), f.get("class", ""),
+                         f.get("attempts", ""), f.get("error", "")])
+        body = (f"<h1>failures</h1><p>{len(fails)} failure records (one per object and "
+                f"stage)</p>{pager('failures-', k + 1, len(chunks))}"
+                + (table(["object", "stage", "class", "attempts", "cause"], rows)
+                   if rows else "<p>none</p>")
+                + pager("failures-", k + 1, len(chunks)))
+        (dest / f"failures-{k + 1}.html").write_text(page("failures", body))
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if n < 1000 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000
+    return str(n)
+
+
+def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
+                    fails: list[dict], seconds: float) -> None:
+    idx = ds.index
+    objs = ds.objects
+    splits = sorted({o.get("split") or "none" for o in objs.values()})
+    per_cat: dict[str, Counter] = defaultdict(Counter)
+    names = {}
+    for o in objs.values():
+        per_cat[o.get("category", "?")][o.get("split") or "none"] += 1
+        names.setdefault(o.get("category", "?"), o.get("category_name") or "")
+    cat_rows = [[c, names.get(c, "")] + [per_cat[c].get(s, 0) for s in splits]
+                + [sum(per_cat[c].values())] for c in sorted(per_cat)]
+    cat_rows.append(["all", ""] + [sum(per_cat[c].get(s, 0) for c in per_cat) for s in splits]
+                    + [len(objs)])
+    size = Counter()
+    for s in idx.get("shards", []):
+        size[s["path"].rsplit("/", 1)[0]] += int(s.get("bytes", 0))
+    size_rows = [[k, sum(1 for s in idx.get("shards", []) if s["path"].startswith(k + "/")),
+                  _size(v)] for k, v in sorted(size.items())]
+    size_rows.append(["all", len(idx.get("shards", [])), _size(sum(size.values()))])
+    rendered = {sc: sum(1 for o in objs.values() if sc in o.get("renders", {}))
+                for sc in ds.scenes}
+
+    stage_counts = Counter((f.get("stage"), f.get("class", "")) for f in fails)
+    fail_rows = [[st, cl, n] for (st, cl), n in sorted(stage_counts.items(),
+                                                        key=lambda x: str(x))]
+    first = [[("raw", f'<a href="objects/{esc(safe_name(str(f.get("uid"))))}.html">'
+                      f'{esc(str(f.get("uid")))}</a>'), f.get("stage"), f.get("error", "")]
+             for f in fails[:15]]
+
+    rows = list(by_uid.values())
+    hists = []
+    for key, title, logx in GEOMETRY_HISTOGRAMS:
+        hists.append(images.histogram_svg([r.get("attrs", {}).get(key) for r in rows], title,
+                                          log=logx))
+    timing_rows = []
+    for sc in ds.scenes:
+        tot = [r.get("timing", {}).get(sc, {}).get("total_s") for r in rows]
+        per_view = [r["timing"][sc]["total_s"] / r["views"][sc] for r in rows
+                    if r.get("timing", {}).get(sc, {}).get("total_s") and r.get("views", {})
+                    .get(sc)]
+        hists.append(images.histogram_svg(tot, f"render time per object, {sc} (s)", log=True))
+        hists.append(images.histogram_svg(per_view, f"render time per view, {sc} (s)",
+                                          log=True))
+        keys = sorted({k for r in rows for k in r.get("timing", {}).get(sc, {})})
+        for k in keys:
+            vals = np.asarray([r["timing"][sc][k] for r in rows
+                               if k in r.get("timing", {}).get(sc, {})], np.float64)
+            if vals.size:
+                timing_rows.append([sc, k, vals.size, f"{vals.mean():.3f}",
+                                    f"{np.median(vals):.3f}", f"{np.percentile(vals, 95):.3f}",
+                                    f"{vals.sum() / 3600:.2f}"])
+    shard_rows = [[("raw", f'<a href="{_listing_name(s, 1)}">{esc(s)}</a>'),
+                   sum(len(p) for p in pages_), len(pages_)] for s, pages_ in listings.items()]
+    cfg = idx.get("config", {})
+    body = (
+        f"<h1>dataset {esc(str(out))}</h1>"
+        f"<p>{len(objs)} objects ({len(ds.uids)} with data), source "
+        f"{esc(str(idx.get('source', '')))}, root {esc(str(idx.get('root', '')))}, config "
+        f"{esc(str(idx.get('config_hash', '')))}; render sets: "
+        + esc(", ".join(f"{k} ({v} objects)" for k, v in rendered.items()) or "none")
+        + f". Report written in {seconds:.1f} s.</p>"
+        "<h2>objects per category and split</h2>"
+        + table(["category", "name"] + splits + ["all"], cat_rows,
+                num_cols=range(2, 3 + len(splits)))
+        + "<h2>dataset size</h2>" + table(["shards in", "shards", "bytes"], size_rows,
+                                          num_cols=(1, 2))
+        + f'<h2>failures</h2><p>{len(fails)} records; <a href="failures-1.html">all '
+          f'failures</a></p>'
+        + (table(["stage", "class", "count"], fail_rows, num_cols=(2,))
+           + table(["object", "stage", "cause"], first) if fails else "<p>none</p>")
+        + "<h2>geometry and render time</h2><div class=hists>" + "".join(hists) + "</div>"
+        + ("<h3>render timings (seconds per object)</h3>" + table(
+            ["scene", "step", "objects", "mean", "median", "p95", "total (h)"], timing_rows,
+            num_cols=range(2, 7)) if timing_rows else "")
+        + "<h2>shards</h2>" + table(["shard", "objects", "pages"], shard_rows,
+                                    num_cols=(1, 2))
+        + "<h2>build configuration</h2><pre>"
+        + esc(json.dumps(cfg, indent=1, sort_keys=True, default=str)[:20000]) + "</pre>")
+    (dest / "index.html").write_text(page(f"shapegen report: {out}", body))
+
+
+__all__ = ["write_report", "ReportOptions", "object_page", "safe_name"]
