@@ -1,0 +1,33 @@
+"""A small dataset with one failed object, shared by the report and export tests (built once
+per test run, like conftest.tiny_dataset; treat it as read-only)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from conftest import BROKEN, TINY_BUILD, TINY_MODELS, _shared_tmp, make_tree
+
+#: The object whose geometry fails (an OBJ without faces) in ``dataset_with_failure``.
+BROKEN_UID = "04379243_deadbeef"
+
+
+def dataset_with_failure(tmp_path_factory, worker_id) -> Path:
+    """TINY_MODELS[:2] (mug, table) built with basic and lrbg renders, plus one model whose
+    geometry fails; -> the dataset folder."""
+    from filelock import FileLock
+
+    from shapegen_data.pipeline import build_dataset
+
+    shared = _shared_tmp(tmp_path_factory, worker_id)
+    out = shared / "dataset_with_failure"
+    with FileLock(str(shared / "dataset_with_failure.lock")):
+        if not (out / ".complete").exists():
+            tree = make_tree(shared / "tree_with_failure", TINY_MODELS[:2])
+            bad = tree / "04379243" / "deadbeef" / "models"
+            bad.mkdir(parents=True, exist_ok=True)
+            shutil.copy(BROKEN / "obj_empty.obj", bad / "model_normalized.obj")
+            code = build_dataset(tree, out, echo=lambda s: None, **TINY_BUILD)
+            assert code == 1, "the broken model should have failed"
+            (out / ".complete").write_text("")
+    return out
