@@ -279,14 +279,14 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
         if subset != "all" and o.get("split") != subset:
             continue
         missing = [st for st, ok in (("geometry", o.get("geometry")),
-                                     (scene, o.get("renders", {}).get(scene))) if not ok]
+                                     (f"render:{scene}", o.get("renders", {}).get(scene)))
+                   if not ok]
         if missing:
             causes = {st: f.get("error", "") for st, f in fails.get(uid, {}).items()}
             excluded.append({"uid": uid, "category": o.get("category"),
                              "model_id": o.get("model_id", uid), "split": o.get("split"),
                              "missing": missing,
-                             "stage": next((s for s in ("geometry", scene) if s in causes),
-                                           missing[0]),
+                             "stage": missing[0],
                              "cause": "; ".join(f"{s}: {c}" for s, c in causes.items())
                                       or "not built"})
         else:

@@ -1,0 +1,140 @@
+"""`shapegen report`: the site's pages and files, and the site in a real headless Chromium
+(Debian's package; installed with apt-get when absent, the test skipped only where it cannot
+be): no console errors, thumbnails load, the 3D view draws the meshes."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from browser import Browser, ensure_chromium
+from report_data import BROKEN_UID, dataset_with_failure
+from shapegen_data.cli import main
+from shapegen_data.report import images, meshdata
+from shapegen_data.shards import open_dataset
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, worker_id):
+    return dataset_with_failure(tmp_path_factory, worker_id)
+
+
+@pytest.fixture(scope="module")
+def site(dataset, tmp_path_factory):
+    dest = tmp_path_factory.mktemp("report")
+    r = CliRunner().invoke(main, ["report", str(dataset), "--out", str(dest), "--workers", "1",
+                                  "--page-size", "1", "--mesh-faces", "1000000"])
+    assert r.exit_code == 0, r.output
+    return dest
+
+
+def _pixels(path: Path) -> np.ndarray:
+    from PIL import Image
+    return np.asarray(Image.open(path).convert("L"), np.float64)
+
+
+@pytest.mark.slow
+def test_report_pages_and_files(dataset, site):
+    ds = open_dataset(dataset)
+    built = ds.uids
+    assert len(built) == 2 and BROKEN_UID not in built
+    overview = (site / "index.html").read_text()
+    for cat in ("03797390", "04379243", "renders/lrbg", "watertight fidelity", "mesh faces"):
+        assert cat in overview
+    n_fail = len((dataset / "failures.jsonl").read_text().splitlines())
+    assert n_fail >= 1 and f"{n_fail} records" in overview and BROKEN_UID in overview
+    fails = (site / "failures-1.html").read_text()
+    assert BROKEN_UID in fails and "<td>geometry</td>" in fails and "model_normalized.obj" in fails
+    # Listings: one page per object at --page-size 1, per shard, with pagers.
+    listings = sorted(p.name for p in (site / "shards").glob("*.html"))
+    shards = {ds.info(u)["geometry"] for u in built}
+    expected = sum(sum(1 for u in built if ds.info(u)["geometry"] == s) for s in shards) + 1
+    assert len(listings) == expected, listings  # + the failed object's page ("no shard")
+    for uid in built:
+        page = (site / "objects" / f"{uid}.html").read_text()
+        for scene in ("basic", "lrbg"):
+            assert f"scene {scene}" in page and (site / "objects" / uid / f"{scene}.jpg").is_file()
+        assert (site / "objects" / uid / "thumb.jpg").is_file()
+        n = ds.num_views(uid, "lrbg")
+        az = ds.renders(uid, "lrbg")["azimuth"]
+        assert all(f"{float(a):.2f}" in page for a in az) and page.count("lrbg view") == n
+        # The 3D view's data decode to the stored watertight mesh (not decimated here).
+        data = meshdata.read_mesh_script(site / "objects" / uid / "mesh.js")
+        g = ds.geometry(uid)
+        wt = meshdata.dequantize(data["watertight"]["positions"])
+        assert wt.shape == g["mesh_vertices"].shape
+        assert np.abs(wt - g["mesh_vertices"]).max() < 2e-5
+        assert data["watertight"]["faces"] == len(g["mesh_faces"])
+        assert data["source"] is not None and data["source"]["faces_total"] == \
+            g["attrs"]["source_faces"]
+        pts = meshdata.dequantize(data["points"])
+        assert len(pts) == min(4000, len(g["surface_points"]))
+    assert (site / "objects" / f"{BROKEN_UID}.html").is_file()  # a stub naming the cause
+    for asset in ("three.report.min.js", "LICENSE-three.txt", "viewer.js", "report.css"):
+        assert (site / "assets" / asset).stat().st_size > 0
+    assert "MIT" in (site / "assets" / "LICENSE-three.txt").read_text()
+
+
+@pytest.mark.slow
+def test_report_in_headless_chromium(dataset, site, tmp_path):
+    exe = ensure_chromium()
+    if exe is None:
+        pytest.skip(f"headless Chromium cannot be installed here: {ensure_chromium.reason}")
+    shots = Path(os.environ.get("SHAPEGEN_SCREENSHOTS", tmp_path))
+    shots.mkdir(parents=True, exist_ok=True)
+    uid = open_dataset(dataset).uids[0]
+    with Browser(exe) as b:
+        overview = b.open((site / "index.html").as_uri())
+        overview.settle(0.5)
+        overview.screenshot(shots / "report-overview.png", full=True)
+        assert overview.errors == [], overview.errors
+        assert overview.eval("document.querySelectorAll('svg rect').length") > 0  # histograms
+
+        listing = sorted((site / "shards").glob("geometry-*-1.html"))[0]
+        tab = b.open(listing.as_uri())
+        tab.settle(0.5)
+        imgs = tab.eval("Array.from(document.images).map(i => [i.src, i.complete, i.naturalWidth])")
+        assert imgs and all(ok and w > 0 for _, ok, w in imgs), imgs
+        assert tab.errors == [], tab.errors
+
+        fails = b.open((site / "failures-1.html").as_uri())
+        assert BROKEN_UID in fails.eval("document.body.innerText")
+        assert fails.errors == [], fails.errors
+
+        obj = b.open((site / "objects" / f"{uid}.html").as_uri())
+        obj.wait_for("document.getElementById('viewer').dataset.ready === '1'", 60)
+        obj.settle(1.0)
+        imgs = obj.eval("Array.from(document.images).map(i => [i.src, i.complete, i.naturalWidth])")
+        assert len(imgs) >= 4 and all(ok and w > 0 for _, ok, w in imgs), imgs
+        assert obj.eval("document.querySelectorAll('#viewer canvas').length") == 1
+        obj.screenshot(shots / "report-object.png", full=True)
+        drawn = _pixels(obj.screenshot(shots / "report-3d-view.png", "#viewer"))
+        # Turn every part off: the same canvas is then the bare background.
+        obj.eval("document.querySelectorAll('input[data-part]').forEach(b => b.click())")
+        obj.settle(0.3)
+        empty = _pixels(obj.screenshot(tmp_path / "empty.png", "#viewer"))
+        assert obj.errors == [], obj.errors
+    assert drawn.var() > 100, drawn.var()     # meshes and points drawn
+    assert empty.var() < 5, empty.var()       # ... and nothing else makes the variance
+    assert (drawn != empty).mean() > 0.02
+
+
+def test_histogram_svg_counts_every_value():
+    svg = images.histogram_svg([1, 2, 2, 3, 3, 3, None, float("nan")], "x", bins=3)
+    counts = [int(c) for c in re.findall(r": (\d+)</title>", svg)]
+    assert sorted(counts) == [1, 2, 3] and "n 6" in svg
+    assert "no values" in images.histogram_svg([], "empty")
+
+
+def test_mesh_quantization_round_trip():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-0.5, 0.5, size=(1000, 3)).astype(np.float32)
+    q = meshdata.quantize(p)
+    back = meshdata.dequantize(json.loads(json.dumps(q)))
+    assert np.abs(back - p).max() <= (p.max(0) - p.min(0)).max() / 65535
