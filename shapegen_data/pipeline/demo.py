@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from ..report import write_report
 from ..shards.inspect import write_preview
 from ..shards.verify import verify_dataset
 from ..sources import discover
@@ -50,6 +51,8 @@ def run_demo(out: Path, echo: Callable[[str], None] = print) -> int:
         png = write_preview(ds, out / f"preview-{source}.png", objects=3, views=3)
         echo(f"dataset: {ds}  (index {ds / 'index.json'})")
         echo(f"preview: {png}")
+        site = out / ("report" if source == "shapenet" else f"report-{source}")
+        status = max(status, write_report(ds, site, echo=echo))
     echo(f"demo finished in {time.perf_counter() - t0:.0f} s; read the data with "
          f"shapegen_data.shards.open_dataset('{out / 'shapenet'}')")
     return status
