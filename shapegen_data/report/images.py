@@ -4,7 +4,6 @@ and histograms as inline SVG (numpy and Pillow only)."""
 from __future__ import annotations
 
 import html
-import math
 from pathlib import Path
 
 import numpy as np
@@ -44,11 +43,6 @@ def mask_colors(mask: np.ndarray) -> np.ndarray:
     return np.repeat(np.where(mask, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
 
 
-def reduce_factor(size: int, tile: int) -> int:
-    """Integer box-filter factor that brings ``size`` pixels to at most ``tile``."""
-    return max(1, math.ceil(size / max(tile, 1)))
-
-
 def view_sheet(rgb: np.ndarray, depth: np.ndarray, normal: np.ndarray, mask: np.ndarray,
                tile: int, path: Path) -> tuple[int, list[tuple[float, float]]]:
     """Write one JPEG with a row per view: RGB | depth | normals | mask, each at most ``tile``
@@ -62,32 +56,25 @@ def view_sheet(rgb: np.ndarray, depth: np.ndarray, normal: np.ndarray, mask: np.
         rows.append(np.concatenate([rgb[v], d, normal_colors(normal[v], mask[v]),
                                     mask_colors(mask[v])], axis=1))
     sheet = Image.fromarray(np.concatenate(rows, axis=0))
-    k = reduce_factor(rgb.shape[1], tile)
-    if k > 1:
-        sheet = sheet.reduce(k)
+    side = rgb.shape[1]
+    if side > tile:  # box filter: each output pixel the mean of the pixels it covers
+        sheet = sheet.resize((4 * tile, tile * rgb.shape[0]), Image.BOX)
+        side = tile
     sheet.save(path, quality=JPEG_QUALITY)
-    return sheet.height // rgb.shape[0], ranges
+    return side, ranges
 
 
 def thumbnail(rgb: np.ndarray, tile: int, path: Path) -> None:
     """One (H, W, 3) uint8 view as a JPEG at most ``tile`` pixels square."""
     from PIL import Image
     im = Image.fromarray(rgb)
-    k = reduce_factor(rgb.shape[0], tile)
-    if k > 1:
-        im = im.reduce(k)
+    if rgb.shape[0] > tile:
+        im = im.resize((tile, round(tile * rgb.shape[1] / rgb.shape[0])), Image.BOX)
     im.save(path, quality=JPEG_QUALITY)
 
 
 def _fmt(x: float) -> str:
-    if x == 0:
-        return "0"
-    a = abs(x)
-    if a >= 1000:
-        return f"{x:.0f}"
-    if a >= 1:
-        return f"{x:.3g}"
-    return f"{x:.3g}"
+    return f"{x:.0f}" if abs(x) >= 1000 else f"{x:.4g}"
 
 
 def histogram_svg(values, title: str, *, bins: int = 30, log: bool = False,
@@ -103,8 +90,9 @@ def histogram_svg(values, title: str, *, bins: int = 30, log: bool = False,
         return f'<div class="hist"><div class="cap">{cap}: no values</div></div>'
     data = np.log10(v) if log else v
     lo, hi = float(data.min()), float(data.max())
-    if hi <= lo:
-        lo, hi = lo - 0.5, hi + 0.5
+    if hi <= lo:  # one value: a narrow range around it
+        pad = max(abs(lo) * 0.01, 1e-9)
+        lo, hi = lo - pad, hi + pad
     counts, edges = np.histogram(data, bins=bins, range=(lo, hi))
     top = max(int(counts.max()), 1)
     bw = width / bins

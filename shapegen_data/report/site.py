@@ -150,6 +150,12 @@ def _scene_section(ds, uid: str, scene: str, obj_dir: Path, opts: ReportOptions,
                          "depth min … max", "light record"], rows, cls="views")
 
 
+def _num(v) -> str:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return str(v)
+    return f"{v:,}" if isinstance(v, int) else f"{v:.6g}"
+
+
 def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | None = None
                 ) -> dict:
     """Write objects/<uid>.html and its files; -> the row the overview and listings use."""
@@ -197,9 +203,14 @@ def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | No
                 '<script>shapegenViewer("viewer");</script>')
             keys = sorted(k for k, v in attrs.items() if isinstance(v, (int, float, str))
                           and k not in ("source_sha256",))
-            geo_html = table(["attribute", "value"],
-                             [[k, f"{attrs[k]:.6g}" if isinstance(attrs[k], float)
-                               else attrs[k]] for k in keys])
+            key_attrs = [(k, attrs[k]) for k in ("fidelity_within_0_01", "fidelity_mean",
+                                                 "watertight_offset", "mesh_faces",
+                                                 "source_faces", "mesh_genus") if k in attrs]
+            geo_html = ("<p>" + " · ".join(f"{esc(k)} <b>{esc(_num(v))}</b>"
+                                          for k, v in key_attrs) + "</p>"
+                        + f"<details><summary>all {len(keys)} geometry attributes</summary>"
+                        + table(["attribute", "value"], [[k, _num(attrs[k])] for k in keys])
+                        + "</details>")
         except Exception as e:  # noqa: BLE001 - one broken object must not stop the report
             errors.append(f"geometry: {type(e).__name__}: {e}")
     parts.append(f"<h2>geometry</h2>{geo_html}{viewer}")
@@ -448,9 +459,11 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
         per_view = [r["timing"][sc]["total_s"] / r["views"][sc] for r in rows
                     if r.get("timing", {}).get(sc, {}).get("total_s") and r.get("views", {})
                     .get(sc)]
-        hists.append(images.histogram_svg(tot, f"render time per object, {sc} (s)", log=True))
-        hists.append(images.histogram_svg(per_view, f"render time per view, {sc} (s)",
-                                          log=True))
+        if any(t is not None for t in tot):
+            hists.append(images.histogram_svg(tot, f"render time per object, {sc} (s)",
+                                              log=True))
+            hists.append(images.histogram_svg(per_view, f"render time per view, {sc} (s)",
+                                              log=True))
         keys = sorted({k for r in rows for k in r.get("timing", {}).get(sc, {})})
         for k in keys:
             vals = np.asarray([r["timing"][sc][k] for r in rows
@@ -481,7 +494,10 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
         + "<h2>geometry and render time</h2><div class=hists>" + "".join(hists) + "</div>"
         + ("<h3>render timings (seconds per object)</h3>" + table(
             ["scene", "step", "objects", "mean", "median", "p95", "total (h)"], timing_rows,
-            num_cols=range(2, 7)) if timing_rows else "")
+            num_cols=range(2, 7)) if timing_rows else
+           "<p class=muted>render timings: not recorded in this dataset (neither a render "
+           "group's <code>timing</code> attribute nor an index entry's "
+           "<code>render_timing</code>)</p>")
         + "<h2>shards</h2>" + table(["shard", "objects", "pages"], shard_rows,
                                     num_cols=(1, 2))
         + "<h2>build configuration</h2><pre>"
