@@ -7,7 +7,7 @@ from conftest import SHAPENET
 from shapegen_data.cli import main
 
 COMMANDS = ["build", "render", "verify", "inspect", "split", "metrics", "floor", "train",
-            "eval", "demo"]
+            "eval", "report", "export", "demo"]
 
 
 def test_help_lists_every_command():

@@ -138,3 +138,22 @@ def test_mesh_quantization_round_trip():
     q = meshdata.quantize(p)
     back = meshdata.dequantize(json.loads(json.dumps(q)))
     assert np.abs(back - p).max() <= (p.max(0) - p.min(0)).max() / 65535
+
+
+def test_report_of_a_folder_that_is_no_dataset_exits_2(tmp_path):
+    r = CliRunner().invoke(main, ["report", str(tmp_path), "--out", str(tmp_path / "site")])
+    assert r.exit_code == 2 and "not a shapegen dataset" in r.output
+
+
+def test_report_of_a_synthetic_dataset_without_sources(tmp_path):
+    """No source tree (root unknown): the pages say so and the 3D view shows the rest."""
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    ds = SyntheticDataset(3, views=2, resolution=16).write(tmp_path / "ds")
+    r = CliRunner().invoke(main, ["report", str(ds), "--out", str(tmp_path / "site"),
+                                  "--workers", "2"])
+    assert r.exit_code == 0, r.output
+    data = meshdata.read_mesh_script(tmp_path / "site" / "objects" / "box000" / "mesh.js")
+    assert data["source"] is None and "not recorded" in data["note"]
+    assert data["watertight"]["faces"] == 12
+    page = (tmp_path / "site" / "objects" / "box000.html").read_text()
+    assert "scene basic" in page and "not recorded" in page
