@@ -14,26 +14,37 @@ _VIRIDIS = np.array([[253, 231, 37], [144, 215, 67], [53, 183, 121], [33, 145, 1
 JPEG_QUALITY = 85
 
 
-def depth_colors(depth: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """(H, W) planar depth -> (H, W, 3) uint8 viridis, near yellow to far purple, over the
-    view's own [min, max] on ``mask``; white off the object. Returns (image, min, max)."""
+def _lut() -> np.ndarray:
+    x = np.linspace(0, len(_VIRIDIS) - 1, 256)
+    i = np.clip(np.floor(x).astype(int), 0, len(_VIRIDIS) - 2)
+    f = (x - i)[:, None]
+    return np.round(_VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f).astype(np.uint8)
+
+
+_LUT = _lut()
+
+
+def depth_colors(depth: np.ndarray, mask: np.ndarray, lo: float | None = None,
+                 hi: float | None = None) -> tuple[np.ndarray, float, float]:
+    """(H, W) planar depth -> (H, W, 3) uint8 viridis, near yellow to far purple, over
+    [lo, hi] (default: the view's own min and max on ``mask``); white off the object.
+    Returns (image, lo, hi)."""
     img = np.full(depth.shape + (3,), 255, np.uint8)
     if not mask.any():
         return img, 0.0, 0.0
-    d = depth[mask].astype(np.float64)
-    lo, hi = float(d.min()), float(d.max())
-    t = (d - lo) / max(hi - lo, 1e-12) * (len(_VIRIDIS) - 1)
-    i = np.clip(np.floor(t).astype(int), 0, len(_VIRIDIS) - 2)
-    f = (t - i)[:, None]
-    img[mask] = np.round(_VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f).astype(np.uint8)
+    d = depth[mask].astype(np.float32)
+    lo = float(d.min()) if lo is None else lo
+    hi = float(d.max()) if hi is None else hi
+    t = np.clip(np.round((d - lo) * (255.0 / max(hi - lo, 1e-12))), 0, 255).astype(np.uint8)
+    img[mask] = _LUT[t]
     return img, lo, hi
 
 
 def normal_colors(normal: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(H, W, 3) camera-frame (OpenCV) unit normals -> (H, W, 3) uint8 in the usual normal-map
     colours (x right -> red, y up -> green, toward the camera -> blue); white off the object."""
-    n = normal.astype(np.float32) * np.array([1.0, -1.0, -1.0], np.float32)
-    img = np.round((np.clip(n, -1, 1) + 1) * 127.5).astype(np.uint8)
+    n = normal.astype(np.float32) * np.array([127.5, -127.5, -127.5], np.float32) + 127.5
+    img = np.clip(n + 0.5, 0, 255).astype(np.uint8)
     img[~mask] = 255
     return img
 
@@ -49,19 +60,27 @@ def view_sheet(rgb: np.ndarray, depth: np.ndarray, normal: np.ndarray, mask: np.
     pixels square. rgb (V,H,W,3) uint8, depth (V,H,W), normal (V,H,W,3), mask (V,H,W) bool.
     Returns (tile side in pixels as written, [(depth min, depth max)] per view)."""
     from PIL import Image
+    side = rgb.shape[1]
+    # Depth, normals and mask are sampled at the pixel nearest each tile pixel (never blended
+    # with the background), the RGB box-filtered; colour maps then run at tile size.
+    pick = np.floor((np.arange(tile) + 0.5) * side / tile).astype(int) if side > tile \
+        else np.arange(side)
     rows, ranges = [], []
     for v in range(rgb.shape[0]):
-        d, lo, hi = depth_colors(depth[v], mask[v])
+        m = mask[v][np.ix_(pick, pick)]
+        lo = hi = None
+        if mask[v].any():  # the scale is the whole view's, not the samples'
+            on = depth[v][mask[v]]
+            lo, hi = float(on.min()), float(on.max())
+        d, lo, hi = depth_colors(depth[v][np.ix_(pick, pick)], m, lo, hi)
         ranges.append((lo, hi))
-        rows.append(np.concatenate([rgb[v], d, normal_colors(normal[v], mask[v]),
-                                    mask_colors(mask[v])], axis=1))
-    sheet = Image.fromarray(np.concatenate(rows, axis=0))
-    side = rgb.shape[1]
-    if side > tile:  # box filter: each output pixel the mean of the pixels it covers
-        sheet = sheet.resize((4 * tile, tile * rgb.shape[0]), Image.BOX)
-        side = tile
-    sheet.save(path, quality=JPEG_QUALITY)
-    return side, ranges
+        im = rgb[v]
+        if side > tile:
+            im = np.asarray(Image.fromarray(im).resize((tile, tile), Image.BOX))
+        rows.append(np.concatenate([im, d, normal_colors(normal[v][np.ix_(pick, pick)], m),
+                                    mask_colors(m)], axis=1))
+    Image.fromarray(np.concatenate(rows, axis=0)).save(path, quality=JPEG_QUALITY)
+    return len(pick), ranges
 
 
 def thumbnail(rgb: np.ndarray, tile: int, path: Path) -> None:
