@@ -31,3 +31,28 @@ def dataset_with_failure(tmp_path_factory, worker_id) -> Path:
             assert code == 1, "the broken model should have failed"
             (out / ".complete").write_text("")
     return out
+
+
+def demo_dataset(tmp_path_factory, worker_id) -> Path:
+    """The ShapeNet-layout dataset `shapegen demo` builds (the bundled samples, the demo's
+    sizes and photos, split shapenet-13-42); -> the dataset folder."""
+    from filelock import FileLock
+
+    from shapegen_data.pipeline import build_dataset
+    from shapegen_data.pipeline.demo import DEMO_BUILD, SAMPLES
+    from shapegen_data.sources import discover
+    from shapegen_data.splits import make_split, write_split
+
+    shared = _shared_tmp(tmp_path_factory, worker_id)
+    out = shared / "demo_shapenet"
+    with FileLock(str(shared / "demo_shapenet.lock")):
+        if not (out / ".complete").exists():
+            root = SAMPLES / "shapenet" / "ShapeNetCore.v2"
+            split_file = shared / "demo_split.json"
+            write_split(make_split(discover(root, "shapenet"), "shapenet-13-42"), split_file)
+            code = build_dataset(root, out, source="shapenet", split=str(split_file),
+                                 echo=lambda s: None, backgrounds=SAMPLES / "backgrounds",
+                                 **DEMO_BUILD)
+            assert code == 0, (out / "failures.jsonl").read_text()
+            (out / ".complete").write_text("")
+    return out

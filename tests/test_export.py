@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image
 
-from report_data import BROKEN_UID, dataset_with_failure
+from report_data import BROKEN_UID, dataset_with_failure, demo_dataset
 from shapegen_data.camera import sample_views
 from shapegen_data.cli import main
 from shapegen_data.config import CameraConfig, PoseConfig
@@ -102,29 +102,31 @@ def dataset(tmp_path_factory, worker_id):
     return dataset_with_failure(tmp_path_factory, worker_id)
 
 
-@pytest.mark.slow
-def test_export_reads_back_through_the_original_loader(dataset, tmp_path):
-    dest = tmp_path / "export"
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory, worker_id):
+    return demo_dataset(tmp_path_factory, worker_id)
+
+
+def _export(dataset, dest):
     r = CliRunner().invoke(main, ["export", str(dataset), "--layout", "sdfnet-original",
                                   "--scene", "lrbg", "--out", str(dest), "--workers", "1"])
     assert r.exit_code == 0, r.output
-    assert BROKEN_UID in r.output and "left out" in r.output
+    return r.output
 
-    excluded = json.loads((dest / "excluded.json").read_text())["excluded"]
-    assert [(x["uid"], x["stage"]) for x in excluded] == [(BROKEN_UID, "geometry")]
-    assert "no faces" in excluded[0]["cause"] or "model_normalized.obj" in excluded[0]["cause"]
-    assert not (dest / "renders" / "04379243" / "deadbeef").exists()
 
+def check_export(dataset, dest) -> int:
+    """Every exported object read back through the original loader's logic equals ours;
+    -> the number of objects checked."""
     ds = open_dataset(dataset)
-    built = [u for u in ds.uids if ds.info(u).get("geometry")]
-    assert len(built) == 2
+    built = [u for u in ds.uids if ds.info(u).get("geometry") and
+             "lrbg" in ds.info(u).get("renders", {})]
     split = json.loads((dest / "data_split.json").read_text())
     listed = {(c, o) for s in split.values() for c, objs in s.items() for o in objs}
     assert listed == {(ds.info(u)["category"], ds.info(u)["model_id"]) for u in built}
-
+    size = ds.renders(built[0], "lrbg")["rgb"].shape[1]
     checked = 0
     for mode in ("train", "val", "test"):
-        reader = OriginalReader(str(dest), mode, input_size=32)
+        reader = OriginalReader(str(dest), mode, input_size=size)
         for index, (obj, cat) in enumerate(reader.obj_cat_map):
             uid = next(u for u in built if ds.info(u)["model_id"] == obj)
             assert ds.info(uid)["split"] == mode
@@ -166,7 +168,28 @@ def test_export_reads_back_through_the_original_loader(dataset, tmp_path):
                 want = p @ (np.diag([1., -1., -1.]) @ rend["world_to_camera"][v, :3, :3]).T
                 assert np.abs(got - want).max() < 2e-3
             checked += 1
-    assert checked == 2
+    return checked
+
+
+@pytest.mark.slow
+def test_export_leaves_out_failed_objects_and_reads_back(dataset, tmp_path):
+    dest = tmp_path / "export"
+    output = _export(dataset, dest)
+    assert BROKEN_UID in output and "left out" in output
+    excluded = json.loads((dest / "excluded.json").read_text())["excluded"]
+    assert [(x["uid"], x["stage"]) for x in excluded] == [(BROKEN_UID, "geometry")]
+    assert "no faces" in excluded[0]["cause"]
+    assert not (dest / "renders" / "04379243" / "deadbeef").exists()
+    assert not (dest / "sdf" / "04379243" / "deadbeef").exists()
+    assert check_export(dataset, dest) == 2
+
+
+@pytest.mark.slow
+def test_export_of_the_demo_dataset_reads_back(demo, tmp_path):
+    dest = tmp_path / "export"
+    _export(demo, dest)
+    assert json.loads((dest / "excluded.json").read_text())["excluded"] == []
+    assert check_export(demo, dest) == 3
 
 
 def test_angles_reproduce_2dof_and_3dof_cameras():

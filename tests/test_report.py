@@ -14,7 +14,7 @@ import pytest
 from click.testing import CliRunner
 
 from browser import Browser, ensure_chromium
-from report_data import BROKEN_UID, dataset_with_failure
+from report_data import BROKEN_UID, dataset_with_failure, demo_dataset
 from shapegen_data.cli import main
 from shapegen_data.report import images, meshdata
 from shapegen_data.shards import open_dataset
@@ -32,6 +32,16 @@ def site(dataset, tmp_path_factory):
                                   "--page-size", "1", "--mesh-faces", "1000000"])
     assert r.exit_code == 0, r.output
     return dest
+
+
+@pytest.fixture(scope="module")
+def demo_site(tmp_path_factory, worker_id):
+    """The report of the demo's ShapeNet dataset, as `make demo` writes it."""
+    ds = demo_dataset(tmp_path_factory, worker_id)
+    dest = tmp_path_factory.mktemp("demo_report")
+    r = CliRunner().invoke(main, ["report", str(ds), "--out", str(dest), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    return ds, dest
 
 
 def _pixels(path: Path) -> np.ndarray:
@@ -81,37 +91,47 @@ def test_report_pages_and_files(dataset, site):
     assert "MIT" in (site / "assets" / "LICENSE-three.txt").read_text()
 
 
+def _images(tab) -> list:
+    return tab.eval("Array.from(document.images).map(i => [i.src, i.complete, i.naturalWidth])")
+
+
 @pytest.mark.slow
-def test_report_in_headless_chromium(dataset, site, tmp_path):
+def test_report_in_headless_chromium(demo_site, site, tmp_path):
+    """The demo dataset's overview and an object page, and the failed dataset's listing and
+    failures pages, in Chromium opened from disk (file://, no server)."""
     exe = ensure_chromium()
     if exe is None:
         pytest.skip(f"headless Chromium cannot be installed here: {ensure_chromium.reason}")
     shots = Path(os.environ.get("SHAPEGEN_SCREENSHOTS", tmp_path))
     shots.mkdir(parents=True, exist_ok=True)
-    uid = open_dataset(dataset).uids[0]
+    demo, demo_report = demo_site
+    uid = open_dataset(demo).uids[0]
     with Browser(exe) as b:
-        overview = b.open((site / "index.html").as_uri())
+        overview = b.open((demo_report / "index.html").as_uri())
         overview.settle(0.5)
         overview.screenshot(shots / "report-overview.png", full=True)
         assert overview.errors == [], overview.errors
         assert overview.eval("document.querySelectorAll('svg rect').length") > 0  # histograms
 
-        listing = sorted((site / "shards").glob("geometry-*-1.html"))[0]
-        tab = b.open(listing.as_uri())
-        tab.settle(0.5)
-        imgs = tab.eval("Array.from(document.images).map(i => [i.src, i.complete, i.naturalWidth])")
-        assert imgs and all(ok and w > 0 for _, ok, w in imgs), imgs
-        assert tab.errors == [], tab.errors
+        for listing in sorted((demo_report / "shards").glob("*.html")) + \
+                sorted((site / "shards").glob("*.html")):
+            tab = b.open(listing.as_uri())
+            tab.settle(0.3)
+            imgs = _images(tab)
+            assert all(ok and w > 0 for _, ok, w in imgs), (listing, imgs)
+            assert tab.errors == [], (listing, tab.errors)
+        assert imgs or "failed" in tab.eval("document.body.innerText")
 
         fails = b.open((site / "failures-1.html").as_uri())
-        assert BROKEN_UID in fails.eval("document.body.innerText")
+        text = fails.eval("document.body.innerText")
+        assert BROKEN_UID in text and "no faces" in text
         assert fails.errors == [], fails.errors
 
-        obj = b.open((site / "objects" / f"{uid}.html").as_uri())
+        obj = b.open((demo_report / "objects" / f"{uid}.html").as_uri())
         obj.wait_for("document.getElementById('viewer').dataset.ready === '1'", 60)
         obj.settle(1.0)
-        imgs = obj.eval("Array.from(document.images).map(i => [i.src, i.complete, i.naturalWidth])")
-        assert len(imgs) >= 4 and all(ok and w > 0 for _, ok, w in imgs), imgs
+        imgs = _images(obj)
+        assert len(imgs) >= 2 * 6 and all(ok and w > 0 for _, ok, w in imgs), imgs
         assert obj.eval("document.querySelectorAll('#viewer canvas').length") == 1
         obj.screenshot(shots / "report-object.png", full=True)
         drawn = _pixels(obj.screenshot(shots / "report-3d-view.png", "#viewer"))
