@@ -156,12 +156,24 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     shutil.rmtree(a.dir, ignore_errors=True)
     ds = build(a.dir / "dataset", a.objects, a.views, a.resolution, a.surface_points, a.failed)
+    import os
+    c0 = os.times()
     t0 = time.perf_counter()
-    code = write_report(ds, a.dir / "report", workers=a.workers, options=ReportOptions())
+    code = write_report(ds, a.dir / "report", workers=a.workers, options=ReportOptions(),
+                        progress=True)
     dt = time.perf_counter() - t0
+    c1 = os.times()
+    # CPU seconds of this process and its worker processes: on a shared machine the wall
+    # time depends on the other load, the CPU time hardly.
+    cpu = (c1.user - c0.user) + (c1.system - c0.system) + (c1.children_user -
+                                                           c0.children_user) + \
+        (c1.children_system - c0.children_system)
     size = sum(p.stat().st_size for p in (a.dir / "report").rglob("*") if p.is_file())
-    print(f"report of {a.objects + a.failed} objects: {dt:.1f} s ({dt / 60:.1f} min, "
-          f"{dt / a.objects * 1000:.1f} ms per object), {size / 1e9:.2f} GB, exit {code}")
+    load = os.getloadavg()[0]
+    print(f"report of {a.objects + a.failed} objects: wall {dt:.1f} s ({dt / 60:.1f} min), "
+          f"CPU {cpu:.1f} s ({cpu / a.objects * 1000:.1f} ms per object; "
+          f"{cpu / 60 / max(os.cpu_count() or 1, 1):.1f} min on {os.cpu_count()} idle cores), "
+          f"load average {load:.1f}; report {size / 1e9:.2f} GB, exit {code}")
     if not a.keep:
         shutil.rmtree(a.dir, ignore_errors=True)
     return code
