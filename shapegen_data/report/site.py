@@ -18,7 +18,6 @@ the overview and listings are written last from what the workers return.
 from __future__ import annotations
 
 import json
-import logging
 import math
 import os
 import re
@@ -35,8 +34,6 @@ from ..errors import InputError
 from ..shards import open_dataset
 from . import images, meshdata
 from .pages import card, esc, light_text, page, pager, table
-
-log = logging.getLogger(__name__)
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 ASSET_FILES = ("three.report.min.js", "LICENSE-three.txt", "viewer.js", "report.css")
@@ -91,13 +88,14 @@ def _source_mesh(root: str | None, info: dict, attrs: dict) -> tuple[tuple | Non
 
 
 def _per_view_extras(r: dict, v: int, n: int) -> dict:
-    """Per-view records beyond the images: the ``lights`` attribute (the plan's draws) and
-    any per-view array a newer writer adds (a light record, say); absent ones are skipped."""
+    """Per-view records beyond the images: every per-view list attribute named for lights
+    (``lights``: the plan's draws, or a fuller light record) and any per-view array a newer
+    writer adds; absent ones are skipped."""
     out = {}
     attrs = r.get("attrs", {})
-    for key in ("lights", "light"):
-        rec = attrs.get(key)
-        if isinstance(rec, list) and len(rec) == n:
+    for key in sorted(attrs):
+        rec = attrs[key]
+        if "light" in key.lower() and isinstance(rec, list) and len(rec) == n:
             out[key] = rec[v]
     for k, a in r.items():
         if k in _KNOWN_RENDER or k == "attrs" or not isinstance(a, np.ndarray):
