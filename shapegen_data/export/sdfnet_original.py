@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import os
 import shutil
 from dataclasses import dataclass
@@ -54,6 +55,8 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from PIL import Image
+from tqdm import tqdm
 
 from ..errors import InputError, ShapegenError
 from ..shards import open_dataset
@@ -187,7 +190,6 @@ class ExportPaths:
 
 
 def _save_png(path: Path, rgba: np.ndarray) -> None:
-    from PIL import Image
     Image.fromarray(rgba, "RGBA").save(path, compress_level=1)
 
 
@@ -265,7 +267,6 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
     original layout; objects whose geometry or render failed are left out and listed in
     ``dest/excluded.json``. -> exit status (1 if an object that was built could not be
     written)."""
-    from tqdm import tqdm
     out, dest = Path(out), Path(dest)
     if not (out / "index.json").is_file():
         raise InputError(f"{out}: not a shapegen dataset (no index.json)")
@@ -303,7 +304,6 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
             results.append(_one(ds, uid, scene, paths))
             bar.update(1)
     else:
-        import multiprocessing as mp
         with mp.get_context("spawn").Pool(n_workers, initializer=_init_worker,
                                           initargs=(str(out), scene, str(paths.renders),
                                                     str(paths.sdf))) as pool:

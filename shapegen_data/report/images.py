@@ -7,6 +7,7 @@ import html
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 #: viridis at 7 stops, near (t = 0) to far (t = 1): the same ramp as report.css's `.scale`.
 _VIRIDIS = np.array([[253, 231, 37], [144, 215, 67], [53, 183, 121], [33, 145, 140],
@@ -59,7 +60,6 @@ def view_sheet(rgb: np.ndarray, depth: np.ndarray, normal: np.ndarray, mask: np.
     """Write one JPEG with a row per view: RGB | depth | normals | mask, each at most ``tile``
     pixels square. rgb (V,H,W,3) uint8, depth (V,H,W), normal (V,H,W,3), mask (V,H,W) bool.
     Returns (tile side in pixels as written, [(depth min, depth max)] per view)."""
-    from PIL import Image
     side = rgb.shape[1]
     # Depth, normals and mask are sampled at the pixel nearest each tile pixel (never blended
     # with the background), the RGB box-filtered; colour maps then run at tile size.
@@ -85,7 +85,6 @@ def view_sheet(rgb: np.ndarray, depth: np.ndarray, normal: np.ndarray, mask: np.
 
 def thumbnail(rgb: np.ndarray, tile: int, path: Path) -> None:
     """One (H, W, 3) uint8 view as a JPEG at most ``tile`` pixels square."""
-    from PIL import Image
     im = Image.fromarray(rgb)
     if rgb.shape[0] > tile:
         im = im.resize((tile, round(tile * rgb.shape[1] / rgb.shape[0])), Image.BOX)

@@ -12,6 +12,7 @@ import base64
 import json
 from pathlib import Path
 
+import fast_simplification
 import numpy as np
 
 
@@ -22,7 +23,6 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int
     faces = np.asarray(faces, np.int32)
     if len(faces) <= max_faces:
         return vertices, faces
-    import fast_simplification  # noqa: PLC0415 - only for large meshes
     v, f = fast_simplification.simplify(vertices, faces, 1.0 - max_faces / len(faces))
     return np.asarray(v, np.float32), np.asarray(f, np.int32)
 

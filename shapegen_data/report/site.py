@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import os
 import re
 import shutil
@@ -29,8 +30,10 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from tqdm import tqdm
 
 from ..errors import InputError
+from ..geometry.normalize import load_mesh
 from ..shards import open_dataset
 from . import images, meshdata
 from .pages import card, esc, light_text, page, pager, table
@@ -70,7 +73,6 @@ def safe_name(uid: str) -> str:
 # --------------------------------------------------------------------------- one object
 def _source_mesh(root: str | None, info: dict, attrs: dict) -> tuple[tuple | None, str]:
     """The source mesh in the normalized frame -> ((vertices, faces) or None, note)."""
-    from ..geometry.normalize import load_mesh
     rel = attrs.get("source_path") or info.get("source_path")
     if not root or not rel:
         return None, "source mesh: not recorded in the dataset"
@@ -306,7 +308,6 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
                  echo: Callable[[str], None] = print) -> int:
     """Write the report of dataset ``out`` into ``dest``; -> exit status (1 if some object
     could not be shown, its page says why)."""
-    from tqdm import tqdm
     out, dest = Path(out), Path(dest)
     opts = options or ReportOptions()
     if not (out / "index.json").is_file():
@@ -336,7 +337,6 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
             rows.append(_one(ds, u, dest, opts, listing_of))
             bar.update(1)
     else:
-        import multiprocessing as mp
         ctx = mp.get_context("spawn")  # no inherited h5py handles or threads
         with ctx.Pool(n_workers, initializer=_init_worker,
                       initargs=(str(out), str(dest), asdict(opts), listing_of)) as pool:
