@@ -73,6 +73,9 @@ def test_index_lists_everything(tiny_dataset):
     for o in idx["objects"].values():
         assert o["geometry"].startswith("geometry/shard-")
         assert set(o["renders"]) == {"basic", "lrbg"}
+        for scene in ("basic", "lrbg"):  # run-specific: in the index, not in the shards
+            t = o["render_timing"][scene]
+            assert 0 < t["cycles_s"] <= t["total_s"]
     assert (tiny_dataset / "failures.jsonl").read_text() == ""
 
 

@@ -63,6 +63,8 @@ def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
         else:
             entry.setdefault("renders", {})[stage.name] = res.shard_path
             entry.setdefault("render_keys", {})[stage.name] = res.keys[uid]
+            if "timing" in summary:  # seconds per step of this render (not in the shards)
+                entry.setdefault("render_timing", {})[stage.name] = summary["timing"]
         state.clear_failure(uid, stage.plan_name)
     transient = set(res.transient)
     for uid, error in res.failed.items():

@@ -37,8 +37,10 @@ log = logging.getLogger(__name__)
 ObjectResult = tuple[str, dict[str, np.ndarray] | None, Any]
 
 #: Attributes of a render that differ from run to run; kept out of the shards so the same
-#: objects give byte-identical shards.
+#: objects give byte-identical shards. The timing goes to the object's index entry instead
+#: (``render_timing``: what `shapegen report` summarizes).
 RUN_SPECIFIC_ATTRS = ("timing", "rss_mb")
+RUN_KEY = "_run"  # where an ObjectResult's attrs carry them to run_unit
 
 
 class Transient(str):
@@ -144,9 +146,7 @@ def render_results(objs: Iterable[ObjectSpec], workers: list[Any], seed: int, ro
             log.debug("render of %s raised:\n%s", o.uid, traceback.format_exc())
             return o.uid, None, Transient(f"{o.path}: {type(e).__name__}: {e}")
         attrs = dict(out.pop("attrs", {}) or {})
-        for k in RUN_SPECIFIC_ATTRS:
-            if k in attrs:
-                log.debug("%s: %s = %s", o.uid, k, attrs.pop(k))
+        attrs[RUN_KEY] = {k: attrs.pop(k) for k in RUN_SPECIFIC_ATTRS if k in attrs}
         attrs.update(dataset=o.dataset, category=o.category, source_path=o.rel_path,
                      source_sha256=o.source_sha256)
         return o.uid, out, attrs
@@ -194,8 +194,12 @@ def run_unit(spec: UnitSpec, results: Iterable[ObjectResult],
                     writer = ShardWriter(out / spec.shard_path, kind=stage.kind,
                                          key=stage.key, scene=stage.scene_name,
                                          per_view=stage.kind == "render")
+                attrs = dict(attrs)
+                run = attrs.pop(RUN_KEY, {})
                 writer.add(uid, arrays, attrs)
                 res.done[uid] = _summary(stage.kind, arrays, attrs)
+                if run.get("timing"):
+                    res.done[uid]["timing"] = {k: float(v) for k, v in run["timing"].items()}
             if on_object is not None:
                 on_object(uid, arrays is not None)
         if writer is not None:
