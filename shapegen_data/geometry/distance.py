@@ -6,9 +6,20 @@ in float64, so the values are exact to about 1e-7 whatever the BVH's precision. 
 comes from the angle-weighted pseudonormal of the nearest feature (face, edge or vertex;
 Baerentzen and Aanaes 2005), which is exact on a closed, outward-oriented 2-manifold and needs
 no winding-number or ray query. Negative inside (CONTRACT.md).
+
+Threads: every query is cut into fixed chunks of CHUNK points (the cut never depends on the
+thread count) run on a thread pool of ``threads`` workers (default: SHAPEGEN_GEOMETRY_THREADS,
+else every core). Each point's answer depends on that point alone, so the outputs are
+bit-identical whatever the thread count (tests/test_geometry_threads.py). fcpw's queries hold
+the GIL, so the chunks' float64 closest-point and sign work (numpy, which releases it) is what
+runs beside them; libigl's calls are threaded inside libigl.
 """
 
 from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -16,6 +27,48 @@ try:  # optional accelerator; the fallback gives the same values, more slowly
     import fcpw as _fcpw
 except ImportError:  # pragma: no cover - exercised only where fcpw is not installed
     _fcpw = None
+
+#: Points per chunk of a threaded query (fixed, so results never depend on the thread count).
+CHUNK = 16_384
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS_LOCK = threading.Lock()
+
+
+def default_threads() -> int:
+    """SHAPEGEN_GEOMETRY_THREADS if set (>= 1), else the number of usable cores."""
+    env = os.environ.get("SHAPEGEN_GEOMETRY_THREADS", "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            raise ValueError(f"SHAPEGEN_GEOMETRY_THREADS={env!r} is not an integer") from None
+        if n < 1:
+            raise ValueError(f"SHAPEGEN_GEOMETRY_THREADS={env!r} must be >= 1")
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    with _POOLS_LOCK:
+        pool = _POOLS.get(threads)
+        if pool is None:
+            pool = _POOLS[threads] = ThreadPoolExecutor(threads,
+                                                        thread_name_prefix="shapegen-geom")
+        return pool
+
+
+def map_chunks(fn, n: int, threads: int) -> list:
+    """[fn(start, stop) for each chunk of CHUNK items of range(n)], in order, on ``threads``
+    workers (threads <= 1, or one chunk: in this thread)."""
+    bounds = [(a, min(a + CHUNK, n)) for a in range(0, n, CHUNK)]
+    if threads <= 1 or len(bounds) <= 1:
+        return [fn(a, b) for a, b in bounds]
+    return list(_pool(threads).map(lambda ab: fn(*ab), bounds))
+
 
 # Regions of a triangle that hold the closest point (closest_point_on_triangles).
 FACE, VERTEX_A, VERTEX_B, VERTEX_C, EDGE_AB, EDGE_BC, EDGE_CA = range(7)
@@ -79,7 +132,9 @@ class MeshDistance:
     a closed, outward-oriented 2-manifold (the watertight mesh).
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, backend: str = "auto"):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, backend: str = "auto",
+                 threads: int | None = None):
+        self.threads = default_threads() if threads is None else max(1, int(threads))
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
         if backend == "auto":
@@ -104,14 +159,22 @@ class MeshDistance:
         if self.backend == "fcpw":
             r2 = np.broadcast_to(np.asarray(max_distance, dtype=np.float64) ** 2, (len(p),))
             r2 = np.ascontiguousarray(np.minimum(r2, np.finfo(np.float32).max), dtype=np.float32)
-            inter = _fcpw.interaction_3D_list()
-            self._scene.find_closest_points(np.asfortranarray(p, dtype=np.float32), r2, inter)
-            if what == "face":
-                return np.fromiter((i.primitive_index for i in inter), dtype=np.int64,
-                                   count=len(p))
-            d = np.fromiter((i.d for i in inter), dtype=np.float64, count=len(p))
-            d[d >= np.finfo(np.float32).max] = np.inf
-            return d
+            p32 = np.asfortranarray(p, dtype=np.float32)
+            out = np.empty(len(p), dtype=np.int64 if what == "face" else np.float64)
+
+            def run(a, b):
+                inter = _fcpw.interaction_3D_list()
+                self._scene.find_closest_points(p32[a:b], r2[a:b], inter)
+                if what == "face":
+                    out[a:b] = [i.primitive_index for i in inter]
+                else:
+                    out[a:b] = [i.d for i in inter]
+
+            # fcpw holds the GIL: chunks in this thread (the pool gains nothing here)
+            map_chunks(run, len(p), 1)
+            if what != "face":
+                out[out >= np.finfo(np.float32).max] = np.inf
+            return out
         import igl  # noqa: PLC0415
 
         d2, idx, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(p), self.vertices,
@@ -138,8 +201,22 @@ class MeshDistance:
         """Exact float64 closest points: (distance (N,), face (N,), point (N, 3), region (N,)).
 
         Where no face lies within max_distance: distance inf, face -1, point NaN, region -1.
+        Chunked over the thread pool (see the module docstring).
         """
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        md = np.broadcast_to(np.asarray(max_distance, dtype=np.float64), (len(p),))
+        dist = np.full(len(p), np.inf)
+        face = np.full(len(p), -1, dtype=np.int64)
+        q = np.full((len(p), 3), np.nan)
+        region = np.full(len(p), -1, dtype=np.int8)
+
+        def run(a, b):
+            dist[a:b], face[a:b], q[a:b], region[a:b] = self._closest_chunk(p[a:b], md[a:b])
+
+        map_chunks(run, len(p), self.threads)
+        return dist, face, q, region
+
+    def _closest_chunk(self, p, max_distance):
         face = self.nearest_face(p, max_distance)
         hit = face >= 0
         dist = np.full(len(p), np.inf)
@@ -185,10 +262,22 @@ class MeshDistance:
         return self._pseudo
 
     def signed(self, points: np.ndarray) -> np.ndarray:
-        """(N,) float64 exact signed distance, negative inside (closed, outward mesh)."""
+        """(N,) float64 exact signed distance, negative inside (closed, outward mesh).
+        Chunked over the thread pool (see the module docstring)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        dist, face, q, region = self.closest(p)
-        fn, vn, en = self._pseudonormals()
+        pseudo = self._pseudonormals()  # once, before the threads
+        out = np.empty(len(p))
+        inf = np.full(min(len(p), CHUNK), np.inf)
+
+        def run(a, b):
+            out[a:b] = self._signed_chunk(p[a:b], inf[:b - a], pseudo)
+
+        map_chunks(run, len(p), self.threads)
+        return out
+
+    def _signed_chunk(self, p, max_distance, pseudo):
+        dist, face, q, region = self._closest_chunk(p, max_distance)
+        fn, vn, en = pseudo
         pn = np.empty((len(p), 3))
         r = region.astype(np.int64)
         m = r == FACE
@@ -203,5 +292,5 @@ class MeshDistance:
         return np.where(outside, dist, -dist)
 
 
-__all__ = ["MeshDistance", "closest_point_on_triangles", "FACE", "VERTEX_A", "VERTEX_B",
+__all__ = ["MeshDistance", "CHUNK", "default_threads", "map_chunks", "closest_point_on_triangles", "FACE", "VERTEX_A", "VERTEX_B",
            "VERTEX_C", "EDGE_AB", "EDGE_BC", "EDGE_CA"]
