@@ -1,15 +1,20 @@
-"""Benchmark: seconds per mesh pair at the paper's 300K / 100K points, ours against a
-straightforward single-threaded implementation of the same definitions, and the sampling
-floor's seconds per object.
+"""Benchmark: seconds per mesh pair at the paper's 300K / 100K points, ours against the
+original's own evaluation code, and the sampling floor's seconds per object.
 
-    python benchmarks/metrics.py [--repeats 3] [--floor-samples 10000,100000] [--json]
+    python benchmarks/metrics.py [--repeats 5] [--floor-samples 10000,100000] [--json]
 
-"Simple" is what one writes from the formulas: one function per metric (CD, NC, and the
-F-score at each threshold), each building its own KD-trees and querying on one thread.
-"Ours" is shapegen_data.eval: one tree and one query per direction, all cores, every
-threshold read from the same sorted distances. Both get the same sampled points and must
-give the same numbers (checked). Times are the best of --repeats interleaved rounds
-(other processes on a shared machine slow every variant alike).
+"Original" is the point-cloud part of SDFNet's ``eval_mesh`` (its utils.py), written from
+its definitions: the predicted cloud cast to float32 as it does, ``distance_p2p`` once per
+direction (a pykdtree KDTree on the target cloud, as its libkdtree is, threaded with OpenMP;
+both normals normalized inside each call; |n . n_nn|), ``calculate_fscore`` once per
+threshold (0.5, 1, 2, 5, 10, 20 %), CD = accuracy + completeness, NC their normals' mean.
+"Ours" is shapegen_data.eval (one Morton-ordered cloud and tree per cloud for both
+directions, the two built side by side, exact float64, every threshold from the same
+distances). "Simple" (timed once) is an independent float64 computation with scipy's
+cKDTree on one thread; ours must equal it to 1e-9 and the original to its float32 precision
+(checked). Times are the best of --repeats interleaved rounds (other processes on a shared
+machine slow every variant alike); CPU seconds (all threads) are given beside wall seconds.
+The last line ("BENCH ...") is the figure beside its baseline, for ``make bench``.
 """
 
 from __future__ import annotations
@@ -23,6 +28,11 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+try:
+    from pykdtree.kdtree import KDTree as PyKDTree
+except ImportError:  # the original's own tree; without it the baseline row is skipped
+    PyKDTree = None
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -84,28 +94,74 @@ def simple_fscore(a, b, t):
 
 
 def simple_scores(a, an, b, bn, thresholds=DEFAULT_THRESHOLDS):
+    a, an, b, bn = (np.asarray(x, dtype=np.float64) for x in (a, an, b, bn))
     out = {"cd": simple_chamfer(a, b), "nc": simple_normal_consistency(a, an, b, bn)}
     for t in thresholds:
         out[threshold_key(t)] = simple_fscore(a, b, t)
     return out
 
 
-def interleaved(repeats: int, fns: dict) -> tuple[dict, dict]:
-    """Best seconds and last value of each function, run in alternating rounds (so a load
-    spike from other processes hits every variant alike)."""
+# ------------------------------------------------- the original's eval_mesh (SDFNet utils.py)
+def original_distance_p2p(points_src, normals_src, points_tgt, normals_tgt):
+    """Its distance_p2p: a KD-tree on the target, one query, |n . n_nn| of unit normals."""
+    kdtree = PyKDTree(points_tgt)
+    dist, idx = kdtree.query(points_src)
+    normals_src = normals_src / np.linalg.norm(normals_src, axis=-1, keepdims=True)
+    normals_tgt = normals_tgt / np.linalg.norm(normals_tgt, axis=-1, keepdims=True)
+    normals_dot_product = np.abs((normals_tgt[idx] * normals_src).sum(axis=-1))
+    return dist, normals_dot_product
+
+
+def original_calculate_fscore(accuracy, completeness, threshold):
+    recall = np.sum(completeness < threshold) / len(completeness)
+    precision = np.sum(accuracy < threshold) / len(accuracy)
+    if precision + recall > 0:
+        fscore = 2 * recall * precision / (recall + precision)
+    else:
+        fscore = 0
+    return fscore, precision, recall
+
+
+def original_scores(pointcloud, normals, pointcloud_gt, normals_gt):
+    """eval_mesh's point-cloud metrics (its iou part aside), as it computes them."""
+    pointcloud = pointcloud.astype(np.float32)  # eval_mesh casts the sampled cloud
+    completeness, normals_completeness = original_distance_p2p(
+        pointcloud_gt, normals_gt, pointcloud, normals)
+    accuracy, normals_accuracy = original_distance_p2p(
+        pointcloud, normals, pointcloud_gt, normals_gt)
+    out = {}
+    for thres in [0.5, 1, 2, 5, 10, 20]:
+        fscore, _, _ = original_calculate_fscore(accuracy, completeness, thres / 100.)
+        out[threshold_key(thres / 100.)] = fscore
+    accuracy = accuracy.mean()
+    normals_accuracy = normals_accuracy.mean()
+    completeness = completeness.mean()
+    normals_completeness = normals_completeness.mean()
+    out["cd"] = completeness + accuracy
+    out["nc"] = 0.5 * (normals_completeness + normals_accuracy)
+    return out
+
+
+def interleaved(repeats: int, fns: dict) -> tuple[dict, dict, dict]:
+    """Best wall seconds, the CPU seconds of that round and the last value of each function,
+    run in alternating rounds (so a load spike from other processes hits every variant
+    alike)."""
     best = {k: float("inf") for k in fns}
+    cpu = {k: float("nan") for k in fns}
     value = {}
     for _ in range(repeats):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             value[k] = fn()
-            best[k] = min(best[k], time.perf_counter() - t0)
-    return best, value
+            wall, c = time.perf_counter() - t0, time.process_time() - c0
+            if wall < best[k]:
+                best[k], cpu[k] = wall, c
+    return best, value, cpu
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--pred-points", type=int, default=300_000)
     ap.add_argument("--gt-points", type=int, default=100_000)
     ap.add_argument("--floor-samples", default="10000,100000")
@@ -124,26 +180,36 @@ def main(argv=None) -> int:
     g, gn = sample_surface(v, f, args.gt_points, rng)
     t_sample = time.perf_counter() - t0
 
-    t, val = interleaved(args.repeats, {
-        "simple_single_thread": lambda: simple_scores(p, pn, g, gn),
+    # the points as stored (float32 surface samples, as the original's clouds)
+    p, pn, g, gn = (np.asarray(x, dtype=np.float32) for x in (p, pn, g, gn))
+    fns = {"ours": lambda: score_point_clouds(p, g, pn, gn)}
+    if PyKDTree is not None:
+        fns["original_eval_mesh"] = lambda: original_scores(p, pn, g, gn)
+    t, val, cpu = interleaved(args.repeats, fns)
+    t1, val1, cpu1 = interleaved(1, {
         "ours_one_thread": lambda: score_point_clouds(p, g, pn, gn, workers=1),
-        "ours": lambda: score_point_clouds(p, g, pn, gn),
-    })
+        "simple_single_thread": lambda: simple_scores(p, pn, g, gn)})
+    t.update(t1), val.update(val1), cpu.update(cpu1)
     for k, ref in val["simple_single_thread"].items():
         for variant in ("ours", "ours_one_thread"):
             if not np.isclose(val[variant][k], ref, rtol=1e-9, atol=1e-12):
                 raise SystemExit(f"mismatch on {k}: {variant} {val[variant][k]} vs {ref}")
-    t_full, _ = interleaved(args.repeats, {"score_meshes": lambda: score_meshes(
+    if "original_eval_mesh" in val:  # float32 distances: 1e-6 relative; F-scores to a few
+        for k, ref in val["original_eval_mesh"].items():  # points in 300K at a threshold
+            tol = dict(rtol=1e-5, atol=1e-7) if k in ("cd", "nc") else dict(rtol=0, atol=1e-4)
+            if not np.isclose(val["ours"][k], ref, **tol):
+                raise SystemExit(f"mismatch on {k}: ours {val['ours'][k]} vs original {ref}")
+    t_full, _, _ = interleaved(args.repeats, {"score_meshes": lambda: score_meshes(
         pv, f, v, f, pred_points=args.pred_points, gt_points=args.gt_points,
         compute_iou=False)})
 
     import trimesh
     ico = trimesh.creation.icosphere(subdivisions=6, radius=0.5)
     iv, jf = np.asarray(ico.vertices), np.asarray(ico.faces)
-    t_iou, iou_val = interleaved(1, {"iou": lambda: score_meshes(
+    t_iou, iou_val, _ = interleaved(1, {"iou": lambda: score_meshes(
         iv * 0.97, jf, iv, jf, pred_points=1000, gt_points=1000, compute_iou=True)})
 
-    t_floor, floors = interleaved(1, {f"N={n}": (lambda n=n: sampling_floor(found, samples=(n,)))
+    t_floor, floors, _ = interleaved(1, {f"N={n}": (lambda n=n: sampling_floor(found, samples=(n,)))
                                       for n in floor_ns})
     n_obj = len(next(iter(floors.values())).uids)
     floor_per_object = {k: s / n_obj for k, s in t_floor.items()}
@@ -152,27 +218,37 @@ def main(argv=None) -> int:
         "machine": {"cpus": os.cpu_count(), "load_average_at_start": load},
         "pair": {"mesh": name, "faces": int(len(f)), "pred_points": args.pred_points,
                  "gt_points": args.gt_points, "repeats": args.repeats},
-        "seconds_per_pair": {**t, "speedup": t["simple_single_thread"] / t["ours"],
+        "seconds_per_pair": {**t, "speedup_vs_simple": t["simple_single_thread"] / t["ours"],
+                             "speedup_vs_original": (t["original_eval_mesh"] / t["ours"]
+                                                     if "original_eval_mesh" in t else None),
                              "sampling_both_clouds": t_sample,
                              "score_meshes_without_iou": t_full["score_meshes"],
                              "iou_2x100K_points_icosphere_81920_faces": t_iou["iou"]},
         "floor_seconds_per_object": floor_per_object,
         "floor_objects": next(iter(floors.values())).uids,
+        "cpu_seconds_per_pair": cpu,
         "scores": {k: val["ours"][k] for k in ("cd", "nc", "fs@1")},
+        "original_scores": ({k: float(val["original_eval_mesh"][k]) for k in ("cd", "nc", "fs@1")}
+                            if "original_eval_mesh" in val else None),
         "iou_check": {"iou_uniform": iou_val["iou"]["iou_uniform"], "expected": 0.97 ** 3},
     }
     if args.json:
         print(json.dumps(report))
         return 0
-    s = report["seconds_per_pair"]
+    s, c = report["seconds_per_pair"], report["cpu_seconds_per_pair"]
     print(f"metrics benchmark: {name} ({len(f)} faces), {args.pred_points} / {args.gt_points} "
           f"points, {os.cpu_count()} CPU(s), load average {load:.1f} at start, best of "
-          f"{args.repeats} interleaved rounds")
-    print(f"  CD + NC + 6 F-scores, simple single-threaded : "
-          f"{s['simple_single_thread']:.3f} s/pair")
-    print(f"  CD + NC + 6 F-scores, ours on one thread     : {s['ours_one_thread']:.3f} s/pair")
+          f"{args.repeats} interleaved rounds (CPU seconds of all threads in brackets)")
+    if "original_eval_mesh" in s:
+        print(f"  CD + NC + 6 F-scores, original eval_mesh     : "
+              f"{s['original_eval_mesh']:.3f} s/pair [{c['original_eval_mesh']:.3f} cpu]")
+    else:
+        print("  CD + NC + 6 F-scores, original eval_mesh     : skipped (pykdtree missing)")
     print(f"  CD + NC + 6 F-scores, ours (all cores)       : {s['ours']:.3f} s/pair "
-          f"({s['speedup']:.1f}x the simple one)")
+          f"[{c['ours']:.3f} cpu]")
+    print(f"  CD + NC + 6 F-scores, ours on one thread     : {s['ours_one_thread']:.3f} s/pair")
+    print(f"  CD + NC + 6 F-scores, simple float64, 1 thread: "
+          f"{s['simple_single_thread']:.3f} s/pair (values checked equal to ours)")
     print(f"  sampling 300K + 100K points                  : {s['sampling_both_clouds']:.3f} s")
     print(f"  score_meshes end to end, no IoU              : "
           f"{s['score_meshes_without_iou']:.3f} s/pair")
@@ -181,6 +257,12 @@ def main(argv=None) -> int:
     objs = report["floor_objects"]
     print(f"  sampling floor ({len(objs)} objects: {', '.join(objs)}): "
           + ", ".join(f"{k}: {sec:.3f} s/object" for k, sec in floor_per_object.items()))
+    if s["speedup_vs_original"] is not None:
+        print(f"BENCH metrics: ours {s['ours']:.3f} s/pair | original eval_mesh "
+              f"{s['original_eval_mesh']:.3f} s/pair | {s['speedup_vs_original']:.2f}x")
+    else:
+        print(f"BENCH metrics: ours {s['ours']:.3f} s/pair | original eval_mesh skipped "
+              "(no pykdtree)")
     return 0
 
 

@@ -12,15 +12,20 @@ Two conventions (``convention=``):
 Thresholds are fractions of the unit side of the normalized frame (0.01 == 1 %); the keys are
 in percent: ``fs@0.5``, ``fs@1``, ..., ``precision@1``, ``recall@1``.
 
-Speed: one KD-tree per direction and one query per direction, with every core (pykdtree when
-installed, else scipy's cKDTree); all thresholds are read from the same sorted distances
-(nothing is computed twice).
+Speed: one KD-tree per cloud (the tree of the GT cloud answers pred -> gt, the tree of the
+prediction gt -> pred) and one query per direction, with every core (pykdtree when installed,
+else scipy's cKDTree); the queries are made in Morton (Z-curve) order, so neighbouring queries
+walk the same branches of the tree (about 2x faster on 300K surface samples, which arrive in
+random order) and the answers are put back in the caller's order: each query's answer depends
+on that query alone, so the values are exactly those of unordered float64 queries. All
+thresholds are counted on the same distances (nothing is computed twice).
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,9 +86,92 @@ def _check_convention(convention: str) -> None:
 
 def _unit(normals: np.ndarray) -> np.ndarray:
     n = np.asarray(normals, dtype=np.float64)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
+    length = np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
     # zero normals stay zero (they count as |n . n| = 0, never as NaN)
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+MORTON_BITS = 10  # cells per axis 2**10: far finer than any tree leaf at 100K+ points
+
+
+def _spread_bits(x: np.ndarray) -> np.ndarray:
+    """Interleave two zero bits after each of the low 10 bits of x (uint32)."""
+    x = (x | (x << np.uint32(16))) & np.uint32(0x030000FF)
+    x = (x | (x << np.uint32(8))) & np.uint32(0x0300F00F)
+    x = (x | (x << np.uint32(4))) & np.uint32(0x030C30C3)
+    x = (x | (x << np.uint32(2))) & np.uint32(0x09249249)
+    return x
+
+
+def morton_order(points: np.ndarray) -> np.ndarray:
+    """(N,) int64 permutation that visits the (N, 3) points along a Z-order curve over their
+    bounding box (the order among points of one cell is unspecified)."""
+    p = np.asarray(points).reshape(-1, 3)
+    if len(p) < 2:
+        return np.arange(len(p), dtype=np.int64)
+    cols = [p[:, k] for k in range(3)]
+    lo = [float(c.min()) for c in cols]  # per column: a strided axis-0 reduce is 10x slower
+    side = max(float(c.max()) - m for c, m in zip(cols, lo))
+    scale = ((1 << MORTON_BITS) - 1) / side if side > 0 else 0.0
+    code = np.zeros(len(p), dtype=np.uint32)
+    for k in range(3):
+        cell = ((cols[k] - lo[k]) * scale).astype(np.uint32)
+        code |= _spread_bits(cell) << np.uint32(k)
+    return np.argsort(code)
+
+
+class _Cloud:
+    """A cloud in Morton order with its KD-tree (and unit normals, in the same order): built
+    once, used for both directions."""
+
+    def __init__(self, points: np.ndarray, workers: int, normals: np.ndarray | None = None):
+        pts = np.asarray(points).reshape(-1, 3)
+        self.order = morton_order(pts)  # on the caller's dtype: it only orders
+        self.sorted = np.ascontiguousarray(pts[self.order], dtype=np.float64)
+        self.normals = (None if normals is None
+                        else _unit(np.asarray(normals).reshape(-1, 3)[self.order]))
+        if workers == -1 and _FastKDTree is not None:
+            self.tree = _FastKDTree(self.sorted)
+            self._query = lambda q: self.tree.query(q, k=1)
+        else:
+            self.tree = cKDTree(self.sorted)
+            self._query = lambda q: self.tree.query(q, k=1, workers=workers)
+
+    def nearest_of(self, queries: "_Cloud") -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """For each point of ``queries``, in its caller's order: distance (float64) to and
+        index (int64, this cloud's caller's order) of its nearest point in this cloud, and
+        |n . n_nn| (float64) when both have normals, else None."""
+        d_sorted, i_sorted = self._query(queries.sorted)
+        i_sorted = np.asarray(i_sorted, dtype=np.int64)
+        n = len(d_sorted)
+        d = np.empty(n, dtype=np.float64)
+        i = np.empty(n, dtype=np.int64)
+        d[queries.order] = d_sorted
+        i[queries.order] = self.order[i_sorted]
+        dot = None
+        if self.normals is not None and queries.normals is not None:
+            # in the sorted order: the gathered normals lie close together in memory
+            dot = np.empty(n, dtype=np.float64)
+            dot[queries.order] = np.abs(np.einsum("ij,ij->i", queries.normals,
+                                                  self.normals[i_sorted]))
+        return d, i, dot
+
+
+_BUILD_POOL: ThreadPoolExecutor | None = None
+
+
+def _clouds(a: np.ndarray, b: np.ndarray, workers: int, a_normals=None, b_normals=None
+            ) -> tuple[_Cloud, _Cloud]:
+    """Both clouds ordered, their normals made unit and their trees built side by side (numpy
+    and the tree builds release the GIL)."""
+    global _BUILD_POOL
+    if workers == 1:
+        return _Cloud(a, workers, a_normals), _Cloud(b, workers, b_normals)
+    if _BUILD_POOL is None:
+        _BUILD_POOL = ThreadPoolExecutor(1, thread_name_prefix="shapegen-kdtree")
+    fut = _BUILD_POOL.submit(_Cloud, a, workers, a_normals)
+    cb = _Cloud(b, workers, b_normals)
+    return fut.result(), cb
 
 
 def nearest(source: np.ndarray, target: np.ndarray, workers: int = -1
@@ -93,15 +181,10 @@ def nearest(source: np.ndarray, target: np.ndarray, workers: int = -1
     source (N, 3), target (M, 3) float -> distances (N,) float64 Euclidean, indices (N,) int64
     into target. ``workers=-1`` uses every core: pykdtree's OpenMP queries when it is
     installed (about 1.5x scipy's), else scipy's cKDTree; other values use cKDTree with that
-    many threads.
+    many threads. Queries run in Morton order (module docstring); the answers are the same.
     """
-    src = np.ascontiguousarray(source, dtype=np.float64).reshape(-1, 3)
-    tgt = np.ascontiguousarray(target, dtype=np.float64).reshape(-1, 3)
-    if workers == -1 and _FastKDTree is not None:
-        d, i = _FastKDTree(tgt).query(src, k=1)
-    else:
-        d, i = cKDTree(tgt).query(src, k=1, workers=workers)
-    return np.asarray(d, dtype=np.float64), np.asarray(i, dtype=np.int64)
+    src, tgt = _clouds(source, target, workers)
+    return tgt.nearest_of(src)[:2]
 
 
 @dataclass(frozen=True)
@@ -132,27 +215,27 @@ def match_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
     pred_points (N, 3), gt_points (M, 3) float; pred_normals (N, 3), gt_normals (M, 3) float
     or None (any length: they are normalized here; a zero normal scores 0). N, M >= 1.
     """
-    p = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
-    g = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
+    p = np.asarray(pred_points).reshape(-1, 3)  # float64 once ordered (_Cloud)
+    g = np.asarray(gt_points).reshape(-1, 3)
     if len(p) == 0 or len(g) == 0:
         raise ValueError("match_point_clouds needs at least one point on each side")
-    d_pg, i_pg = nearest(p, g, workers)
-    d_gp, i_gp = nearest(g, p, workers)
-    dot_p = dot_g = None
-    if pred_normals is not None and gt_normals is not None:
-        n_p = _unit(np.asarray(pred_normals).reshape(-1, 3))
-        n_g = _unit(np.asarray(gt_normals).reshape(-1, 3))
-        dot_p = np.abs(np.einsum("ij,ij->i", n_p, n_g[i_pg]))
-        dot_g = np.abs(np.einsum("ij,ij->i", n_g, n_p[i_gp]))
+    with_normals = pred_normals is not None and gt_normals is not None
+    cp, cg = _clouds(p, g, workers, *((pred_normals, gt_normals) if with_normals else ()))
+    d_pg, i_pg, dot_p = cg.nearest_of(cp)  # one tree per cloud, for both directions
+    d_gp, i_gp, dot_g = cp.nearest_of(cg)
     return Matching(d_pg, i_pg, d_gp, i_gp, dot_p, dot_g)
 
 
 def _fraction_below(distances: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """(T,) fraction of distances strictly below each threshold (one sort for all)."""
+    """(T,) fraction of distances strictly below each threshold (a count per threshold: for
+    the few thresholds used, cheaper than one sort)."""
     if len(distances) == 0:
         return np.zeros(len(thresholds))
-    s = np.sort(distances)
-    return np.searchsorted(s, thresholds, side="left") / len(s)
+    if len(thresholds) > 16:
+        s = np.sort(distances)
+        return np.searchsorted(s, thresholds, side="left") / len(s)
+    return np.array([np.count_nonzero(distances < t) for t in thresholds],
+                    dtype=np.float64) / len(distances)
 
 
 def fscore_curve(pred_to_gt: np.ndarray, gt_to_pred: np.ndarray,
@@ -254,8 +337,10 @@ def score_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
     :func:`scores_from_matching` for the keys.
     """
     _check_convention(convention)
-    p = np.asarray(pred_points, dtype=np.float64).reshape(-1, 3)
-    g = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
+    p = np.asarray(pred_points).reshape(-1, 3)
+    g = np.asarray(gt_points).reshape(-1, 3)
+    if not (np.issubdtype(p.dtype, np.floating) and np.issubdtype(g.dtype, np.floating)):
+        p, g = p.astype(np.float64), g.astype(np.float64)
     if len(g) == 0 or not np.isfinite(g).all():
         raise ValueError("ground-truth points are empty or not finite")
     if len(p) == 0 or not np.isfinite(p).all():
@@ -279,6 +364,6 @@ def iou(occupancy_pred: np.ndarray, occupancy_gt: np.ndarray) -> float:
 
 
 __all__ = ["DEFAULT_THRESHOLDS", "CONVENTIONS", "MAX_DISTANCE", "EmptyPredictionWarning",
-           "threshold_key", "parse_thresholds", "nearest", "Matching", "match_point_clouds",
+           "threshold_key", "parse_thresholds", "morton_order", "nearest", "Matching", "match_point_clouds",
            "fscore_curve", "empty_scores", "warn_empty", "scores_from_matching",
            "score_point_clouds", "iou"]
