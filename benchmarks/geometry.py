@@ -1,6 +1,27 @@
-"""Geometry stage benchmark (issue 3): seconds per mesh, per step, vs resolution and face count.
+"""Geometry stage benchmark (issue 3): seconds per mesh, per step, vs resolution and face count,
+beside the original's 256^3 computeDistanceField on the same meshes in the same run.
 
     PYTHONPATH=. python benchmarks/geometry.py [--fixtures DIR] [--repeat 3] [--json OUT]
+        [--original PATH/computeDistanceField] [--sections stage,original,resolution,faces]
+        [--threads N]
+
+The baseline: the original repository's binary (SDFNet/isosurface/computeDistanceField, with
+its libraries), called exactly as its gt_gen/create_sdf.py calls it (``<obj> 256 256 256 -s
+-e 1.2 -o <n>.dist -m 1`` with a relative -o path, in the folder of the output) on the mesh
+normalized as its get_normalize_mesh does (bounding-box centre, longest side 1). It is not
+part of this repository; to run it (Debian 12):
+
+    apt-get install libglut3.12 libtbb12
+    git --git-dir=<3DShapeGen>.git show HEAD:SDFNet/isosurface/computeDistanceField > DIR/...
+        (also libtbb_preview.so.2 and libtcmalloc.so.4 from the same folder)
+    ln -s /usr/lib/x86_64-linux-gnu/libglut.so.3.12 DIR/libglut.so.3
+    ln -s /usr/lib/x86_64-linux-gnu/libtbb.so.12 DIR/libtbb.so.2
+    export SHAPEGEN_ORIGINAL_SDF=DIR/computeDistanceField
+
+Without it (no --original, no SHAPEGEN_ORIGINAL_SDF, or not runnable) that row is skipped.
+The original's 256^3 grid alone is timed (not its marching cubes, sampling or h5 writing);
+ours is the whole stage. Both are wall seconds per mesh on the same machine, our stage and
+the binary alternating mesh by mesh; CPU seconds (all threads) beside them.
 
 Reports, for the car (02958343, 29K faces) and ship (04530566, 50K faces) fixtures:
 - the whole stage and each step at the default config (resolution 256, 100K points each),
@@ -18,7 +39,10 @@ import argparse
 import json
 import os
 import resource
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -69,6 +93,74 @@ def bench_stage(path, repeat):
     return best
 
 
+def original_binary(arg: str | None) -> Path | None:
+    """The original computeDistanceField if given (--original or SHAPEGEN_ORIGINAL_SDF) and
+    runnable here, else None."""
+    cand = arg or os.environ.get("SHAPEGEN_ORIGINAL_SDF")
+    if not cand:
+        return None
+    exe = Path(cand)
+    if exe.is_dir():
+        exe = exe / "computeDistanceField"
+    if not (exe.is_file() and os.access(exe, os.X_OK)):
+        print(f"original computeDistanceField not found at {exe}: row skipped")
+        return None
+    env = {**os.environ, "LD_LIBRARY_PATH": f"{exe.parent}:{os.environ.get('LD_LIBRARY_PATH', '')}"}
+    probe = subprocess.run([str(exe)], capture_output=True, text=True, env=env)
+    if "Usage" not in probe.stdout + probe.stderr:
+        print(f"original computeDistanceField at {exe} does not run here "
+              f"({(probe.stderr or probe.stdout).strip()[:200]}): row skipped")
+        return None
+    return exe
+
+
+def run_original(exe: Path, path: Path, res: int = 256) -> dict:
+    """One call of the original binary as create_sdf.py makes it -> wall, cpu seconds."""
+    import trimesh  # noqa: PLC0415
+
+    mesh = trimesh.load(path, force="mesh", process=False)
+    lo, hi = mesh.bounds
+    mesh = trimesh.Trimesh((mesh.vertices - (lo + hi) / 2) / (hi - lo).max(), mesh.faces,
+                           process=True)  # get_normalize_mesh: trimesh.Trimesh(v, f)
+    work = Path(tempfile.mkdtemp(prefix="orig_sdf_"))
+    try:
+        mesh.export(work / "pc_norm.obj")
+        env = {**os.environ,
+               "LD_LIBRARY_PATH": f"{exe.parent}:{os.environ.get('LD_LIBRARY_PATH', '')}"}
+        cmd = [str(exe), "pc_norm.obj", str(res), str(res), str(res), "-s", "-e", "1.2",
+               "-o", "0.dist", "-m", "1"]
+        c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if r.returncode != 0 or not (work / "0.dist").is_file():
+            raise RuntimeError(f"computeDistanceField failed on {path}: {r.stderr[-500:]}")
+        size = (work / "0.dist").stat().st_size
+        return {"wall": wall, "cpu": (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime),
+                "dist_bytes": size, "faces": int(len(mesh.faces))}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def bench_against_original(meshes, exe: Path, repeat: int) -> dict:
+    """Our whole stage and the original's 256^3 grid, alternating mesh by mesh."""
+    cfg = GeometryConfig()
+    out = {}
+    for name, path in meshes:
+        ours, orig = None, None
+        for _ in range(max(1, repeat)):
+            (_, _), wall, cpu = _timed(lambda: compute_geometry(path, cfg, seed=0, uid="bench"))
+            if ours is None or wall < ours["wall"]:
+                ours = {"wall": wall, "cpu": cpu}
+            if orig is None:  # ~40 s a call: once per mesh
+                orig = run_original(exe, path)
+        out[name] = {"ours_stage": ours, "original_grid_256": orig,
+                     "ratio_wall": orig["wall"] / ours["wall"],
+                     "ratio_cpu": orig["cpu"] / max(ours["cpu"], 1e-9)}
+    return out
+
+
 def bench_resolution(path, resolutions, repeat):
     mesh, _, _ = load_normalized(path)
     out = {}
@@ -109,31 +201,62 @@ def main(argv=None):
     ap.add_argument("--fixtures")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--resolutions", default="128,256,512")
+    ap.add_argument("--original", help="the original computeDistanceField (or its folder); "
+                                       "default $SHAPEGEN_ORIGINAL_SDF")
+    ap.add_argument("--sections", default="stage,original,resolution,faces")
+    ap.add_argument("--threads", type=int, help="geometry threads (SHAPEGEN_GEOMETRY_THREADS)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    if args.threads:
+        os.environ["SHAPEGEN_GEOMETRY_THREADS"] = str(args.threads)
+    sections = set(args.sections.split(","))
     fix = _fixtures(args.fixtures)
-    report = {"stage": {}, "resolution": {}, "faces": {}}
-    for name, rel in (("car", CAR), ("ship", SHIP)):
-        r = bench_stage(fix / rel, args.repeat)
-        report["stage"][name] = r
-        steps = " ".join(f"{k}={v:.2f}" for k, v in r["steps"].items() if k != "total")
-        print(f"{name}: stage {r['wall']:.2f} s wall, {r['cpu']:.2f} s cpu at 256 | {steps}")
-        print(f"  {r['attrs']}")
+    meshes = [("car", fix / CAR), ("ship", fix / SHIP)]
+    report = {"stage": {}, "resolution": {}, "faces": {}, "original": {}}
+    print(f"geometry benchmark: {os.cpu_count()} CPU(s), load average "
+          f"{os.getloadavg()[0]:.1f} at start, threads "
+          f"{os.environ.get('SHAPEGEN_GEOMETRY_THREADS', 'all cores')}")
+    if "stage" in sections:
+        for name, path in meshes:
+            r = bench_stage(path, args.repeat)
+            report["stage"][name] = r
+            steps = " ".join(f"{k}={v:.2f}" for k, v in r["steps"].items() if k != "total")
+            print(f"{name}: stage {r['wall']:.2f} s wall, {r['cpu']:.2f} s cpu at 256 | {steps}")
+            print(f"  {r['attrs']}")
+    bench_line = "BENCH geometry: original computeDistanceField not available (row skipped)"
+    if "original" in sections:
+        exe = original_binary(args.original)
+        if exe is not None:
+            ro = bench_against_original(meshes, exe, max(1, args.repeat - 1))
+            report["original"] = ro
+            for name, row in ro.items():
+                o, s = row["original_grid_256"], row["ours_stage"]
+                print(f"{name}: original 256^3 computeDistanceField {o['wall']:.2f} s wall "
+                      f"({o['cpu']:.2f} s cpu); ours, whole stage {s['wall']:.2f} s wall "
+                      f"({s['cpu']:.2f} s cpu): {row['ratio_wall']:.1f}x wall, "
+                      f"{row['ratio_cpu']:.1f}x cpu")
+            ours_mean = np.mean([r["ours_stage"]["wall"] for r in ro.values()])
+            orig_mean = np.mean([r["original_grid_256"]["wall"] for r in ro.values()])
+            bench_line = (f"BENCH geometry: ours {ours_mean:.2f} s/mesh (whole stage) | original "
+                          f"256^3 grid alone {orig_mean:.2f} s/mesh | {orig_mean / ours_mean:.1f}x")
     resolutions = [int(x) for x in args.resolutions.split(",")]
-    for name, rel in (("car", CAR), ("ship", SHIP)):
-        rr = bench_resolution(fix / rel, resolutions, max(1, args.repeat - 1))
-        report["resolution"][name] = rr
-        for res, row in rr.items():
-            print(f"{name} watertight @ {res}: {row['wall']:.2f} s wall, {row['cpu']:.2f} s cpu, "
-                  f"band {row['band_nodes']} nodes, {row['mc_faces']} MC faces, "
-                  f"peak RSS {row['peak_rss_mb']:.0f} MB")
-    rf = bench_faces(fix / CAR, max(1, args.repeat - 1))
-    report["faces"]["car"] = rf
-    for nf, row in rf.items():
-        print(f"car subdivided to {nf} faces: watertight @ 256 {row['wall']:.2f} s wall, "
-              f"{row['cpu']:.2f} s cpu")
+    if "resolution" in sections:
+        for name, path in meshes:
+            rr = bench_resolution(path, resolutions, max(1, args.repeat - 1))
+            report["resolution"][name] = rr
+            for res, row in rr.items():
+                print(f"{name} watertight @ {res}: {row['wall']:.2f} s wall, {row['cpu']:.2f} s "
+                      f"cpu, band {row['band_nodes']} nodes, {row['mc_faces']} MC faces, "
+                      f"peak RSS {row['peak_rss_mb']:.0f} MB")
+    if "faces" in sections:
+        rf = bench_faces(fix / CAR, max(1, args.repeat - 1))
+        report["faces"]["car"] = rf
+        for nf, row in rf.items():
+            print(f"car subdivided to {nf} faces: watertight @ 256 {row['wall']:.2f} s wall, "
+                  f"{row['cpu']:.2f} s cpu")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, default=float))
+    print(bench_line)
     return 0
 
 

@@ -1,0 +1,121 @@
+"""Geometry queries on a thread pool give bit-identical outputs whatever the thread count:
+the distance queries themselves and the whole geometry stage on a real fixture mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shapegen_data.config import GeometryConfig
+from shapegen_data.geometry import compute_geometry
+from shapegen_data.geometry import distance as D
+from shapegen_data.geometry.normalize import load_normalized
+from shapegen_data.geometry.sdf import contains, winding_number
+from shapegen_data.geometry.watertight import offset_surface
+
+from conftest import SHAPENET
+
+MUG = SHAPENET / "03797390/f7fe99a57f62e816c4f5edb6ec6503e9/models/model_normalized.obj"
+
+
+@pytest.fixture(scope="module")
+def watertight_mug():
+    if not MUG.is_file():
+        pytest.skip(f"fixture {MUG} not found")
+    m, _, _ = load_normalized(MUG)
+    return offset_surface(np.asarray(m.vertices), np.asarray(m.faces), 0.01, 64)
+
+
+def test_queries_bit_identical_for_any_thread_count(watertight_mug):
+    v, f = watertight_mug
+    rng = np.random.default_rng(0)
+    n = 3 * D.CHUNK + 123  # several chunks and a ragged last one
+    pts = np.concatenate([rng.uniform(-0.6, 0.6, (n // 2, 3)),
+                          v[rng.integers(0, len(v), n - n // 2)]
+                          + rng.normal(scale=0.01, size=(n - n // 2, 3))])
+    results = {}
+    for threads in (1, 2, 5):
+        md = D.MeshDistance(v, f, threads=threads)
+        assert md.threads == threads
+        dist, face, q, region = md.closest(pts, 0.05)
+        results[threads] = (md.signed(pts), md.unsigned(pts), md.nearest_face(pts),
+                            md.approx_unsigned(pts, 0.05), dist, face, q, region)
+    for threads in (2, 5):
+        for a, b in zip(results[1], results[threads]):
+            np.testing.assert_array_equal(a, b)
+    s, u, face = results[1][:3]
+    # the answers are right, not just repeatable: |signed| is the exact distance, within
+    # max_distance the pruned query finds the same face, beyond it none
+    np.testing.assert_array_equal(np.abs(s), u)
+    near = u < 0.05
+    assert 0.2 < near.mean() < 0.9
+    np.testing.assert_array_equal(results[1][5][near], face[near])
+    assert (results[1][5][~near] == -1).all() and np.isinf(results[1][4][~near]).all()
+    # signs agree with the winding number away from the surface
+    away = u > 1e-3
+    np.testing.assert_array_equal((s < 0)[away], contains(v, f, pts[away]))
+
+
+def test_thread_count_from_the_environment(monkeypatch):
+    monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", "3")
+    assert D.default_threads() == 3
+    monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", "zero")
+    with pytest.raises(ValueError, match="SHAPEGEN_GEOMETRY_THREADS"):
+        D.default_threads()
+    monkeypatch.delenv("SHAPEGEN_GEOMETRY_THREADS")
+    assert D.default_threads() >= 1
+
+
+def test_map_chunks_keeps_order_and_covers_every_item():
+    got = D.map_chunks(lambda a, b: (a, b), 2 * D.CHUNK + 5, 4)
+    assert got == [(0, D.CHUNK), (D.CHUNK, 2 * D.CHUNK), (2 * D.CHUNK, 2 * D.CHUNK + 5)]
+    assert D.map_chunks(lambda a, b: (a, b), 0, 4) == []
+
+
+def test_winding_number_bit_identical_in_chunks(watertight_mug):
+    v, f = watertight_mug
+    pts = np.random.default_rng(1).uniform(-0.6, 0.6, (2 * D.CHUNK + 7, 3))
+    whole = winding_number(v, f, pts)
+    parts = np.concatenate(D.map_chunks(lambda a, b: winding_number(v, f, pts[a:b]),
+                                        len(pts), 3))
+    np.testing.assert_array_equal(whole, parts)
+
+
+def test_geometry_stage_bit_identical_for_any_thread_count(monkeypatch):
+    if not MUG.is_file():
+        pytest.skip(f"fixture {MUG} not found")
+    cfg = GeometryConfig(grid_resolution=64, sdf_points=40_000, surface_points=5_000,
+                         iou_points=40_000, face_budget=20_000)
+    out = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", threads)
+        out[threads], _ = compute_geometry(MUG, cfg, seed=0, uid="mug")
+    assert out["1"].keys() == out["3"].keys()
+    for k in out["1"]:
+        np.testing.assert_array_equal(out["1"][k], out["3"][k], err_msg=k)
+
+
+def test_libigl_queries_bit_identical_for_any_igl_thread_count(watertight_mug, tmp_path):
+    """libigl threads its winding-number and distance queries itself (IGL_NUM_THREADS, read
+    once per process): each count in a process of its own."""
+    import subprocess
+    import sys
+
+    v, f = watertight_mug
+    pts = np.random.default_rng(2).uniform(-0.6, 0.6, (30_000, 3))
+    np.savez(tmp_path / "in.npz", v=v, f=f, p=pts)
+    code = ("import sys, numpy as np; from shapegen_data.geometry.sdf import winding_number, "
+            "unsigned_distance; d = np.load(sys.argv[1]); "
+            "np.savez(sys.argv[2], w=winding_number(d['v'], d['f'], d['p']), "
+            "u=unsigned_distance(d['v'], d['f'], d['p']))")
+    out = {}
+    for n in ("1", "4"):
+        dst = tmp_path / f"out{n}.npz"
+        env = {**__import__("os").environ, "IGL_NUM_THREADS": n}
+        subprocess.run([sys.executable, "-c", code, str(tmp_path / "in.npz"), str(dst)],
+                       check=True, env=env)
+        out[n] = np.load(dst)
+    for k in ("w", "u"):
+        np.testing.assert_array_equal(out["1"][k], out["4"][k], err_msg=k)
+    inside = out["1"]["w"] > 0.5
+    assert 0.01 < inside.mean() < 0.9
