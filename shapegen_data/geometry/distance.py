@@ -261,6 +261,25 @@ class MeshDistance:
             self._pseudo = (n, vn, en[inverse].reshape(-1, 3, 3))
         return self._pseudo
 
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: inside the closed, outward mesh, as ``signed(points) < 0`` says.
+
+        The sign alone, from libigl's fast winding number (threaded inside libigl, several
+        times cheaper than a nearest-triangle query far from the surface); where the winding
+        number is not clearly 0 or 1 (|w - 0.5| < 0.25: only on a mesh that is not closed),
+        from the exact signed distance instead."""
+        import igl  # noqa: PLC0415
+
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(p) == 0:
+            return np.zeros(0, dtype=bool)
+        w = np.asarray(igl.fast_winding_number(self.vertices, self.faces, p), dtype=np.float64)
+        out = w > 0.5
+        unsure = np.abs(w - 0.5) < 0.25
+        if unsure.any():
+            out[unsure] = self.signed(p[unsure]) < 0
+        return out
+
     def signed(self, points: np.ndarray) -> np.ndarray:
         """(N,) float64 exact signed distance, negative inside (closed, outward mesh).
         Chunked over the thread pool (see the module docstring)."""

@@ -188,11 +188,11 @@ def sample_iou_points(layout: str, sdf: MeshDistance, vertices: np.ndarray, face
     """Half uniform in the cube of side 1.2, half near the surface in the training layout.
     -> (points (n, 3) float32, occupancy (n,) bool: inside the watertight mesh)."""
     n_uni = n // 2
-    pu, vu = sample_uniform(sdf, n_uni, rng)
+    # the uniform half needs only its sign: the winding number (sdf.inside), not a distance
+    pu = np.asarray(rng.uniform(-CUBE_HALF, CUBE_HALF, size=(n_uni, 3)), dtype=np.float32)
+    inside_u = sdf.inside(pu.astype(np.float64))
     pn, vn, _ = sample_sdf(layout, sdf, vertices, faces, n - n_uni, rng)
-    p = np.concatenate([pu, pn])
-    v = np.concatenate([vu, vn.astype(np.float64)])
-    return p, v < 0
+    return np.concatenate([pu, pn]), np.concatenate([inside_u, vn < 0])
 
 
 __all__ = ["CUBE_HALF", "NEAR_BAND", "FAR_BAND", "PAPER_FRACTIONS", "SDFNET_BINS",
