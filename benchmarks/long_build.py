@@ -54,15 +54,20 @@ def fixtures_dir() -> Path:
     raise SystemExit("fixtures not found: set SHAPEGEN_FIXTURES")
 
 
-def write_objects(dst: Path, n: int, seed: int = 0) -> list[Path]:
-    """n OBJ files under dst/<category>/: fixture meshes, each under its own random rotation
-    and scale (0.5 to 2)."""
+def write_objects(dst: Path, n: int, seed: int = 0, bases_from: Path | None = None
+                  ) -> list[Path]:
+    """n OBJ files under dst/<category>/: the small fixture meshes (or every .obj under
+    ``bases_from``), each under its own random rotation and scale (0.5 to 2)."""
     import trimesh  # noqa: PLC0415
     from scipy.spatial.transform import Rotation  # noqa: PLC0415
 
-    fix = fixtures_dir()
+    if bases_from is not None:
+        fix, rels = Path(bases_from), sorted(str(p.relative_to(bases_from))
+                                             for p in Path(bases_from).rglob("*.obj"))
+    else:
+        fix, rels = fixtures_dir(), SMALL_MESHES
     bases = []
-    for rel in SMALL_MESHES:
+    for rel in rels:
         p = fix / rel
         if p.is_file():
             m = trimesh.load(p, force="mesh", process=False)

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# One GPU machine, one table (issue 14): Cycles views/s (Basic, LRBg; OPTIX then CUDA), the
+# geometry stage's objects/s on every CPU core, trainer steps/s and samples/s (batch 128,
+# 2,048 points, real shards; AMP on then off), one data-loader worker's samples/s beside
+# what a step consumes, eval seconds per object at 64 and 256 cells. The rows are described
+# in benchmarks/gpu_table.py.
+#
+#   bash benchmarks/gpu.sh                    # from a fresh clone: make install, then the table
+#   GPU_BENCH_TINY=1 bash benchmarks/gpu.sh   # tiny sizes on any machine (how it is tested
+#                                             # on the CPU); figures then mean nothing
+#
+# Target: under 8 minutes on one H100 or H200 (the table is cut at GPU_BENCH_TIMEOUT
+# seconds, default 450, after the install). On a GPU machine whose .venv torch has no CUDA
+# (requirements.lock pins a CPU build), the CUDA build of the same version is installed into
+# .venv from TORCH_CUDA_INDEX first; if that fails the trainer rows run on the CPU and say so.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+t0=$(date +%s)
+log=$(mktemp)
+if ! make install >"$log" 2>&1; then
+  echo "gpu.sh: make install failed:"; tail -20 "$log"; exit 1
+fi
+echo "gpu.sh: installed in $(( $(date +%s) - t0 )) s"
+PY=.venv/bin/python
+if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L 2>/dev/null | grep -q '^GPU '; then
+  nvidia-smi -L
+  if ! $PY -c 'import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)' 2>/dev/null; then
+    ver=$($PY -c 'import torch; print(torch.__version__.split("+")[0])')
+    idx=${TORCH_CUDA_INDEX:-https://download.pytorch.org/whl/cu124}
+    echo "gpu.sh: torch $ver in .venv has no CUDA; installing its CUDA build from $idx"
+    $PY -m pip install -q "torch==$ver" --index-url "$idx" >"$log" 2>&1 \
+      || { echo "gpu.sh: could not install a CUDA torch (trainer rows on the CPU):"; tail -3 "$log"; }
+  fi
+else
+  echo "gpu.sh: no NVIDIA GPU found: every row runs on the CPU"
+fi
+rm -f "$log"
+t1=$(date +%s)
+timeout --signal=INT --kill-after=20 "${GPU_BENCH_TIMEOUT:-450}" $PY benchmarks/gpu_table.py "$@"
+rc=$?
+[ $rc -eq 124 ] && echo "gpu.sh: the table ran past ${GPU_BENCH_TIMEOUT:-450} s and was cut"
+echo "gpu.sh: table $(( $(date +%s) - t1 )) s, total $(( $(date +%s) - t0 )) s"
+exit $rc
