@@ -64,8 +64,25 @@ demo: install
 test: install
 	$(BIN)/python -m pytest -n $(JOBS) --timeout=1200 -q tests
 
+# Every benchmark (benchmarks/*.py but BENCH_SKIP; gpu_table.py runs from benchmarks/gpu.sh),
+# its output shown as it runs and kept in $(BENCH_LOGS)/; then each one's "BENCH" line: its
+# figure beside its baseline, both measured in that same run.
+BENCH_SKIP ?= gpu_table
+BENCH_LOGS ?= .bench
 bench: install
-	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+	@mkdir -p $(BENCH_LOGS); rc=0; \
+	for b in benchmarks/*.py; do n=$$(basename $$b .py); \
+	  case " $(BENCH_SKIP) " in *" $$n "*) continue;; esac; \
+	  echo "== $$b"; \
+	  { $(BIN)/python $$b; echo $$? > $(BENCH_LOGS)/$$n.rc; } 2>&1 | tee $(BENCH_LOGS)/$$n.log; \
+	  [ "$$(cat $(BENCH_LOGS)/$$n.rc)" = 0 ] || { echo "== $$b failed"; rc=1; }; \
+	done; \
+	echo; echo "== each benchmark's figure beside its baseline (same run)"; \
+	for b in benchmarks/*.py; do n=$$(basename $$b .py); \
+	  case " $(BENCH_SKIP) " in *" $$n "*) continue;; esac; \
+	  grep -h '^BENCH ' $(BENCH_LOGS)/$$n.log 2>/dev/null \
+	    || echo "BENCH $$n: no BENCH line (see its output in $(BENCH_LOGS)/$$n.log)"; \
+	done; exit $$rc
 
 clean:
 	rm -rf $(VENV) $(LATEST) .venv-lock $(DEMO_OUT) .pytest_cache build *.egg-info

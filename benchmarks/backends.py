@@ -71,6 +71,10 @@ def main() -> None:
         print(f"{'backend':<26}{'wall s':>8}{'s/object':>10}  identical to local")
         for n, t in times.items():
             print(f"{n:<26}{t:>8.1f}{t / args.objects:>10.1f}  {same[n]}")
+        loc = times["local"]
+        print("BENCH backends: " + " | ".join(
+            f"{n} {t / args.objects:.1f} s/object ({t / loc:.2f}x local, identical {same[n]})"
+            for n, t in times.items()))
         shutil.rmtree(tmp, ignore_errors=True)
 
 

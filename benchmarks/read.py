@@ -126,6 +126,8 @@ def main() -> None:
               f"{orig_files / n:>14.0f}")
         print(f"speed-up: {sps_shard / sps_orig:.2f}x "
               "(shard bytes include the watertight mesh, surface and IoU points)")
+        print(f"BENCH read: shards {sps_shard:.1f} samples/s | original per-file layout "
+              f"{sps_orig:.1f} samples/s | {sps_shard / sps_orig:.2f}x")
 
 
 if __name__ == "__main__":

@@ -86,6 +86,9 @@ def main(argv=None) -> int:
         print(f"  {result['steps_per_s']:.3f} steps/s, {result['samples_per_s']:.2f} samples/s "
               f"({result['seconds_per_step']:.2f} s/step over {len(log)} steps)")
         print(f"  waiting on data: {100 * result['data_wait_share']:.1f}% of step time")
+        print(f"BENCH train: {result['samples_per_s']:.2f} samples/s on {result['device']} | "
+              f"no baseline of the original's trainer here; {100 * result['data_wait_share']:.1f}"
+              "% of each step spent waiting on data")
     return 0
 
 
