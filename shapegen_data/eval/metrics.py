@@ -85,9 +85,9 @@ def _check_convention(convention: str) -> None:
 
 
 def _unit(normals: np.ndarray) -> np.ndarray:
+    """Unit float64 normals; zero normals stay zero (they count as |n . n| = 0, never NaN)."""
     n = np.asarray(normals, dtype=np.float64)
     length = np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
-    # zero normals stay zero (they count as |n . n| = 0, never as NaN)
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 
 
@@ -103,6 +103,9 @@ def _spread_bits(x: np.ndarray) -> np.ndarray:
     return x
 
 
+_SPREAD = _spread_bits(np.arange(1 << MORTON_BITS, dtype=np.uint32))  # one gather per axis
+
+
 def morton_order(points: np.ndarray) -> np.ndarray:
     """(N,) int64 permutation that visits the (N, 3) points along a Z-order curve over their
     bounding box (the order among points of one cell is unspecified)."""
@@ -115,8 +118,8 @@ def morton_order(points: np.ndarray) -> np.ndarray:
     scale = ((1 << MORTON_BITS) - 1) / side if side > 0 else 0.0
     code = np.zeros(len(p), dtype=np.uint32)
     for k in range(3):
-        cell = ((cols[k] - lo[k]) * scale).astype(np.uint32)
-        code |= _spread_bits(cell) << np.uint32(k)
+        cell = ((cols[k] - lo[k]) * scale).astype(np.intp)
+        code |= _SPREAD[cell] << np.uint32(k)
     return np.argsort(code)
 
 
