@@ -226,6 +226,7 @@ class Recorder:
                 "stage": desc, "objects_done": self._count, "window_objects": n,
                 "s_per_object": (s["t"] - self._t_window) / max(n, 1),
                 "driver_rss_mb": s["driver_rss_mb"], "driver_fds": s["driver_fds"],
+                "load_average": os.getloadavg()[0],  # other jobs on the machine move s/object
                 "workers": {str(k): v for k, v in workers.items()},
                 # this stage's workers (the geometry pool stays up during rendering)
                 "worker_rss_mb_max": max((w["rss_mb"] for w in mine.values()), default=0.0),
@@ -304,14 +305,15 @@ def growth(report: dict) -> dict:
 
 def print_table(report: dict) -> None:
     print(f"{'stage':<14}{'objects':>8}{'s/object':>10}{'driver MB':>11}{'driver fds':>11}"
-          f"{'worker MB':>11}{'worker fds':>11}  worker pids")
+          f"{'worker MB':>11}{'worker fds':>11}{'load':>6}  worker pids")
     for r in report["rows"]:
         if r["stage"] == "start":
             print(f"{'start':<14}{0:>8}{'':>10}{r['driver_rss_mb']:>11.0f}{r['driver_fds']:>11}")
             continue
         print(f"{r['stage'][:14]:<14}{r['objects_done']:>8}{r['s_per_object']:>10.3f}"
               f"{r['driver_rss_mb']:>11.0f}{r['driver_fds']:>11}{r['worker_rss_mb_max']:>11.0f}"
-              f"{r['worker_fds_max']:>11}  {','.join(map(str, r['worker_pids']))}")
+              f"{r['worker_fds_max']:>11}{r['load_average']:>6.1f}  "
+              f"{','.join(map(str, r['worker_pids']))}")
 
 
 def main(argv=None) -> int:
