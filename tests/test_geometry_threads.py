@@ -119,3 +119,23 @@ def test_libigl_queries_bit_identical_for_any_igl_thread_count(watertight_mug, t
         np.testing.assert_array_equal(out["1"][k], out["4"][k], err_msg=k)
     inside = out["1"]["w"] > 0.5
     assert 0.01 < inside.mean() < 0.9
+
+
+def test_a_forked_child_gets_its_own_pool(watertight_mug):
+    import os
+
+    v, f = watertight_mug
+    pts = np.random.default_rng(4).uniform(-0.6, 0.6, (2 * D.CHUNK + 1, 3))
+    md = D.MeshDistance(v, f, threads=2)
+    ref = md.signed(pts)  # the parent's pool now exists
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # child: would hang on the parent's (threadless) pool
+        os.close(r)
+        ok = np.array_equal(md.signed(pts), ref)
+        os.write(w, b"1" if ok else b"0")
+        os._exit(0)
+    os.close(w)
+    got = os.read(r, 1)
+    os.waitpid(pid, 0)
+    assert got == b"1"

@@ -24,6 +24,7 @@ thresholds are counted on the same distances (nothing is computed twice).
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -161,6 +162,15 @@ class _Cloud:
 
 
 _BUILD_POOL: ThreadPoolExecutor | None = None
+
+
+def _forget_pool() -> None:  # a forked child has none of its parent's threads
+    global _BUILD_POOL
+    _BUILD_POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def _clouds(a: np.ndarray, b: np.ndarray, workers: int, a_normals=None, b_normals=None

@@ -35,6 +35,16 @@ _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
 
 
+def _forget_pools() -> None:  # a forked child has none of its parent's threads
+    global _POOLS_LOCK
+    _POOLS.clear()
+    _POOLS_LOCK = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pools)
+
+
 def default_threads() -> int:
     """SHAPEGEN_GEOMETRY_THREADS if set (>= 1), else the number of usable cores."""
     env = os.environ.get("SHAPEGEN_GEOMETRY_THREADS", "").strip()
