@@ -377,6 +377,7 @@ def iou(occupancy_pred: np.ndarray, occupancy_gt: np.ndarray) -> float:
 
 
 __all__ = ["DEFAULT_THRESHOLDS", "CONVENTIONS", "MAX_DISTANCE", "EmptyPredictionWarning",
-           "threshold_key", "parse_thresholds", "morton_order", "nearest", "Matching", "match_point_clouds",
+           "threshold_key", "parse_thresholds", "morton_order", "nearest", "Matching",
+           "match_point_clouds",
            "fscore_curve", "empty_scores", "warn_empty", "scores_from_matching",
            "score_point_clouds", "iou"]

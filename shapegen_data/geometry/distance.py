@@ -321,5 +321,6 @@ class MeshDistance:
         return np.where(outside, dist, -dist)
 
 
-__all__ = ["MeshDistance", "CHUNK", "default_threads", "map_chunks", "closest_point_on_triangles", "FACE", "VERTEX_A", "VERTEX_B",
+__all__ = ["MeshDistance", "CHUNK", "default_threads", "map_chunks",
+           "closest_point_on_triangles", "FACE", "VERTEX_A", "VERTEX_B",
            "VERTEX_C", "EDGE_AB", "EDGE_BC", "EDGE_CA"]
