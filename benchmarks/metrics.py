@@ -142,18 +142,23 @@ def original_scores(pointcloud, normals, pointcloud_gt, normals_gt):
     return out
 
 
+ROUNDS: dict = {}  # name -> [wall seconds of each round], of the last interleaved() call
+
+
 def interleaved(repeats: int, fns: dict) -> tuple[dict, dict, dict]:
     """Best wall seconds, the CPU seconds of that round and the last value of each function,
     run in alternating rounds (so a load spike from other processes hits every variant
-    alike)."""
+    alike). Every round's wall seconds are left in ROUNDS."""
     best = {k: float("inf") for k in fns}
     cpu = {k: float("nan") for k in fns}
     value = {}
+    ROUNDS.clear()
     for _ in range(repeats):
         for k, fn in fns.items():
             t0, c0 = time.perf_counter(), time.process_time()
             value[k] = fn()
             wall, c = time.perf_counter() - t0, time.process_time() - c0
+            ROUNDS.setdefault(k, []).append(wall)
             if wall < best[k]:
                 best[k], cpu[k] = wall, c
     return best, value, cpu
@@ -186,6 +191,9 @@ def main(argv=None) -> int:
     if PyKDTree is not None:
         fns["original_eval_mesh"] = lambda: original_scores(p, pn, g, gn)
     t, val, cpu = interleaved(args.repeats, fns)
+    round_ratio = (float(np.median(np.asarray(ROUNDS["original_eval_mesh"])
+                                   / np.asarray(ROUNDS["ours"])))
+                   if "original_eval_mesh" in ROUNDS else None)
     t1, val1, cpu1 = interleaved(1, {
         "ours_one_thread": lambda: score_point_clouds(p, g, pn, gn, workers=1),
         "simple_single_thread": lambda: simple_scores(p, pn, g, gn)})
@@ -221,6 +229,7 @@ def main(argv=None) -> int:
         "seconds_per_pair": {**t, "speedup_vs_simple": t["simple_single_thread"] / t["ours"],
                              "speedup_vs_original": (t["original_eval_mesh"] / t["ours"]
                                                      if "original_eval_mesh" in t else None),
+                             "speedup_vs_original_median_round": round_ratio,
                              "sampling_both_clouds": t_sample,
                              "score_meshes_without_iou": t_full["score_meshes"],
                              "iou_2x100K_points_icosphere_81920_faces": t_iou["iou"]},
@@ -259,7 +268,9 @@ def main(argv=None) -> int:
           + ", ".join(f"{k}: {sec:.3f} s/object" for k, sec in floor_per_object.items()))
     if s["speedup_vs_original"] is not None:
         print(f"BENCH metrics: ours {s['ours']:.3f} s/pair | original eval_mesh "
-              f"{s['original_eval_mesh']:.3f} s/pair | {s['speedup_vs_original']:.2f}x")
+              f"{s['original_eval_mesh']:.3f} s/pair | {s['speedup_vs_original']:.2f}x best vs "
+              f"best, {s['speedup_vs_original_median_round']:.2f}x median of the rounds' ratios, "
+              f"{c['original_eval_mesh'] / c['ours']:.2f}x cpu")
     else:
         print(f"BENCH metrics: ours {s['ours']:.3f} s/pair | original eval_mesh skipped "
               "(no pykdtree)")
