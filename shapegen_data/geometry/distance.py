@@ -290,16 +290,18 @@ class MeshDistance:
             out[unsure] = self.signed(p[unsure]) < 0
         return out
 
-    def signed(self, points: np.ndarray) -> np.ndarray:
-        """(N,) float64 exact signed distance, negative inside (closed, outward mesh).
-        Chunked over the thread pool (see the module docstring)."""
+    def signed(self, points: np.ndarray, max_distance: float = np.inf) -> np.ndarray:
+        """(N,) float64 exact signed distance, negative inside (closed, outward mesh);
+        +inf where no face lies within max_distance (a bound the BVH prunes with: the
+        values within it are those of an unbounded query). Chunked over the thread pool
+        (see the module docstring)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         pseudo = self._pseudonormals()  # once, before the threads
         out = np.empty(len(p))
-        inf = np.full(min(len(p), CHUNK), np.inf)
+        bound = np.full(min(len(p), CHUNK), float(max_distance))
 
         def run(a, b):
-            out[a:b] = self._signed_chunk(p[a:b], inf[:b - a], pseudo)
+            out[a:b] = self._signed_chunk(p[a:b], bound[:b - a], pseudo)
 
         map_chunks(run, len(p), self.threads)
         return out
@@ -317,8 +319,10 @@ class MeshDistance:
         for k, reg in enumerate((EDGE_AB, EDGE_BC, EDGE_CA)):
             m = r == reg
             pn[m] = en[face[m], k]
+        miss = face < 0
+        pn[miss] = 0.0
         outside = np.einsum("ij,ij->i", p - q, pn) >= 0
-        return np.where(outside, dist, -dist)
+        return np.where(miss, np.inf, np.where(outside, dist, -dist))
 
 
 __all__ = ["MeshDistance", "CHUNK", "default_threads", "map_chunks",

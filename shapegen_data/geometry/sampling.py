@@ -44,10 +44,12 @@ def split_counts(n: int, fractions) -> list[int]:
     return [int(c) for c in counts]
 
 
-def _f32_signed(sdf: MeshDistance, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(points rounded to float32, their exact signed distances float64)."""
+def _f32_signed(sdf: MeshDistance, points: np.ndarray, max_distance: float = np.inf
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(points rounded to float32, their exact signed distances float64; +inf beyond
+    max_distance)."""
     p32 = np.asarray(points, dtype=np.float32)
-    return p32, sdf.signed(p32.astype(np.float64))
+    return p32, sdf.signed(p32.astype(np.float64), max_distance)
 
 
 def sample_band(sdf: MeshDistance, vertices: np.ndarray, faces: np.ndarray, n: int,
@@ -67,7 +69,9 @@ def sample_band(sdf: MeshDistance, vertices: np.ndarray, faces: np.ndarray, n: i
         k = max(batch, 256)
         base, normal = sample_surface(vertices, faces, k, rng)
         r = (lo + (hi - lo) * rng.random(k)) * np.where(rng.random(k) < 0.5, -1.0, 1.0)
-        p32, val = _f32_signed(sdf, base + r[:, None] * normal)
+        # only |sdf| < hi is kept: the BVH may stop looking a little beyond hi (the margin
+        # covers its float32 radius); the values kept are those of an unbounded query
+        p32, val = _f32_signed(sdf, base + r[:, None] * normal, hi * (1 + 1e-3) + 1e-6)
         keep = (np.abs(val) >= lo) & (np.abs(val) < hi)
         got_p.append(p32[keep])
         got_v.append(val[keep])
@@ -188,11 +192,29 @@ def sample_iou_points(layout: str, sdf: MeshDistance, vertices: np.ndarray, face
     """Half uniform in the cube of side 1.2, half near the surface in the training layout.
     -> (points (n, 3) float32, occupancy (n,) bool: inside the watertight mesh)."""
     n_uni = n // 2
-    # the uniform half needs only its sign: the winding number (sdf.inside), not a distance
-    pu = np.asarray(rng.uniform(-CUBE_HALF, CUBE_HALF, size=(n_uni, 3)), dtype=np.float32)
-    inside_u = sdf.inside(pu.astype(np.float64))
-    pn, vn, _ = sample_sdf(layout, sdf, vertices, faces, n - n_uni, rng)
-    return np.concatenate([pu, pn]), np.concatenate([inside_u, vn < 0])
+    # uniform points need only their sign: the winding number (sdf.inside), not a distance
+    pu, inside_u = _uniform_inside(sdf, n_uni, rng)
+    if layout == "paper":  # sample_sdf_paper's draws, its uniform part by sign alone
+        n_near, n_mid, n_u2 = split_counts(n - n_uni, PAPER_FRACTIONS)
+        bands = [sample_band(sdf, vertices, faces, n_near, 0.0, NEAR_BAND, rng),
+                 sample_band(sdf, vertices, faces, n_mid, NEAR_BAND, FAR_BAND, rng)]
+        pu2, inside_u2 = _uniform_inside(sdf, n_u2, rng)
+        pn = np.concatenate([x[0] for x in bands] + [pu2])
+        inside_n = np.concatenate([x[1].astype(np.float32) < 0 for x in bands] + [inside_u2])
+        order = rng.permutation(len(pn))
+        pn, inside_n = pn[order], inside_n[order]
+    else:
+        pn, vn, _ = sample_sdf(layout, sdf, vertices, faces, n - n_uni, rng)
+        inside_n = vn < 0
+    return np.concatenate([pu, pn]), np.concatenate([inside_u, inside_n])
+
+
+def _uniform_inside(sdf: MeshDistance, n: int, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """n points uniform in the cube (as sample_uniform draws them) and whether each is
+    inside -> (points (n, 3) f32, inside (n,) bool)."""
+    p32 = np.asarray(rng.uniform(-CUBE_HALF, CUBE_HALF, size=(n, 3)), dtype=np.float32)
+    return p32, sdf.inside(p32.astype(np.float64))
 
 
 __all__ = ["CUBE_HALF", "NEAR_BAND", "FAR_BAND", "PAPER_FRACTIONS", "SDFNET_BINS",
