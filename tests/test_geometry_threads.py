@@ -139,3 +139,17 @@ def test_a_forked_child_gets_its_own_pool(watertight_mug):
     got = os.read(r, 1)
     os.waitpid(pid, 0)
     assert got == b"1"
+
+
+def test_bounded_signed_equals_unbounded_within_the_bound(watertight_mug):
+    v, f = watertight_mug
+    pts = np.random.default_rng(5).uniform(-0.6, 0.6, (D.CHUNK + 99, 3))
+    md = D.MeshDistance(v, f)
+    full = md.signed(pts)
+    bounded = md.signed(pts, 0.05)
+    within = np.abs(full) < 0.05
+    assert 0.05 < within.mean() < 0.95
+    np.testing.assert_array_equal(bounded[within], full[within])
+    assert np.isposinf(bounded[np.abs(full) > 0.0501]).all()
+    inside = md.inside(pts)
+    np.testing.assert_array_equal(inside[np.abs(full) > 1e-6], (full < 0)[np.abs(full) > 1e-6])
