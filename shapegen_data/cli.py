@@ -212,16 +212,18 @@ def split(root, source, preset, out):
 @main.command()
 @click.argument("pred_mesh", type=click.Path(path_type=Path))
 @click.argument("gt_mesh", type=click.Path(path_type=Path))
-@click.option("--pred-points", type=int, default=300_000, show_default=True)
+@click.option("--pred-points", type=int, default=None,
+              help="Points sampled on the prediction (default: 300000 paper, 100000 occnet).")
 @click.option("--gt-points", type=int, default=100_000, show_default=True)
 @click.option("--thresholds", default=None,
               help="F-score thresholds in %% of the unit side, comma-separated.")
 @click.option("--convention", type=click.Choice(["paper", "occnet"]), default="paper",
               show_default=True,
-              help="paper: SDFNet's (CD without the 0.5 factor, near-surface IoU); occnet: "
-                   "Occupancy Networks' (CD-L1 with the 0.5 factor, uniform IoU).")
+              help="paper: SDFNet's (CD without the 0.5 factor, IoU on the original's "
+                   "strata of the ground truth's signed distances); occnet: Occupancy "
+                   "Networks' (CD-L1 with the 0.5 factor, uniform IoU, 100000 points).")
 @click.option("--iou-points", type=int, default=100_000, show_default=True,
-              help="Points for each IoU (uniform in the cube, and near the surface).")
+              help="Points for the uniform IoU (the strata are the original's 32768).")
 @click.option("--normalize", is_flag=True,
               help="Put both meshes in the ground truth's normalized frame first "
                    "(bounding-box centre at the origin, longest side 1).")
@@ -259,10 +261,18 @@ _common_train = [
     click.argument("out", type=click.Path(path_type=Path)),
     click.option("--renders", required=True, help="Render set to train on (e.g. lrbg)."),
     click.option("--out", "run_dir", required=True, type=click.Path(path_type=Path),
-                 help="Run directory (checkpoint.pt, log.jsonl); resumes if present."),
+                 help="Run directory (checkpoint.pt, best.pt, log.jsonl); resumes if present."),
+    click.option("--preset", type=click.Choice(["paper", "small"]), default=None,
+                 help="paper (the default): the original's regime; small: batch 8, 1000 "
+                      "steps, validation every 500 steps on 64 objects x 2048 points. "
+                      "Options given explicitly win."),
     click.option("--subset", default="train", show_default=True),
-    click.option("--steps", type=int, default=1000, show_default=True),
-    click.option("--batch-size", type=int, default=8, show_default=True),
+    click.option("--steps", type=int, default=None,
+                 help="Stop after N steps (default: no limit; Ctrl-C stops and saves)."),
+    click.option("--epochs", type=int, default=None, help="Stop after N epochs."),
+    click.option("--batch-size", type=int, default=None,
+                 help="Global batch (default 128, as the original; split over torchrun's "
+                      "processes)."),
     click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
                  show_default=True),
     click.option("--workers", type=int, default=2, show_default=True,
@@ -275,12 +285,16 @@ _common_train = [
     click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate."),
     click.option("--log-every", type=int, default=10, show_default=True,
                  help="Write a log.jsonl line every N steps."),
-    click.option("--val-every", type=int, default=500, show_default=True,
-                 help="Validate on the val subset every N steps (0: never)."),
-    click.option("--val-objects", type=int, default=64, show_default=True,
-                 help="At most N val objects per validation."),
-    click.option("--checkpoint-every", type=int, default=500, show_default=True,
-                 help="Write checkpoint.pt every N steps (and at the end)."),
+    click.option("--val-every", type=int, default=None,
+                 help="Validate (loss and IoU; best.pt by IoU) every N steps (default: every "
+                      "epoch; 0: never)."),
+    click.option("--val-objects", type=int, default=None,
+                 help="At most N val objects per validation (default: all)."),
+    click.option("--val-points", type=int, default=None,
+                 help="SDF samples per val object (default 0: all stored samples)."),
+    click.option("--checkpoint-every", type=int, default=None,
+                 help="Write checkpoint.pt every N steps (default 500; also at each "
+                      "validation and at the end)."),
 ]
 
 
@@ -321,20 +335,33 @@ def train_sdfnet(out, **opts):
 
 @main.command("eval")
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--checkpoint", required=True, type=click.Path(path_type=Path),
-              help="Run directory (or checkpoint.pt) of a trained SDFNet.")
+@click.option("--checkpoint", default=None, type=click.Path(path_type=Path),
+              help="Run directory (its best.pt; checkpoint.pt with --last) or a .pt file.")
+@click.option("--last", is_flag=True, help="Use the run's last checkpoint, not best.pt.")
+@click.option("--oracle", is_flag=True,
+              help="No network: the exact signed distance of each watertight mesh, through "
+                   "the same grid, marching cubes and scoring (the reconstruction floor).")
+@click.option("--coords", type=click.Choice(["oc", "2dof", "3dof"]), default=None,
+              help="Frame (default: the run's; oc for --oracle).")
 @click.option("--renders", default=None, help="Render set to test on (default: the run's).")
 @click.option("--subset", default="test", show_default=True)
-@click.option("--resolution", type=int, default=128, show_default=True)
+@click.option("--resolution", type=int, default=64, show_default=True,
+              help="Grid cells a side over the box of side 1.7 (the original's 64).")
+@click.option("--coarse", type=int, default=None,
+              help="Coarsest grid of the coarse-to-fine extraction (default 16 for SDF, 32 "
+                   "for occupancy; 0: evaluate every grid point).")
+@click.option("--convention", type=click.Choice(["paper", "occnet"]), default="paper",
+              show_default=True)
 @click.option("--limit", type=int, default=None)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto")
 @click.option("--write-meshes", type=click.Path(path_type=Path), default=None,
               help="Folder for predicted meshes and side-by-side PNGs.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--pred-points", type=int, default=300_000, show_default=True,
-              help="Points sampled on each predicted mesh.")
+@click.option("--pred-points", type=int, default=None,
+              help="Points sampled on each predicted mesh (default: 300000 paper, 100000 "
+                   "occnet).")
 @click.option("--iou-points", type=int, default=100_000, show_default=True,
-              help="Points for IoU (when the predicted mesh is watertight).")
+              help="Points for the occnet convention's uniform IoU.")
 @click.option("--report", type=click.Path(path_type=Path), default=None,
               help="Also write a JSON file with the means per category and seen/unseen class.")
 @click.option("--json", "as_json", is_flag=True)

@@ -160,7 +160,7 @@ def test_empty_or_broken_prediction_scores_as_original(broken, convention):
         s = score_meshes(pv, pf, v, f, pred_points=1000, gt_points=1000, iou_points=1000,
                          convention=convention)
     assert s["cd"] == pytest.approx(2 * SQRT3 if convention == "paper" else SQRT3)
-    assert s["nc"] == 0 and s["iou"] == 0
+    assert s["nc"] == -1 and s["iou"] == 0  # NC -1 as the original and OccNet
     assert all(s[k] == 0 for k in FS_KEYS)
     assert all(s[f"precision@{k[3:]}"] == 0 and s[f"recall@{k[3:]}"] == 0 for k in FS_KEYS)
 

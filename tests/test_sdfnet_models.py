@@ -38,12 +38,14 @@ def test_shape_encoder_takes_the_input_channels_and_gives_a_256_code():
         enc(torch.randn(2, 3, 64, 64))
 
 
-def test_estimator_predicts_depth_and_unit_normals_at_the_input_size():
+def test_estimator_predicts_normalized_depth_unit_normals_and_silhouette():
     est = SketchEstimator().eval()
-    out = est(torch.randn(1, 3, 48, 48))
-    assert out.shape == (1, 4, 48, 48)
-    norms = out[:, 1:].norm(dim=1)
+    out = est(3 * torch.randn(2, 3, 48, 48))
+    assert out.shape == (2, 5, 48, 48)
+    assert out[:, 0].min() >= 0 and out[:, 0].max() <= 1  # normalized depth (a sigmoid)
+    norms = out[:, 1:4].norm(dim=1)
     assert torch.allclose(norms, torch.ones_like(norms), atol=1e-4)
+    assert out[:, 4].min() < 0 < out[:, 4].max() or out[:, 4].abs().max() > 0  # a logit
 
 
 def test_sdfnet_values_per_point_and_the_decoder_layout():
@@ -103,3 +105,9 @@ def test_sketch_loss_ignores_the_background():
     assert sketch_loss(pred, target, mask).item() == 0.0
     pred[..., :4, :] = 2.0
     assert sketch_loss(pred, target, mask).item() == pytest.approx(4.0)
+    # the silhouette channel adds its BCE over every pixel: 0 for a confident right answer
+    logit = torch.where(mask > 0, torch.full_like(mask, 50.0), torch.full_like(mask, -50.0))
+    right = torch.cat([torch.zeros(1, 4, 8, 8), logit], 1)
+    assert sketch_loss(right, target, mask).item() == pytest.approx(0.0, abs=1e-6)
+    wrong = torch.cat([torch.zeros(1, 4, 8, 8), -logit], 1)
+    assert sketch_loss(wrong, target, mask).item() == pytest.approx(50.0, rel=1e-3)

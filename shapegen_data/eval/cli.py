@@ -14,7 +14,7 @@ from ..geometry.normalize import load_mesh, normalization
 from .floor import FLOOR_THRESHOLDS, floor_summary, plot_floor, sampling_floor
 from .metrics import (DEFAULT_THRESHOLDS, EMPTY_NOTE, EmptyPredictionWarning,
                       parse_thresholds, threshold_key)
-from .score import score_meshes
+from .score import pred_points_for, score_meshes
 from .volume import is_watertight
 
 
@@ -54,20 +54,22 @@ def _order(keys, thresholds) -> list[str]:
 
 
 def metrics_command(pred_mesh, gt_mesh, *, as_json: bool = False, echo=print,
-                    pred_points: int = 300_000, gt_points: int = 100_000,
+                    pred_points: int | None = None, gt_points: int = 100_000,
                     thresholds: str | None = None, convention: str = "paper", seed: int = 0,
                     normalize: bool = False, iou_points: int = 100_000, **_ignored) -> int:
     """Score PRED_MESH against GT_MESH and print the metrics (one JSON object with --json).
 
     A missing file is an InputError (exit 2), as is an unreadable ground truth; an unreadable
-    or empty prediction scores as empty (CD 2 sqrt(3), F-scores 0, NC 0, IoU 0) with a
+    or empty prediction scores as empty (CD 2 sqrt(3), F-scores 0, NC -1, IoU 0) with a
     warning. ``normalize`` puts both meshes in the ground truth's normalized frame first.
+    ``pred_points`` None: the convention's (300K paper, 100K occnet). The paper IoU is on
+    the original's strata of the ground truth's signed distances (:mod:`.score`).
     """
     pred_mesh, gt_mesh = Path(pred_mesh), Path(gt_mesh)
     for label, p in (("predicted mesh", pred_mesh), ("ground-truth mesh", gt_mesh)):
         if not p.is_file():
             raise InputError(f"{p}: {label} not found")
-    pred_points = _positive("--pred-points", pred_points)
+    pred_points = _positive("--pred-points", pred_points_for(convention, pred_points))
     gt_points = _positive("--gt-points", gt_points)
     iou_points = _positive("--iou-points", iou_points)
     try:

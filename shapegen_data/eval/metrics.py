@@ -41,7 +41,10 @@ MAX_DISTANCE = math.sqrt(3.0)
 
 
 EMPTY_NOTE = ("scored as an empty prediction, as the original did (CD 2*sqrt(3), or sqrt(3) "
-              "as occnet's CD-L1; F-scores, NC and IoU 0)")
+              "as occnet's CD-L1; NC -1; F-scores and IoU 0)")
+
+#: Normal consistency of an empty prediction: -1, as the original's and OccNet's eval_mesh.
+EMPTY_NC = -1.0
 
 
 class EmptyPredictionWarning(UserWarning):
@@ -174,11 +177,12 @@ def empty_scores(thresholds=DEFAULT_THRESHOLDS, convention: str = "paper") -> di
     """The scores of a prediction with no surface, as the original gave them.
 
     CD 2 sqrt(3) (paper) or sqrt(3) (occnet CD-L1; CD-L2 3), accuracy and completeness
-    sqrt(3), NC 0, every F-score, precision and recall 0.
+    sqrt(3), NC (and both normal terms) -1 as both peers, every F-score, precision and
+    recall 0.
     """
     _check_convention(convention)
     out = {"accuracy": MAX_DISTANCE, "completeness": MAX_DISTANCE,
-           "normals_accuracy": 0.0, "normals_completeness": 0.0, "nc": 0.0}
+           "normals_accuracy": EMPTY_NC, "normals_completeness": EMPTY_NC, "nc": EMPTY_NC}
     if convention == "paper":
         out["cd"] = 2 * MAX_DISTANCE
     else:
@@ -278,7 +282,8 @@ def iou(occupancy_pred: np.ndarray, occupancy_gt: np.ndarray) -> float:
     return float(np.count_nonzero(a & b) / union)
 
 
-__all__ = ["DEFAULT_THRESHOLDS", "CONVENTIONS", "MAX_DISTANCE", "EmptyPredictionWarning",
+__all__ = ["DEFAULT_THRESHOLDS", "CONVENTIONS", "MAX_DISTANCE", "EMPTY_NC",
+           "EmptyPredictionWarning",
            "threshold_key", "parse_thresholds", "nearest", "Matching", "match_point_clouds",
            "fscore_curve", "empty_scores", "warn_empty", "scores_from_matching",
            "score_point_clouds", "iou"]

@@ -1,17 +1,21 @@
 """Score a predicted mesh against a ground-truth mesh or a dataset object's stored truth.
 
-Sampling follows the paper: 300K area-uniform points (with face normals) on the prediction,
-100K on the ground truth; the point metrics are those of :mod:`.metrics`. IoU comes from
-inside tests on two point sets (:mod:`.volume`):
+Sampling follows the paper: 300K area-uniform points (with face normals) on the prediction
+(100K under ``convention="occnet"``, as Occupancy Networks), 100K on the ground truth; the
+point metrics are those of :mod:`.metrics`. IoU comes from inside tests on two point sets
+(:mod:`.volume`):
 
-- ``iou_uniform``: uniform points in the cube of side 1.2 (1.1 under ``convention="occnet"``);
-- ``iou_near``: near-surface points in the training layout (the original's IoU; for a dataset
-  object, its stored SDF samples with ``sdf <= 0`` as inside, as the original used its SDF
-  samples);
+- ``iou_uniform``: uniform points in the cube of side 1.2 (1.1 under ``convention="occnet"``,
+  OccNet's 100K points in the unit cube padded by 0.1);
+- ``iou_near``: the original's strata (:func:`.volume.original_strata`: 32,768 nodes of the
+  256^3 grid over the cube of side 1.2 drawn by bins of the ground truth's signed distance),
+  inside for the ground truth where that distance is <= 0 and for the prediction by its own
+  inside test (paper convention only; for a dataset object, :func:`.volume.object_strata`);
 - ``iou``: the convention's IoU, ``iou_near`` for the paper, ``iou_uniform`` for occnet.
 
 Empty or broken predictions (no faces, NaN vertices, zero area) score as the original did
-(:func:`.metrics.empty_scores`, IoU 0) with an EmptyPredictionWarning, never an exception.
+(:func:`.metrics.empty_scores`: NC -1, IoU 0) with an EmptyPredictionWarning, never an
+exception.
 """
 
 from __future__ import annotations
@@ -26,11 +30,22 @@ from ..seeding import rng_for
 from .metrics import (DEFAULT_THRESHOLDS, _check_convention, empty_scores, iou,
                       match_point_clouds, scores_from_matching, warn_empty)
 from .volume import (OCCNET_CUBE_SIDE, PAPER_CUBE_SIDE, has_surface, is_watertight,
-                     occupancy, sample_near_surface, sample_uniform_cube)
+                     occupancy, original_strata, sample_near_surface, sample_uniform_cube)
 
 PRED_POINTS = 300_000
+#: Occupancy Networks sample 100K points on the prediction (its eval's n_points).
+OCCNET_PRED_POINTS = 100_000
 GT_POINTS = 100_000
 IOU_POINTS = 100_000
+
+
+def pred_points_for(convention: str, pred_points: int | None = None) -> int:
+    """Points sampled on the prediction: ``pred_points``, or the convention's (300K paper,
+    100K occnet)."""
+    _check_convention(convention)
+    if pred_points is not None:
+        return int(pred_points)
+    return PRED_POINTS if convention == "paper" else OCCNET_PRED_POINTS
 
 
 def cube_side(convention: str) -> float:
@@ -54,7 +69,7 @@ def _empty(thresholds, convention, with_iou: bool) -> dict:
 
 def score_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray,
                  gt_vertices: np.ndarray, gt_faces: np.ndarray, *,
-                 pred_points: int = PRED_POINTS, gt_points: int = GT_POINTS,
+                 pred_points: int | None = None, gt_points: int = GT_POINTS,
                  thresholds=DEFAULT_THRESHOLDS, convention: str = "paper",
                  iou_points: int = IOU_POINTS, compute_iou: bool | None = None,
                  seed: int = 0, uid: str = "", workers: int = -1) -> dict:
@@ -62,11 +77,13 @@ def score_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray,
 
     pred_vertices (V, 3), pred_faces (F, 3), gt_vertices (V', 3), gt_faces (F', 3), units of
     the unit side. ``compute_iou=None`` computes IoU when both meshes are watertight (then
-    the keys iou, iou_uniform, iou_near are present), True always, False never. Sampling is
-    seeded by (seed, uid). Raises MeshError when the ground truth has no surface.
+    the keys iou, iou_uniform, iou_near are present), True always, False never.
+    ``iou_points``: the uniform IoU's points (the strata are always the original's 32,768).
+    ``pred_points`` None: the convention's count. Sampling is seeded by (seed, uid). Raises
+    MeshError when the ground truth has no surface.
     Returns a dict of floats (see :func:`.metrics.scores_from_matching` and the module doc).
     """
-    _check_convention(convention)
+    pred_points = pred_points_for(convention, pred_points)
     if not has_surface(gt_vertices, gt_faces):
         raise MeshError("ground-truth mesh has no surface (no faces, NaN vertices or zero area)")
     pred_ok = has_surface(pred_vertices, pred_faces)
@@ -86,14 +103,15 @@ def score_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray,
     if compute_iou:
         uni = sample_uniform_cube(iou_points, rng_for(seed, uid, "metrics", "iou_uniform"),
                                   cube_side(convention))
-        near = sample_near_surface(gt_vertices, gt_faces, iou_points,
-                                   rng_for(seed, uid, "metrics", "iou_near"))
-        pts = np.concatenate([uni, near])
-        occ_pred = occupancy(pred_vertices, pred_faces, pts)
-        occ_gt = occupancy(gt_vertices, gt_faces, pts)
+        if convention == "paper":
+            near, near_sdf = original_strata(gt_vertices, gt_faces,
+                                             rng_for(seed, uid, "metrics", "iou_near"))
+        else:  # OccNet's IoU is the uniform one alone
+            near, near_sdf = np.zeros((0, 3)), np.zeros(0)
+        occ_pred = occupancy(pred_vertices, pred_faces, np.concatenate([uni, near]))
         k = len(uni)
-        _iou_keys(out, convention, iou(occ_pred[:k], occ_gt[:k]),
-                  iou(occ_pred[k:], occ_gt[k:]))
+        _iou_keys(out, convention, iou(occ_pred[:k], occupancy(gt_vertices, gt_faces, uni)),
+                  iou(occ_pred[k:], near_sdf <= 0) if len(near) else float("nan"))
     return out
 
 
@@ -103,7 +121,7 @@ def _transform(m: np.ndarray | None, points: np.ndarray) -> np.ndarray:
 
 
 def score_against_object(pred_vertices: np.ndarray, pred_faces: np.ndarray,
-                         geometry: Mapping, *, pred_points: int = PRED_POINTS,
+                         geometry: Mapping, *, pred_points: int | None = None,
                          gt_points: int | None = None, thresholds=DEFAULT_THRESHOLDS,
                          convention: str = "paper", iou_points: int = IOU_POINTS,
                          compute_iou: bool | None = None,
@@ -120,7 +138,7 @@ def score_against_object(pred_vertices: np.ndarray, pred_faces: np.ndarray,
     prediction is in the normalized frame. ``compute_iou=None`` computes IoU when the
     prediction is watertight (the stored mesh is). Returns the keys of :func:`score_meshes`.
     """
-    _check_convention(convention)
+    pred_points = pred_points_for(convention, pred_points)
     m = None if object_to_pred is None else np.asarray(object_to_pred, dtype=np.float64)
     g = _transform(m, geometry["surface_points"])
     gn = np.asarray(geometry["surface_normals"], dtype=np.float64).reshape(-1, 3)
@@ -167,5 +185,6 @@ def score_against_object(pred_vertices: np.ndarray, pred_faces: np.ndarray,
     return out
 
 
-__all__ = ["PRED_POINTS", "GT_POINTS", "IOU_POINTS", "cube_side", "score_meshes",
+__all__ = ["PRED_POINTS", "OCCNET_PRED_POINTS", "GT_POINTS", "IOU_POINTS", "cube_side",
+           "pred_points_for", "score_meshes",
            "score_against_object"]

@@ -1,5 +1,6 @@
-"""Run directories: ``checkpoint.pt`` (resumable: model, optimizer, step, RNG states, config)
-and ``log.jsonl`` (one JSON line per logged step)."""
+"""Run directories: ``checkpoint.pt`` (the last state, resumable: model, optimizer, step, RNG
+states, config), ``best.pt`` (the same payload at the best validation so far) and
+``log.jsonl`` (one JSON line per logged step)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import torch
 from ..errors import InputError
 
 CHECKPOINT = "checkpoint.pt"
+BEST = "best.pt"
 LOG = "log.jsonl"
 FORMAT = "shapegen-sdfnet/1"
 
@@ -23,6 +25,22 @@ def checkpoint_path(run: str | Path) -> Path:
     """RUN/checkpoint.pt for a run directory; a path to a .pt file is returned as is."""
     run = Path(run)
     return run if run.suffix == ".pt" or run.is_file() else run / CHECKPOINT
+
+
+def best_path(run: str | Path) -> Path:
+    """RUN/best.pt of a run directory."""
+    return Path(run) / BEST
+
+
+def eval_checkpoint(run: str | Path, last: bool = False) -> Path:
+    """The checkpoint ``eval`` reads from RUN: best.pt (the best validation IoU), or with
+    ``last`` (or when the run has no best.pt) checkpoint.pt; a .pt path is taken as is."""
+    run = Path(run)
+    if run.suffix == ".pt" or run.is_file():
+        return run
+    if not last and best_path(run).is_file():
+        return best_path(run)
+    return run / CHECKPOINT
 
 
 def rng_state() -> dict[str, Any]:
@@ -57,7 +75,8 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def save_checkpoint(run: str | Path, payload: dict[str, Any]) -> Path:
-    """Write RUN/checkpoint.pt atomically (temporary file, then rename)."""
+    """Write RUN/checkpoint.pt (or the .pt path given) atomically (temporary file, then
+    rename)."""
     path = checkpoint_path(run)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -102,5 +121,5 @@ def append_log(run: str | Path, record: dict) -> None:
         f.write(json.dumps(record, sort_keys=True) + "\n")
 
 
-__all__ = ["CHECKPOINT", "LOG", "checkpoint_path", "rng_state", "set_rng_state",
+__all__ = ["CHECKPOINT", "BEST", "LOG", "checkpoint_path", "best_path", "eval_checkpoint", "rng_state", "set_rng_state",
            "save_checkpoint", "load_checkpoint", "read_log", "truncate_log", "append_log"]

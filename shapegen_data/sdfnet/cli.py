@@ -4,6 +4,7 @@ parses; this turns options into library calls and prints)."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Callable
 
@@ -18,7 +19,8 @@ def _torch():
 
 
 def _config(out: Path, task: str, opts: dict):
-    from .train import TrainConfig
+    from .config import TrainConfig, apply_preset
+    opts = apply_preset(opts.pop("preset", None), opts)
     fields = TrainConfig.__dataclass_fields__
     unknown = sorted(k for k in opts if k not in fields)
     if unknown:
@@ -26,9 +28,12 @@ def _config(out: Path, task: str, opts: dict):
     if not (Path(out) / "index.json").is_file():
         raise InputError(f"{out}: not a shapegen dataset (no index.json)")
     cfg = TrainConfig(task=task, dataset=str(out), **opts)
-    for name in ("steps", "batch_size", "image_size", "points"):
-        if getattr(cfg, name) < 1:
+    for name in ("steps", "epochs", "batch_size", "image_size", "points"):
+        value = getattr(cfg, name)
+        if value is not None and value < 1:
             raise InputError(f"--{name.replace('_', '-')} must be at least 1")
+    if cfg.val_every is not None and cfg.val_every < 0:
+        raise InputError("--val-every must be 0 (never), N steps, or left out (every epoch)")
     if cfg.image_size < 32:
         raise InputError("--image-size must be at least 32 (ResNet-18 downsamples 32x)")
     return cfg
@@ -39,7 +44,10 @@ def _train(out, task: str, run_dir, echo: Callable, opts: dict) -> int:
     from .train import train
     cfg = _config(out, task, opts)
     result = train(cfg, run_dir, echo=echo)
-    echo(f"train: {run_dir}: checkpoint.pt and log.jsonl at step {result['step']}")
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun, rank 0 speaks
+        best = result.get("best")
+        echo(f"train: {run_dir}: checkpoint.pt and log.jsonl at step {result['step']}"
+             + (f"; best.pt from step {best['step']}" if best else ""))
     return 0
 
 
@@ -57,18 +65,24 @@ def train_sdfnet_command(out, *, run_dir, echo: Callable = print, **opts) -> int
     return _train(out, "sdfnet", run_dir, echo, opts)
 
 
-def eval_command(out, *, checkpoint, as_json: bool = False, echo: Callable = print,
-                 report=None, **opts) -> int:
-    """``shapegen eval OUT --checkpoint RUN ...``: prints a table, or with --json the object
-    ``{"mean": {...}, "objects": {uid: {...}}}``; --report also writes the means per
-    category and seen/unseen class to a JSON file."""
+def eval_command(out, *, checkpoint=None, oracle: bool = False, as_json: bool = False,
+                 echo: Callable = print, report=None, **opts) -> int:
+    """``shapegen eval OUT (--checkpoint RUN [--last] | --oracle) ...``: prints a table, or
+    with --json the object ``{"mean": {...}, "objects": {uid: {...}}}``; --report also
+    writes the means per category and seen/unseen class to a JSON file."""
     _torch()
     from .evaluate import evaluate, format_table
     if not (Path(out) / "index.json").is_file():
         raise InputError(f"{out}: not a shapegen dataset (no index.json)")
-    if opts.get("resolution", 128) < 8:
+    if (checkpoint is None) == (not oracle):
+        raise InputError("eval needs exactly one of --checkpoint RUN and --oracle")
+    if oracle and opts.get("last"):
+        raise InputError("--last picks a run's checkpoint; --oracle has no run")
+    if (opts.get("resolution") or 64) < 8:
         raise InputError("--resolution must be at least 8")
-    result = evaluate(checkpoint, Path(out), progress=False if as_json else None, **opts)
+    opts = {k: v for k, v in opts.items() if v is not None}
+    result = evaluate(checkpoint, Path(out), oracle=oracle,
+                      progress=False if as_json else None, **opts)
     if report is not None:
         Path(report).parent.mkdir(parents=True, exist_ok=True)
         Path(report).write_text(json.dumps(result, sort_keys=True, indent=1, default=float)

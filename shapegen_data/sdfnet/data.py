@@ -22,7 +22,7 @@ from torch.utils.data import Dataset, Sampler
 
 from ..errors import InputError
 from .frames import frame_rotation, to_frame
-from .inputs import input_channels, rgb_input, sketch_input, sketch_target
+from .inputs import estimator_target, input_channels, rgb_input, sketch_input
 
 TRAIN_STREAM, VAL_STREAM, EVAL_STREAM = 0, 1, 2
 TASKS = ("sdfnet", "estimator")
@@ -67,6 +67,14 @@ def select_uids(reader, subset: str, renders: str | None) -> list[str]:
     return sorted(out)
 
 
+def geometry_arrays(reader, uid: str, names: tuple[str, ...]) -> dict[str, Any]:
+    """Some of an object's geometry arrays (a reader that cannot select reads them all)."""
+    try:
+        return reader.geometry(uid, names=names)
+    except TypeError:
+        return reader.geometry(uid)
+
+
 def num_views(reader, uid: str, renders: str) -> int:
     """How many views object ``uid`` has in the render set ``renders``."""
     for name in ("num_views", "n_views", "views"):
@@ -81,7 +89,9 @@ def num_views(reader, uid: str, renders: str) -> int:
 
 
 class ViewStream(Sampler):
-    """Batches of keys ``(object index, draw)`` for training steps ``start .. end - 1``.
+    """Batches of keys ``(object index, draw)`` for training steps ``start .. end - 1``
+    (``end`` None: without end); under ``world`` > 1 processes, rank ``rank``'s part of each
+    step's global batch (its ``batch_size / world`` consecutive keys).
 
     The stream concatenates epochs; epoch e is a permutation of the objects drawn from
     (seed, e), and the item at stream position p has draw p. Step s holds positions
@@ -89,10 +99,14 @@ class ViewStream(Sampler):
     fewer objects than the batch size, and the batches of a step never depend on earlier ones.
     """
 
-    def __init__(self, n_objects: int, batch_size: int, seed: int, start: int, end: int):
+    def __init__(self, n_objects: int, batch_size: int, seed: int, start: int,
+                 end: int | None, rank: int = 0, world: int = 1):
         if n_objects <= 0:
             raise InputError("no objects to train on")
+        if batch_size % world:
+            raise InputError(f"batch size {batch_size} does not split over {world} processes")
         self.n, self.b, self.seed, self.start, self.end = n_objects, batch_size, seed, start, end
+        self.rank, self.world = rank, world
         self._perm_epoch, self._perm = -1, None
 
     def object_at(self, position: int) -> int:
@@ -103,10 +117,16 @@ class ViewStream(Sampler):
         return int(self._perm[j])
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
-        for step in range(self.start, self.end):
-            yield [(self.object_at(p), p) for p in range(step * self.b, (step + 1) * self.b)]
+        local = self.b // self.world
+        step = self.start
+        while self.end is None or step < self.end:
+            first = step * self.b + self.rank * local
+            yield [(self.object_at(p), p) for p in range(first, first + local)]
+            step += 1
 
     def __len__(self) -> int:
+        if self.end is None:
+            raise TypeError("an endless stream has no length")
         return max(0, self.end - self.start)
 
 
@@ -119,8 +139,11 @@ class ViewDataset(Dataset):
       (:func:`~shapegen_data.sdfnet.inputs.sketch_input`).
     - ``mask`` (1, S, S) float32: the silhouette (the ``est`` input keeps the estimate there).
     - sdfnet: ``points`` (T, 3) float32 and ``values`` (T,) float32 signed distances, T =
-      ``n_points``, in the frame of ``coords`` (see :mod:`~shapegen_data.sdfnet.frames`).
-    - estimator: ``target`` (4, S, S) float32, depth and camera-frame normals, 0 off the mask.
+      ``n_points`` (0: all stored samples), in the frame of ``coords`` (see :mod:`~shapegen_data.sdfnet.frames`).
+    - estimator: ``target`` (4, S, S) float32, normalized depth and camera-frame normals, 0
+      off the mask (:func:`~shapegen_data.sdfnet.inputs.estimator_target`).
+    - ``depth_range`` (2,) float32: the view's (d_min, d_max) over its silhouette, which
+      turns normalized depth back into absolute depth (the ``est`` input).
     - ``index`` (object index) and ``view`` (the view drawn).
     """
 
@@ -179,8 +202,9 @@ class ViewDataset(Dataset):
         view = self.reader.view(uid, self.renders, v)
         s = self.image_size
         out: dict[str, np.ndarray] = {"index": np.int64(index), "view": np.int64(v)}
-        target, mask = sketch_target(view["depth"], view["normal"], view["mask"], s)
+        target, mask, rng_d = estimator_target(view["depth"], view["normal"], view["mask"], s)
         out["mask"] = mask
+        out["depth_range"] = rng_d
         if self.task == "estimator" or self.input_kind in ("img", "est"):
             out["inputs"] = rgb_input(view["rgb"], s)
         else:
@@ -198,11 +222,16 @@ class ViewDataset(Dataset):
             return out
         if rng is None:
             rng = np.random.default_rng((self.seed, self.stream, index))
-        points, values = self.reader.sdf(uid, self.n_points, rng)
+        if self.n_points > 0:
+            points, values = self.reader.sdf(uid, self.n_points, rng)
+        else:  # every stored sample, in stored order (validation, as the original's -1)
+            g = geometry_arrays(self.reader, uid, ("sdf_points", "sdf_values"))
+            points, values = g["sdf_points"], g["sdf_values"]
         out["points"] = to_frame(points, rot)
         out["values"] = np.asarray(values, dtype=np.float32)
         return out
 
 
 __all__ = ["ViewDataset", "ViewStream", "open_reader", "object_table", "select_uids",
+           "geometry_arrays",
            "num_views", "TRAIN_STREAM", "VAL_STREAM", "EVAL_STREAM"]

@@ -1,40 +1,50 @@
-"""Evaluation of a trained SDFNet (or OccNet VC) run on a dataset (``shapegen eval``).
+"""Evaluation of a trained SDFNet (or OccNet VC) run on a dataset (``shapegen eval``), or of
+the oracle (``--oracle``): the same extraction and scoring with the exact signed distance of
+the watertight mesh in place of a network, the floor of the reconstruction path.
 
-For each object of the subset: one view drawn from (seed, uid); the network's values on a
-``resolution``^3 grid over the box of side 1.1 centred on the origin, in the run's frame
-(``oc``: the object frame, ``2dof``/``3dof``: turned by the view's rotation); marching cubes
-at the surface level (SDF 0 on the stored values, which is the original's 0.003 level) or
-the probability 0.2 (occupancy); the mesh scored with the
-metrics of :mod:`shapegen_data.eval` against the ground-truth surface points and normals
-taken into the same frame, and IoU from the network's occupancy at the ground-truth IoU
-points. Per-object results, means overall, per category, and for seen/unseen classes.
+For each object of the subset: one view drawn from (seed, uid); the function's values on
+the grid of :mod:`shapegen_data.eval.extract` (the original's: box of side 1.7, ``resolution``
+cells, default 64, coarse to fine) in the run's frame (``oc``: the object frame,
+``2dof``/``3dof``: turned by the view's rotation); marching cubes at the surface level (SDF 0
+on the stored values, which is the original's 0.003 level) or the probability 0.2
+(occupancy); the mesh scored with the metrics of :mod:`shapegen_data.eval` against the
+ground-truth surface points and normals taken into the same frame. IoU (paper convention) as
+the original: the network's inside test (SDF <= 0, probability >= 0.2) at the object's
+strata (:func:`shapegen_data.eval.volume.object_strata`, the "sdfnet-code" samples) against
+theirs, for every object; ``convention="occnet"`` takes OccNet's uniform IoU of the mesh.
+Per-object results, means overall, per category, and for seen/unseen classes.
 """
 
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 
 from ..errors import InputError
 from ..eval import EmptyPredictionWarning, score_against_object
+from ..eval.extract import BOX, COARSE, RESOLUTION, extract_mesh, grid_points, sample_grid
+from ..eval.score import pred_points_for
+from ..eval.volume import iou_from_values, object_strata
+from ..geometry.distance import MeshDistance
 from ..seeding import rng_for
 from ..splits import SHAPENET_SEEN_13
-from .checkpoint import checkpoint_path, load_checkpoint
+from .checkpoint import eval_checkpoint, load_checkpoint
+from .config import TrainConfig, config_from_dict, resolve_device
 from .data import ViewDataset, num_views, object_table, open_reader, select_uids
-from .frames import to_frame
-from .losses import ISO, OCC_THRESHOLD
-from .models import SDFNet, SketchEstimator
-from .train import SketchFromEstimate, TrainConfig, build_model, resolve_device
+from .frames import frame_rotation, to_frame
+from .losses import ISO, OCC_THRESHOLD, inside
+from .models import SDFNet, SketchEstimator, SketchFromEstimate, build_model
 
-#: Side of the cube the SDF is predicted in (the normalized object spans at most 1).
-BOX = 1.1
+#: Coarsest grid of the refinement for occupancy (no distance bound to lean on): OccNet's 32.
+COARSE_OCC = 32
 
 
 @dataclass
@@ -46,6 +56,7 @@ class LoadedRun:
     config: TrainConfig
     device: torch.device
     step: int
+    path: Path | None = None
 
     @property
     def level(self) -> float:
@@ -53,13 +64,14 @@ class LoadedRun:
         return ISO if self.config.rep == "sdf" else OCC_THRESHOLD
 
 
-def load_run(run: str | Path, device: str = "auto") -> LoadedRun:
-    """The SDFNet of a run directory (or checkpoint file), in eval mode on ``device``."""
-    ckpt = load_checkpoint(run)
-    fields = TrainConfig.__dataclass_fields__
-    cfg = TrainConfig(**{k: v for k, v in ckpt["config"].items() if k in fields})
+def load_run(run: str | Path, device: str = "auto", last: bool = False) -> LoadedRun:
+    """The SDFNet of a run directory (its best.pt, or checkpoint.pt with ``last`` or when
+    there is no best.pt) or of a checkpoint file, in eval mode on ``device``."""
+    path = eval_checkpoint(run, last)
+    ckpt = load_checkpoint(path)
+    cfg = config_from_dict(ckpt["config"])
     if cfg.task != "sdfnet":
-        raise InputError(f"{checkpoint_path(run)}: an estimator run; eval needs an SDFNet run")
+        raise InputError(f"{path}: an estimator run; eval needs an SDFNet run")
     dev = resolve_device(device)
     model = build_model(cfg)
     model.load_state_dict(ckpt["model"])
@@ -67,58 +79,69 @@ def load_run(run: str | Path, device: str = "auto") -> LoadedRun:
     adapter = None
     if cfg.input_kind == "est":
         if ckpt.get("estimator") is None:
-            raise InputError(f"{checkpoint_path(run)}: input est but no estimator weights")
+            raise InputError(f"{path}: input est but no estimator weights")
         est = SketchEstimator()
         est.load_state_dict(ckpt["estimator"])
         adapter = SketchFromEstimate(est).to(dev)
-    return LoadedRun(model, adapter, cfg, dev, int(ckpt["step"]))
+    return LoadedRun(model, adapter, cfg, dev, int(ckpt["step"]), path)
 
 
-def grid_points(resolution: int, box: float = BOX) -> tuple[np.ndarray, np.ndarray]:
-    """Axis samples (R,) and the grid's points (R^3, 3) float32, x slowest (volume[i, j, k]
-    sits at (axis[i], axis[j], axis[k]))."""
-    axis = np.linspace(-box / 2, box / 2, resolution, dtype=np.float32)
-    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
-    return axis, np.stack([x, y, z], -1).reshape(-1, 3)
+def auto_chunk(device: torch.device) -> int:
+    """Query points per decoder call: about half the free GPU memory (some 8 KB a point for
+    the 256-wide decoder's activations), 65,536 on the CPU."""
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return int(min(max(free // 2 // 8192, 65536), 4_000_000))
+    return 65536
 
 
 @torch.no_grad()
-def predict_values(loaded: LoadedRun, inputs: torch.Tensor, mask: torch.Tensor | None,
-                   points: np.ndarray, chunk: int = 65536) -> np.ndarray:
-    """Network values (N,) float32 at (N, 3) points in the run's frame for one input image
-    (1, C, S, S): SDF, or occupancy probability for ``rep="occ"``."""
+def network_field(loaded: LoadedRun, inputs: torch.Tensor, mask: torch.Tensor | None,
+                  depth_range: torch.Tensor | None = None, chunk: int | None = None
+                  ) -> Callable[[np.ndarray], np.ndarray]:
+    """The network for one input image (1, C, S, S) as a function of (N, 3) points in the
+    run's frame -> (N,) float32 values (SDF, or occupancy probability for ``rep="occ"``);
+    the image is encoded once, the points go through the decoder ``chunk`` at a time."""
     dev = loaded.device
     x = inputs.to(dev)
     if loaded.adapter is not None:
-        x = loaded.adapter(x, mask.to(dev))
+        x = loaded.adapter(x, mask.to(dev), depth_range.to(dev))
     code = loaded.model.encoder(x)
-    out = []
-    for i in range(0, len(points), chunk):
-        p = torch.from_numpy(np.ascontiguousarray(points[i:i + chunk])).to(dev)[None]
-        v = loaded.model.decoder(p, code)[0].float()
-        if loaded.config.rep == "occ":
-            v = torch.sigmoid(v)
-        out.append(v.cpu().numpy())
-    return np.concatenate(out) if out else np.zeros(0, np.float32)
+    chunk = chunk or auto_chunk(dev)
+
+    @torch.no_grad()
+    def fn(points: np.ndarray) -> np.ndarray:
+        out = []
+        for i in range(0, len(points), chunk):
+            p = torch.from_numpy(np.ascontiguousarray(points[i:i + chunk], np.float32))
+            v = loaded.model.decoder(p.to(dev)[None], code)[0].float()
+            if loaded.config.rep == "occ":
+                v = torch.sigmoid(v)
+            out.append(v.cpu().numpy())
+        return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+    return fn
 
 
-def extract_mesh(volume: np.ndarray, axis: np.ndarray, level: float, inside_low: bool
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Marching cubes of a (R, R, R) volume sampled at ``axis`` per dimension at ``level`` ->
-    vertices (V, 3) float32 and faces (F, 3) int32, wound outward (empty when the level is
-    not crossed). ``inside_low``: True for SDF (inside below the level), False for occupancy.
-    The volume is padded with outside values so surfaces reaching the box still close."""
-    from skimage.measure import marching_cubes
-    fill = np.float32(level + 1.0) if inside_low else np.float32(level - 1.0)
-    vol = np.pad(volume.astype(np.float32), 1, constant_values=fill)
-    if not (vol.min() < level < vol.max()):
-        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
-    step = float(axis[1] - axis[0])
-    verts, faces, _, _ = marching_cubes(vol, level=level, spacing=(step, step, step),
-                                        gradient_direction="descent" if inside_low
-                                        else "ascent")
-    verts = verts + (axis[0] - step)
-    return verts.astype(np.float32), faces.astype(np.int32)
+def predict_values(loaded: LoadedRun, inputs: torch.Tensor, mask: torch.Tensor | None,
+                   points: np.ndarray, chunk: int = 65536,
+                   depth_range: torch.Tensor | None = None) -> np.ndarray:
+    """Network values (N,) float32 at (N, 3) points in the run's frame for one input image."""
+    return network_field(loaded, inputs, mask, depth_range, chunk)(points)
+
+
+def oracle_field(geometry: dict, rotation: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """The exact signed distance (negative inside) of the object's watertight mesh as a
+    function of (N, 3) points in the frame of ``rotation`` (object frame -> that frame)."""
+    sdf = MeshDistance(np.asarray(geometry["mesh_vertices"], np.float64),
+                       np.asarray(geometry["mesh_faces"], np.int64))
+    rot = np.asarray(rotation, np.float64)
+
+    def fn(points: np.ndarray) -> np.ndarray:
+        # p_frame = R p_obj, so p_obj = R^T p_frame: rows times R
+        return sdf.signed(np.asarray(points, np.float64) @ rot).astype(np.float32)
+
+    return fn
 
 
 def group_of(category: str) -> str:
@@ -129,7 +152,7 @@ def mean_of(rows: list[dict]) -> dict[str, float]:
     """Mean of each numeric metric over rows (NaN values left out)."""
     keys = sorted({k for r in rows for k, v in r.items()
                    if isinstance(v, (int, float)) and not isinstance(v, bool)
-                   and k not in ("view",)})
+                   and k not in ("view", "faces")})
     out = {}
     for k in keys:
         vals = [float(r[k]) for r in rows if k in r and not math.isnan(float(r[k]))]
@@ -137,59 +160,113 @@ def mean_of(rows: list[dict]) -> dict[str, float]:
     return out
 
 
-def evaluate(run: str | Path, dataset: Any, *, renders: str | None = None,
-             subset: str = "test", resolution: int = 128, limit: int | None = None,
-             device: str = "auto", seed: int = 0, write_meshes: str | Path | None = None,
-             pred_points: int = 300_000, gt_points: int | None = None,
-             iou_points: int = 100_000, chunk: int = 65536, progress: bool | None = None
+def _dataset_root(reader, dataset) -> Path | None:
+    """The dataset folder (for the strata cache), or None for an in-memory reader."""
+    if isinstance(dataset, (str, Path)):
+        return Path(dataset)
+    root = getattr(reader, "root", None) or getattr(reader, "path", None)
+    return Path(root) if root is not None else None
+
+
+def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
+             coords: str | None = None, renders: str | None = None, subset: str = "test",
+             resolution: int = RESOLUTION, limit: int | None = None, device: str = "auto",
+             seed: int = 0, write_meshes: str | Path | None = None,
+             pred_points: int | None = None, gt_points: int | None = None,
+             convention: str = "paper", iou_points: int = 100_000, chunk: int | None = None,
+             coarse: int | None = None, last: bool = False, progress: bool | None = None
              ) -> dict[str, Any]:
     """Reconstruct and score each object of ``subset``; ``dataset`` is a folder or a reader.
 
-    Scoring is :func:`shapegen_data.eval.score_against_object` (paper convention):
-    ``pred_points`` samples on the prediction against the stored surface points (all, or
-    ``gt_points`` of them) taken into the run's frame; IoU on ``iou_points`` points when the
-    predicted mesh is watertight.
+    ``run``: the run directory (best.pt, or checkpoint.pt with ``last``) or checkpoint; with
+    ``oracle`` no run: the exact SDF of each watertight mesh in the frame of ``coords``
+    (default ``oc``). ``coords`` with a run must be the run's. ``resolution``: grid cells a
+    side over the box of side 1.7; ``coarse``: the coarsest grid of the refinement (None: 16
+    for SDF, 32 for occupancy; 0: dense). Scoring is
+    :func:`shapegen_data.eval.score_against_object`: ``pred_points`` samples on the prediction
+    (None: 300K paper, 100K occnet) against the stored surface points (all, or ``gt_points``)
+    in the run's frame; IoU as the module says.
 
     Returns ``{"mean": {metric: value}, "objects": {uid: {metric: value, "category",
-    "view"}}, "groups": {"category/<c>" | "seen" | "unseen": {"n", metric: mean}}}``.
+    "view", "faces", "empty", "seconds", "evaluated"}}, "groups": {"category/<c>" | "seen" |
+    "unseen": {"n", metric: mean}}}``; ``seconds`` is the object's time from the input to its
+    scores, ``evaluated`` the number of points the function was evaluated at.
     """
-    loaded = load_run(run, device)
-    cfg = loaded.config
-    renders = renders or cfg.renders
     reader = open_reader(dataset)
+    if oracle:
+        loaded = None
+        coords = coords or "oc"
+        rep, input_kind, image_size = "sdf", "gt", 32
+        level = ISO
+        if renders is None and coords != "oc":
+            scenes = list(getattr(reader, "scenes", []) or [])
+            if not scenes:
+                raise InputError(f"{dataset}: --coords {coords} needs a render set (the "
+                                 f"views' rotations) and the dataset has none")
+            renders = scenes[0]
+    else:
+        if run is None:
+            raise InputError("eval needs --checkpoint RUN or --oracle")
+        loaded = load_run(run, device, last=last)
+        cfg = loaded.config
+        if coords is not None and coords != cfg.coords:
+            raise InputError(f"--coords {coords}: the run {run} predicts in {cfg.coords}")
+        coords, rep, input_kind, image_size = cfg.coords, cfg.rep, cfg.input_kind, cfg.image_size
+        level = loaded.level
+        renders = renders or cfg.renders
+    frame_rotation(np.eye(4), coords)  # validates
+    pred_points = pred_points_for(convention, pred_points)
     uids = select_uids(reader, subset, renders)
     if limit is not None:
         uids = uids[:limit]
     if not uids:
-        raise InputError(f"{dataset}: no objects in subset '{subset}' with render set "
-                         f"'{renders}'")
+        raise InputError(f"{dataset}: no objects in subset '{subset}'"
+                         + (f" with render set '{renders}'" if renders else ""))
+    if coarse is None:
+        coarse = COARSE if rep == "sdf" else COARSE_OCC
     table = object_table(reader)
-    ds = ViewDataset(reader, uids, renders, input_kind=cfg.input_kind, coords=cfg.coords,
-                     image_size=cfg.image_size, seed=seed)
-    axis, grid = grid_points(resolution)
+    root = _dataset_root(reader, dataset)
+    ds = None
+    if renders is not None:
+        ds = ViewDataset(reader, uids, renders, input_kind=input_kind, coords=coords,
+                         image_size=image_size, seed=seed)
     out_dir = Path(write_meshes) if write_meshes else None
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
     objects: dict[str, dict] = {}
     for uid in tqdm(uids, desc="eval", disable=None if progress is None else not progress):
-        rng = rng_for(seed, uid, "eval_view")
-        v = int(rng.integers(num_views(reader, uid, renders)))
-        item = ds.item(uid, v, with_sdf=False)
-        inputs = torch.from_numpy(item["inputs"])[None]
-        mask = torch.from_numpy(item["mask"])[None]
-        values = predict_values(loaded, inputs, mask, grid, chunk)
-        verts, faces = extract_mesh(values.reshape((resolution,) * 3), axis, loaded.level,
-                                    inside_low=cfg.rep == "sdf")
         g = reader.geometry(uid)
-        rot = item["rotation"]
+        strata = object_strata(g, uid, root, seed) if convention == "paper" else None
+        t0 = time.perf_counter()
+        item, v = None, -1
+        if ds is not None:
+            rng = rng_for(seed, uid, "eval_view")
+            v = int(rng.integers(num_views(reader, uid, renders)))
+            item = ds.item(uid, v, with_sdf=False)
+        rot = item["rotation"] if item is not None else np.eye(3, dtype=np.float32)
+        if loaded is None:
+            fn = oracle_field(g, rot)
+        else:
+            fn = network_field(loaded, torch.from_numpy(item["inputs"])[None],
+                               torch.from_numpy(item["mask"])[None],
+                               torch.from_numpy(item["depth_range"])[None], chunk)
+        axis, volume, n_eval = sample_grid(fn, resolution, BOX, level=level,
+                                           sdf=rep == "sdf", coarse=coarse or None)
+        verts, faces = extract_mesh(volume, axis, level, inside_low=rep == "sdf")
         object_to_pred = np.eye(4)
         object_to_pred[:3, :3] = rot
         with warnings.catch_warnings():  # an empty prediction scores as the original's worst
             warnings.simplefilter("ignore", EmptyPredictionWarning)
-            m = dict(score_against_object(verts, faces, g, object_to_pred=object_to_pred,
-                                          pred_points=pred_points, gt_points=gt_points,
-                                          iou_points=iou_points, seed=seed, uid=uid))
+            m = dict(score_against_object(
+                verts, faces, g, object_to_pred=object_to_pred, pred_points=pred_points,
+                gt_points=gt_points, convention=convention, iou_points=iou_points,
+                compute_iou=None if convention == "occnet" else False, seed=seed, uid=uid))
+        if strata is not None:
+            values = fn(to_frame(strata[0], rot))
+            m["iou"] = iou_from_values(inside(values, rep), strata[1])
+        m["seconds"] = time.perf_counter() - t0
+        m["evaluated"] = int(n_eval)
         m["empty"] = len(faces) == 0
         category = str(table.get(uid, {}).get("category", g.get("attrs", {}).get("category", "")))
         m.update({"category": category, "view": v, "faces": int(len(faces))})
@@ -206,16 +283,18 @@ def evaluate(run: str | Path, dataset: Any, *, renders: str | None = None,
 
 
 def write_prediction(out_dir: Path, uid: str, verts: np.ndarray, faces: np.ndarray,
-                     item: dict, gt_points: np.ndarray, rotation: np.ndarray) -> None:
-    """OUT/<uid>.ply (the predicted mesh, in the run's frame) and OUT/<uid>.png: the input
-    view, the predicted surface and the ground truth, both projected through the view's
-    camera (colour: depth)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+                     item: dict | None, gt_points: np.ndarray, rotation: np.ndarray) -> None:
+    """OUT/<uid>.ply (the predicted mesh, in the run's frame) and, when there is a view,
+    OUT/<uid>.png: the input view, the predicted surface and the ground truth, both projected
+    through the view's camera (colour: depth)."""
     import trimesh
     if len(faces):
         trimesh.Trimesh(verts, faces, process=False).export(out_dir / f"{uid}.ply")
+    if item is None:
+        return
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
     to_cam = item["camera_rotation"] @ rotation.T  # the run's frame -> the camera frame
     h, w = item["rgb"].shape[:2]
     fig, axes = plt.subplots(1, 3, figsize=(9, 3))
@@ -253,5 +332,6 @@ def format_table(result: dict[str, Any], metrics: tuple[str, ...] = (
     return "\n".join(lines)
 
 
-__all__ = ["BOX", "LoadedRun", "load_run", "grid_points", "predict_values", "extract_mesh",
+__all__ = ["BOX", "RESOLUTION", "LoadedRun", "load_run", "auto_chunk", "network_field",
+           "oracle_field", "grid_points", "predict_values", "extract_mesh", "sample_grid",
            "evaluate", "format_table", "mean_of", "group_of", "write_prediction"]

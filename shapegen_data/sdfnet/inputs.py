@@ -1,6 +1,12 @@
 """Network inputs from one rendered view: the RGB image (``img``) and the 2.5D sketch
 (``gt`` depth and normals, or the estimator's ``est``).
 
+Depth as the paper (after GenRe) and the original: the estimator predicts *normalized* depth
+``n = (d - d_min) / (d_max - d_min)`` inside the silhouette, where (d_min, d_max) is the range
+of the view's planar depth over its silhouette (the original's ``depth_NPZ`` ``min_max``), and
+the consumer turns it back into absolute depth ``d = n (d_max - d_min) + d_min`` on the
+ground-truth silhouette, background at BACKGROUND_DEPTH (the original ``dataloader.py``).
+
 Preprocessing is numpy (runs in DataLoader workers); :func:`compose_sketch` is its torch twin
 for estimates made on the training device.
 """
@@ -60,6 +66,34 @@ def sketch_target(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, size:
     return sketch, m[None].astype(np.float32)
 
 
+def depth_range(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(2,) float32 (d_min, d_max): the planar depth's range over the silhouette of one view
+    (H, W) at its stored resolution; (0, 1) for an empty silhouette, and d_max > d_min."""
+    d = np.asarray(depth, dtype=np.float32)[np.asarray(mask, dtype=bool)]
+    if d.size == 0:
+        return np.array([0.0, 1.0], np.float32)
+    lo, hi = float(d.min()), float(d.max())
+    return np.array([lo, max(hi, lo + 1e-6)], np.float32)
+
+
+def normalize_depth(depth: np.ndarray, mask: np.ndarray, rng: np.ndarray) -> np.ndarray:
+    """Planar depth (..., H, W) -> normalized depth in [0, 1] on ``mask``, 0 elsewhere, with
+    ``rng`` = (d_min, d_max) from :func:`depth_range`."""
+    lo, hi = float(rng[0]), float(rng[1])
+    n = (np.asarray(depth, np.float32) - lo) / (hi - lo)
+    return np.where(np.asarray(mask, bool), np.clip(n, 0.0, 1.0), 0.0).astype(np.float32)
+
+
+def estimator_target(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, size: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The estimator's target (4, size, size) float32 (normalized depth, camera-frame normal;
+    0 off the object), the mask (1, size, size) float32 and the view's depth range (2,)."""
+    rng = depth_range(depth, mask)
+    sketch, m = sketch_target(depth, normal, mask, size)
+    sketch[0] = normalize_depth(sketch[0], m[0] > 0, rng)
+    return sketch, m, rng
+
+
 def sketch_input(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, size: int
                  ) -> np.ndarray:
     """The ``gt`` input (4, size, size) float32: depth with the background at
@@ -69,16 +103,30 @@ def sketch_input(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, size: 
     return sketch
 
 
-def compose_sketch(estimate: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The ``est`` input: estimator output (B, 4, H, W) and the ground-truth silhouette
-    (B, 1, H, W), as the paper uses to make absolute depth -> (B, 4, H, W), laid out as
+def absolute_depth(normalized: torch.Tensor, mask: torch.Tensor, rng: torch.Tensor
+                   ) -> torch.Tensor:
+    """Normalized depth (B, 1, H, W), the ground-truth silhouette (B, 1, H, W) and each
+    view's (d_min, d_max) (B, 2) -> absolute planar depth (B, 1, H, W) on the silhouette,
+    BACKGROUND_DEPTH elsewhere (the original's de-normalization)."""
+    lo = rng[:, :1, None, None].to(normalized.dtype)
+    hi = rng[:, 1:, None, None].to(normalized.dtype)
+    d = normalized * (hi - lo) + lo
+    return torch.where(mask > 0.5, d, torch.full_like(d, BACKGROUND_DEPTH))
+
+
+def compose_sketch(estimate: torch.Tensor, mask: torch.Tensor, rng: torch.Tensor
+                   ) -> torch.Tensor:
+    """The ``est`` input: estimator output (B, 5, H, W) (normalized depth, normal,
+    silhouette logit), the ground-truth silhouette (B, 1, H, W) and each view's depth range
+    (B, 2), as the paper uses them to make absolute depth -> (B, 4, H, W), laid out as
     :func:`sketch_input` (background depth BACKGROUND_DEPTH, normals 0 there)."""
     fg = mask > 0.5
-    depth = torch.where(fg, estimate[:, :1], torch.full_like(estimate[:, :1], BACKGROUND_DEPTH))
-    normal = estimate[:, 1:] * fg
+    depth = absolute_depth(estimate[:, :1], mask, rng)
+    normal = estimate[:, 1:4] * fg
     return torch.cat([depth, normal], dim=1)
 
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "BACKGROUND_DEPTH", "INPUT_KINDS",
            "DEFAULT_IMAGE_SIZE", "input_channels", "rgb_input", "resize_nearest",
-           "sketch_target", "sketch_input", "compose_sketch"]
+           "sketch_target", "sketch_input", "depth_range", "normalize_depth", "estimator_target",
+           "absolute_depth", "compose_sketch"]

@@ -43,11 +43,27 @@ def shape_loss(rep: str, pred: torch.Tensor, sdf: torch.Tensor) -> torch.Tensor:
     raise ValueError(f"rep must be one of {REPS}, not {rep!r}")
 
 
+def inside(values, rep: str):
+    """Where the network's values are inside the shape: SDF <= ISO, or occupancy probability
+    >= OCC_THRESHOLD for ``rep="occ"`` (values are probabilities then, not logits). Works on
+    numpy arrays and tensors alike."""
+    if rep == "sdf":
+        return values <= ISO
+    if rep == "occ":
+        return values >= OCC_THRESHOLD
+    raise ValueError(f"rep must be one of {REPS}, not {rep!r}")
+
+
 def sketch_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """MSE of depth and normals (B, 4, H, W) over the silhouette (B, 1, H, W)."""
-    err = (pred.float() - target) ** 2 * mask
-    return err.sum() / (mask.sum() * pred.shape[1]).clamp_min(1.0)
+    """The estimator's loss: MSE of normalized depth and normals (pred[:, :4] against
+    target (B, 4, H, W)) over the silhouette (B, 1, H, W), plus the binary cross-entropy of
+    the silhouette logit pred[:, 4:5] against the mask over every pixel."""
+    err = (pred[:, :4].float() - target) ** 2 * mask
+    mse = err.sum() / (mask.sum() * 4).clamp_min(1.0)
+    if pred.shape[1] < 5:
+        return mse
+    return mse + F.binary_cross_entropy_with_logits(pred[:, 4:5].float(), mask)
 
 
 __all__ = ["ISO", "NEAR_SURFACE", "NEAR_WEIGHT", "OCC_THRESHOLD", "REPS", "sdf_loss",
-           "occ_loss", "occupancy_targets", "shape_loss", "sketch_loss"]
+           "occ_loss", "occupancy_targets", "shape_loss", "inside", "sketch_loss"]

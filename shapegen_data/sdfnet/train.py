@@ -1,16 +1,19 @@
 """The training loop for the 2.5D estimator and SDFNet (or OccNet VC with ``rep="occ"``).
 
-A run directory holds ``checkpoint.pt`` and ``log.jsonl``; training into a directory that has
-a checkpoint resumes it exactly: the model, the optimizer, the AMP scaler, the step and the
-global RNG states come back, and the data of step s is a function of (seed, s) alone
-(:class:`~shapegen_data.sdfnet.data.ViewStream`), so the losses after a resume are those of
-an uninterrupted run.
+A run directory holds ``checkpoint.pt`` (the last state), ``best.pt`` (the state with the best
+validation IoU so far; lowest validation loss for the estimator) and ``log.jsonl``; training
+into a directory that has a checkpoint resumes it exactly: the model, the optimizer, the AMP
+scaler, the step, the best validation score and the global RNG states come back, and the data
+of step s is a function of (seed, s) alone (:class:`~shapegen_data.sdfnet.data.ViewStream`),
+so the losses after a resume are those of an uninterrupted run. Under torchrun the run is
+spread over the processes (:mod:`~shapegen_data.sdfnet.distributed`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import signal
 import threading
 import time
@@ -19,90 +22,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
 from ..errors import InputError
-from .checkpoint import (append_log, load_checkpoint, read_log, rng_state, save_checkpoint,
-                         set_rng_state, truncate_log, checkpoint_path)
+from .checkpoint import (append_log, best_path, checkpoint_path, load_checkpoint, read_log,
+                         rng_state, save_checkpoint, set_rng_state, truncate_log)
+from .config import FIXED, VAL_BATCH, TrainConfig, describe_device, resolve_device
 from .data import TRAIN_STREAM, VAL_STREAM, ViewDataset, ViewStream, open_reader, select_uids
-from .inputs import compose_sketch, input_channels
-from .losses import shape_loss, sketch_loss
-from .models import SDFNet, SketchEstimator
+from .distributed import barrier, context, mean_over_ranks, sync_batch_norm
+from .losses import inside, shape_loss, sketch_loss
+from .models import SketchEstimator, SketchFromEstimate, build_model
 
 log = logging.getLogger(__name__)
-
-#: Options that fix what a run computes; a resume must not change them.
-FIXED = ("task", "renders", "subset", "batch_size", "seed", "input_kind", "coords", "rep",
-         "image_size", "points", "lr")
-
-
-@dataclass
-class TrainConfig:
-    """Everything a training run depends on (stored in its checkpoint)."""
-
-    task: str = "sdfnet"            # "sdfnet" or "estimator"
-    dataset: str = ""               # the dataset folder OUT
-    renders: str = "lrbg"
-    subset: str = "train"
-    steps: int = 1000
-    batch_size: int = 8
-    seed: int = 0
-    input_kind: str = "img"         # img | gt | est (sdfnet only)
-    coords: str = "3dof"            # oc | 2dof | 3dof (sdfnet only)
-    rep: str = "sdf"                # sdf | occ (sdfnet only)
-    estimator: str | None = None    # estimator run directory, for input est
-    image_size: int = 224
-    points: int = 2048
-    lr: float = 1e-4
-    workers: int = 0
-    device: str = "auto"
-    threads: int = 0                # torch threads of the training process (0: torch's default)
-    log_every: int = 10
-    val_every: int = 500
-    val_objects: int = 64
-    checkpoint_every: int = 500
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto``: CUDA when present, else the CPU; ``cuda`` without a GPU is an InputError."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device cuda: no CUDA device is available to torch here")
-    if name not in ("cpu", "cuda"):
-        raise InputError(f"--device must be auto, cpu or cuda, not {name!r}")
-    return torch.device(name)
-
-
-def describe_device(device: torch.device) -> str:
-    """'cpu (N threads)' or the CUDA device's name."""
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    return f"cpu ({torch.get_num_threads()} torch threads)"
-
-
-def build_model(cfg: TrainConfig) -> nn.Module:
-    if cfg.task == "estimator":
-        return SketchEstimator()
-    return SDFNet(in_channels=input_channels(cfg.input_kind))
-
-
-class SketchFromEstimate(nn.Module):
-    """The ``est`` input made on the device: a frozen estimator's depth and normals over the
-    ground-truth silhouette (background depth as in the ``gt`` input)."""
-
-    def __init__(self, estimator: nn.Module):
-        super().__init__()
-        self.estimator = estimator.eval().requires_grad_(False)
-
-    def train(self, mode: bool = True):  # the estimator stays in eval mode
-        return self
-
-    @torch.no_grad()
-    def forward(self, rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        return compose_sketch(self.estimator(rgb).float(), mask)
 
 
 def load_estimator(run: str | Path) -> tuple[SketchEstimator, dict]:
@@ -131,7 +65,6 @@ def seed_everything(seed: int) -> None:
     """Seed torch (CPU and CUDA), numpy's and python's global generators."""
     import random
 
-    import numpy as np
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     random.seed(seed)
@@ -146,17 +79,25 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, run_dir: str | Path, echo: Callable = print,
                  progress: bool | None = None, reader: Any = None):
-        self.cfg, self.run, self.echo, self.progress = cfg, Path(run_dir), echo, progress
+        self.cfg, self.run, self.progress = cfg, Path(run_dir), progress
         # a reader object (e.g. SyntheticDataset) stands in for the dataset folder
         self.source = reader if reader is not None else cfg.dataset
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.device = resolve_device(cfg.device)
+        self.dist = context(self.device.type)
+        if self.dist.active and self.device.type == "cuda":
+            self.device = torch.device("cuda", self.dist.local_rank)
+            torch.cuda.set_device(self.device)
+        self.echo = echo if self.dist.main else (lambda *_a, **_k: None)
         self.cuda = self.device.type == "cuda"
         if cfg.task not in ("sdfnet", "estimator"):
             raise InputError(f"unknown task {cfg.task!r}")
         if cfg.task == "sdfnet" and cfg.input_kind == "est" and not cfg.estimator:
             raise InputError("--input est needs --estimator RUN (a trained estimator run)")
+        if cfg.batch_size % self.dist.world:
+            raise InputError(f"--batch-size {cfg.batch_size} does not split over "
+                             f"{self.dist.world} processes")
         self.reader = open_reader(self.source)
         self.uids = select_uids(self.reader, cfg.subset, cfg.renders)
         if not self.uids:
@@ -167,28 +108,55 @@ class Trainer:
             raise InputError(f"--coords {cfg.coords}: {cfg.dataset or 'the dataset'} has "
                              f"{dof}-DOF views (build it with --dof {cfg.coords[0]}, or use "
                              f"--coords {dof}dof)")
-        self.val_uids = select_uids(self.reader, "val", cfg.renders) if cfg.val_every else []
-        self.val_uids = self.val_uids[:cfg.val_objects]
+        self.val_uids = select_uids(self.reader, "val", cfg.renders) if cfg.val_every != 0 else []
+        if cfg.val_objects is not None:
+            self.val_uids = self.val_uids[:cfg.val_objects]
         seed_everything(cfg.seed)  # the initial weights; a resume restores the RNG states
-        self.model = build_model(cfg).to(self.device)
+        self.net = build_model(cfg).to(self.device)  # the network itself (no DDP wrapper)
+        if self.dist.active:
+            self.net = sync_batch_norm(self.net, self.device.type).to(self.device)
+        self.model: nn.Module = self.net
         self.adapter: nn.Module | None = None
         self.estimator_state = None
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.cuda)
         self.step = 0
+        self.best: dict | None = None  # {"step", "val_iou" or "val_loss"} of best.pt
 
     # ------------------------------------------------------------------ state
-    def _dataset(self, uids: list[str], stream: int) -> ViewDataset:
+    def _dataset(self, uids: list[str], stream: int, n_points: int | None = None
+                 ) -> ViewDataset:
         c = self.cfg
         return ViewDataset(self.source, uids, c.renders, task=c.task, input_kind=c.input_kind,
-                           coords=c.coords, n_points=c.points, image_size=c.image_size,
-                           seed=c.seed, stream=stream)
+                           coords=c.coords, n_points=c.points if n_points is None else n_points,
+                           image_size=c.image_size, seed=c.seed, stream=stream)
+
+    @property
+    def epoch_steps(self) -> float:
+        """Steps per epoch (one view of every training object)."""
+        return len(self.uids) / self.cfg.batch_size
+
+    def end_step(self) -> int | None:
+        """The last step of the run: ``steps``, the end of epoch ``epochs``, or None."""
+        ends = []
+        if self.cfg.steps is not None:
+            ends.append(int(self.cfg.steps))
+        if self.cfg.epochs is not None:
+            ends.append(math.ceil(self.cfg.epochs * len(self.uids) / self.cfg.batch_size))
+        return min(ends) if ends else None
+
+    def ends_epoch(self, step: int) -> bool:
+        """Whether training step ``step`` (1-based) completes an epoch."""
+        n, b = len(self.uids), self.cfg.batch_size
+        return (step * b) // n > ((step - 1) * b) // n
 
     def _restore(self) -> None:
         path = checkpoint_path(self.run)
         if not path.is_file():
-            if (self.run / "log.jsonl").exists():
+            if self.dist.main and (self.run / "log.jsonl").exists():
                 (self.run / "log.jsonl").unlink()  # a log without a checkpoint: start afresh
+            if self.dist.main and best_path(self.run).exists():
+                best_path(self.run).unlink()
             if self.cfg.input_kind == "est" and self.cfg.task == "sdfnet":
                 est, est_cfg = load_estimator(self.cfg.estimator)
                 if est_cfg.get("image_size") != self.cfg.image_size:
@@ -204,21 +172,29 @@ class Trainer:
             raise InputError(f"{path}: this run was trained with "
                              + ", ".join(f"{k}={old.get(k)!r}" for k in changed)
                              + "; resume with the same options or use a new --out")
-        self.model.load_state_dict(ckpt["model"])
+        self.net.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         if ckpt.get("scaler") and self.cuda:
             self.scaler.load_state_dict(ckpt["scaler"])
         self.estimator_state = ckpt.get("estimator")
         self.step = int(ckpt["step"])
+        self.best = ckpt.get("best")
         set_rng_state(ckpt["rng"])
-        truncate_log(self.run, self.step)
+        if self.dist.main:
+            truncate_log(self.run, self.step)
+
+    def _payload(self) -> dict:
+        return {"config": dataclasses.asdict(self.cfg), "step": self.step,
+                "model": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scaler": self.scaler.state_dict() if self.cuda else None,
+                "estimator": self.estimator_state, "rng": rng_state(), "best": self.best}
 
     def save(self) -> Path:
-        return save_checkpoint(self.run, {
-            "config": dataclasses.asdict(self.cfg), "step": self.step,
-            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-            "scaler": self.scaler.state_dict() if self.cuda else None,
-            "estimator": self.estimator_state, "rng": rng_state()})
+        """Write checkpoint.pt (rank 0 only)."""
+        path = checkpoint_path(self.run)
+        if self.dist.main:
+            save_checkpoint(self.run, self._payload())
+        return path
 
     # ------------------------------------------------------------------ steps
     def _to_device(self, batch: dict) -> dict:
@@ -230,61 +206,122 @@ class Trainer:
             out[k] = v
         return out
 
-    def loss(self, batch: dict) -> torch.Tensor:
+    def _forward(self, model: nn.Module, batch: dict) -> torch.Tensor:
+        x = batch["inputs"]
+        if self.adapter is not None:
+            x = self.adapter(x, batch["mask"], batch["depth_range"])
+        return model(x) if self.cfg.task == "estimator" else model(x, batch["points"])
+
+    def loss(self, batch: dict, model: nn.Module | None = None) -> torch.Tensor:
         """The loss of one batch (already on the device)."""
         amp = torch.autocast("cuda", dtype=torch.float16) if self.cuda else nullcontext()
         with amp:
+            out = self._forward(model if model is not None else self.model, batch)
             if self.cfg.task == "estimator":
-                return sketch_loss(self.model(batch["inputs"]), batch["target"], batch["mask"])
-            x = batch["inputs"]
-            if self.adapter is not None:
-                x = self.adapter(x, batch["mask"])
-            return shape_loss(self.cfg.rep, self.model(x, batch["points"]), batch["values"])
+                return sketch_loss(out, batch["target"], batch["mask"])
+            return shape_loss(self.cfg.rep, out, batch["values"])
 
-    def validate(self) -> float | None:
-        """Mean loss over the val objects (a fixed view and point set each), eval mode."""
+    def validate(self) -> dict[str, float] | None:
+        """Validation over the val objects (a fixed view and ``val_points`` stored samples
+        each; 0: all of them), eval mode: ``val_loss`` (the training loss, per object) and for
+        SDFNet ``val_iou``, the mean over objects of the IoU of the network's inside
+        (SDF <= 0, or probability >= 0.2) against the samples' (SDF <= 0), as the original."""
         if not self.val_uids:
             return None
-        ds = self._dataset(self.val_uids, VAL_STREAM)
-        loader = DataLoader(ds, batch_size=self.cfg.batch_size, num_workers=self.cfg.workers,
-                            worker_init_fn=_worker_init, pin_memory=self.cuda)
-        self.model.eval()
-        total, n = 0.0, 0
+        ds = self._dataset(self.val_uids, VAL_STREAM, n_points=self.cfg.val_points)
+        self.net.eval()
+        losses, ious = [], []
         with torch.no_grad():
-            for batch in loader:
-                batch = self._to_device(batch)
-                b = batch["inputs"].shape[0]
-                total += float(self.loss(batch)) * b
-                n += b
-        self.model.train()
-        return total / max(n, 1)
+            for i in range(0, len(ds), VAL_BATCH):
+                items = [ds[j] for j in range(i, min(i + VAL_BATCH, len(ds)))]
+                try:
+                    groups = [torch.utils.data.default_collate(items)]
+                except RuntimeError:  # objects with different sample counts: one at a time
+                    groups = [torch.utils.data.default_collate([it]) for it in items]
+                for batch in groups:
+                    batch = self._to_device(batch)
+                    out = self._forward(self.net, batch).float()
+                    for k in range(out.shape[0]):  # the loss per object, as in training
+                        if self.cfg.task == "estimator":
+                            one = sketch_loss(out[k:k + 1], batch["target"][k:k + 1],
+                                              batch["mask"][k:k + 1])
+                        else:
+                            one = shape_loss(self.cfg.rep, out[k:k + 1],
+                                             batch["values"][k:k + 1])
+                        losses.append(float(one))
+                    if self.cfg.task == "sdfnet":
+                        if self.cfg.rep == "occ":
+                            out = torch.sigmoid(out)
+                        pred = inside(out, self.cfg.rep)
+                        gt = batch["values"] <= 0
+                        union = (pred | gt).sum(1).float()
+                        inter = (pred & gt).sum(1).float()
+                        ious += torch.where(union > 0, inter / union.clamp_min(1),
+                                            torch.zeros_like(union)).tolist()
+        self.net.train()
+        out = {"val_loss": float(np.mean(losses))}
+        if ious:
+            out["val_iou"] = float(np.mean(ious))
+        return out
+
+    def _keep_best(self, val: dict[str, float]) -> bool:
+        """Write best.pt when this validation beats the best so far (IoU up, or for the
+        estimator loss down)."""
+        key = "val_iou" if "val_iou" in val else "val_loss"
+        better = self.best is None or (val[key] > self.best[key] if key == "val_iou"
+                                       else val[key] < self.best[key])
+        if better:
+            self.best = {"step": self.step, key: val[key]}
+            if self.dist.main:
+                save_checkpoint(best_path(self.run), self._payload())
+        return better
+
+    def _wants_val(self, last: bool) -> bool:
+        every = self.cfg.val_every
+        if every == 0 or not self.val_uids:
+            return False
+        if every is None:
+            return self.ends_epoch(self.step) or last
+        return self.step % every == 0 or last
 
     def fit(self) -> dict[str, Any]:
-        """Train to ``cfg.steps`` (resuming from the run's checkpoint); returns a summary."""
+        """Train to the run's end (resuming from its checkpoint); returns a summary."""
         cfg = self.cfg
-        self.run.mkdir(parents=True, exist_ok=True)
+        if self.dist.main:
+            self.run.mkdir(parents=True, exist_ok=True)
+        barrier(self.dist)
         self._restore()
         if self.estimator_state is not None:
             est = SketchEstimator()
             est.load_state_dict(self.estimator_state)
             self.adapter = SketchFromEstimate(est).to(self.device)
         if self.cuda:
-            self.model.to(memory_format=torch.channels_last)
+            self.net.to(memory_format=torch.channels_last)
             if self.adapter is not None:
                 self.adapter.to(memory_format=torch.channels_last)
             torch.backends.cudnn.benchmark = True
-        start = self.step
-        if start >= cfg.steps:
-            self.echo(f"train: {self.run} is already at step {start} (--steps {cfg.steps})")
+        if self.dist.active:
+            from torch.nn.parallel import DistributedDataParallel
+            self.model = DistributedDataParallel(
+                self.net, device_ids=[self.device.index] if self.cuda else None,
+                broadcast_buffers=False)
+        start, end = self.step, self.end_step()
+        if end is not None and start >= end:
+            self.echo(f"train: {self.run} is already at step {start} (the run ends at {end})")
             return {"step": start, "losses": [], "resumed_from": start}
         if start:
             self.echo(f"train: resuming {self.run} at step {start}")
+        if self.dist.active:
+            self.echo(f"train: {self.dist.world} processes, {cfg.batch_size // self.dist.world} "
+                      f"items each per step, {describe_device(self.device)}")
         ds = self._dataset(self.uids, TRAIN_STREAM)
-        sampler = ViewStream(len(self.uids), cfg.batch_size, cfg.seed, start, cfg.steps)
+        sampler = ViewStream(len(self.uids), cfg.batch_size, cfg.seed, start, end,
+                             rank=self.dist.rank, world=self.dist.world)
         loader = DataLoader(ds, batch_sampler=sampler, num_workers=cfg.workers,
                             worker_init_fn=_worker_init, pin_memory=self.cuda)
         self.model.train()
-        bar = _progress(total=cfg.steps, initial=start, enabled=self.progress,
+        bar = _progress(total=end, initial=start,
+                        enabled=self.progress if self.dist.main else False,
                         desc=f"train {cfg.task}")
         losses: list[float] = []
         t_start = time.perf_counter()
@@ -297,7 +334,7 @@ class Trainer:
         if threading.current_thread() is threading.main_thread():
             previous = signal.signal(signal.SIGINT, lambda sig, frame: interrupted.append(sig))
         try:
-            while self.step < cfg.steps:
+            while end is None or self.step < end:
                 batch = next(it)
                 t_data = time.perf_counter()
                 batch = self._to_device(batch)
@@ -306,24 +343,28 @@ class Trainer:
                 self.scaler.scale(loss).backward()
                 self.scaler.step(self.optimizer)
                 self.scaler.update()
-                value = float(loss.detach())  # synchronizes, so the step time below is real
+                # the global batch's loss; synchronizes, so the step time below is real
+                value = float(mean_over_ranks(loss.detach(), self.dist))
                 self.step += 1
                 losses.append(value)
                 t_done = time.perf_counter()
-                last = self.step == cfg.steps
-                val = cfg.val_every and (self.step % cfg.val_every == 0 or last)
+                last = end is not None and self.step == end
+                val = self._wants_val(last)
                 if val or last or self.step % max(cfg.log_every, 1) == 0:
                     rec = {"step": self.step, "loss": value,
                            "lr": self.optimizer.param_groups[0]["lr"],
-                           "epoch": self.step * cfg.batch_size / len(self.uids),
+                           "epoch": self.step / self.epoch_steps,
                            "data_time": t_data - t_ready, "step_time": t_done - t_ready,
                            "time": t_done - t_start}
                     if val:
-                        v = self.validate()
+                        v = self.validate() if self.dist.main else None
+                        barrier(self.dist)
                         if v is not None:
-                            rec["val_loss"] = v
-                    append_log(self.run, rec)
-                if self.step % cfg.checkpoint_every == 0 or last:
+                            rec.update(v)
+                            rec["best"] = self._keep_best(v)
+                    if self.dist.main:
+                        append_log(self.run, rec)
+                if val or self.step % cfg.checkpoint_every == 0 or last:
                     self.save()
                 bar.update(1)
                 bar.set_postfix(loss=f"{value:.4g}")
@@ -337,8 +378,9 @@ class Trainer:
             if previous is not None:
                 signal.signal(signal.SIGINT, previous)
             bar.close()
+            barrier(self.dist)
         self.echo(f"train: {self.run} step {self.step}, loss {losses[-1]:.5g}")
-        return {"step": self.step, "losses": losses, "resumed_from": start}
+        return {"step": self.step, "losses": losses, "resumed_from": start, "best": self.best}
 
 
 def _progress(total: int, initial: int, enabled: bool | None, desc: str):
@@ -362,3 +404,5 @@ def read_losses(run_dir: str | Path) -> dict[int, float]:
 
 __all__ = ["TrainConfig", "Trainer", "train", "resolve_device", "describe_device",
            "build_model", "load_estimator", "SketchFromEstimate", "read_losses"]
+# TrainConfig, resolve_device, describe_device (config.py), build_model and
+# SketchFromEstimate (models/) are re-exported for older callers.

@@ -1,5 +1,6 @@
 """The 2.5D sketch estimator: a U-Net with a ResNet-18 encoder (MarrNet / GenRe's U-ResNet18)
-that predicts depth and surface normals from an RGB image."""
+that predicts normalized depth, surface normals and the silhouette from an RGB image, and
+:class:`SketchFromEstimate`, the ``est`` input SDFNet is fed from it."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ..inputs import compose_sketch
 from .resnet import ResNet18
 
 
@@ -31,11 +33,12 @@ class UpBlock(nn.Module):
 
 
 class SketchEstimator(nn.Module):
-    """RGB (B, 3, H, W), ImageNet-normalized -> (B, 4, H, W): channel 0 the planar depth in
-    the camera frame (units of the normalized object frame), channels 1-3 the camera-frame
-    surface normal (unit-normalized)."""
+    """RGB (B, 3, H, W), ImageNet-normalized -> (B, 5, H, W): channel 0 the normalized depth
+    in [0, 1] (the view's planar depth mapped from its (min, max) over the silhouette, as
+    GenRe and the original; a sigmoid), channels 1-3 the camera-frame surface normal
+    (unit-normalized), channel 4 the silhouette logit."""
 
-    out_channels = 4
+    out_channels = 5
 
     def __init__(self, in_channels: int = 3):
         super().__init__()
@@ -55,5 +58,24 @@ class SketchEstimator(nn.Module):
         y = self.up1(y, x0)
         y = self.up0(y, None, size=x.shape[-2:])
         out = self.head(y)
-        depth, normal = out[:, :1], F.normalize(out[:, 1:], dim=1)
-        return torch.cat([depth, normal], dim=1)
+        depth = torch.sigmoid(out[:, :1])
+        normal = F.normalize(out[:, 1:4], dim=1)
+        return torch.cat([depth, normal, out[:, 4:]], dim=1)
+
+
+class SketchFromEstimate(nn.Module):
+    """The ``est`` input made on the device: a frozen estimator's normalized depth turned into
+    absolute depth with the ground-truth silhouette and the view's depth range, and its
+    normals there (background as in the ``gt`` input)."""
+
+    def __init__(self, estimator: nn.Module):
+        super().__init__()
+        self.estimator = estimator.eval().requires_grad_(False)
+
+    def train(self, mode: bool = True):  # the estimator stays in eval mode
+        return self
+
+    @torch.no_grad()
+    def forward(self, rgb: torch.Tensor, mask: torch.Tensor, depth_range: torch.Tensor
+                ) -> torch.Tensor:
+        return compose_sketch(self.estimator(rgb).float(), mask, depth_range)

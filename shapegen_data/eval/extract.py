@@ -1,0 +1,164 @@
+"""Surfaces from implicit functions: the evaluation grid, coarse-to-fine sampling, marching
+cubes (numpy only; the function is any callable on points, a network or an exact SDF).
+
+The grid is the original's (SDFNet ``config.py`` ``box_size``, ``utils.generate_mesh_sdf``):
+``resolution`` cells, ``resolution + 1`` points a side, over the axis-aligned cube of side
+BOX = 1.7 centred on the origin, large enough for a normalized object (corners up to 0.87
+from the centre) turned into a viewer-centred frame.
+
+Coarse to fine (after Occupancy Networks' MISE): the function is sampled on a grid of
+``resolution / 2^k`` cells (at least COARSE cells), then k times the grid is halved in spacing
+and the function is evaluated only at the new points of the cells next to the surface: cells
+whose corner values straddle the level, or for an SDF lie within the cell's diagonal of it
+(an SDF is 1-Lipschitz, so no surface passes through a cell whose corners are all farther),
+dilated by one cell. Elsewhere values are linear interpolations of the coarser grid, which
+keep the sign of cells the surface does not cross, so marching cubes finds no surface there.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from scipy.ndimage import binary_dilation
+
+#: The original's evaluation box side and grid (64 cells, 65 points a side).
+BOX = 1.7
+RESOLUTION = 64
+#: The coarsest grid the refinement starts from (cells a side).
+COARSE = 16
+
+
+def grid_axis(resolution: int, box: float = BOX) -> np.ndarray:
+    """(resolution + 1,) float32 point coordinates of a grid of ``resolution`` cells."""
+    return np.linspace(-box / 2, box / 2, int(resolution) + 1, dtype=np.float32)
+
+
+def grid_points(resolution: int, box: float = BOX) -> tuple[np.ndarray, np.ndarray]:
+    """Axis samples (R + 1,) and the grid's points ((R + 1)^3, 3) float32, x slowest
+    (volume[i, j, k] sits at (axis[i], axis[j], axis[k]))."""
+    axis = grid_axis(resolution, box)
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    return axis, np.stack([x, y, z], -1).reshape(-1, 3)
+
+
+def _corners(vol: np.ndarray) -> list[np.ndarray]:
+    """The 8 corner values of every cell of a (n+1)^3 volume, each (n, n, n)."""
+    n = vol.shape[0] - 1
+    return [vol[i:i + n, j:j + n, k:k + n] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+
+
+def active_cells(vol: np.ndarray, level: float, spacing: float, sdf: bool) -> np.ndarray:
+    """(n, n, n) bool: cells of a (n+1)^3 volume the surface may cross."""
+    c = _corners(vol)
+    lo = np.minimum.reduce(c)
+    hi = np.maximum.reduce(c)
+    out = (lo <= level) & (hi >= level)
+    if sdf:
+        out |= np.minimum.reduce([np.abs(x - level) for x in c]) < spacing * np.sqrt(3.0)
+    return out
+
+
+def _upsample(vol: np.ndarray) -> np.ndarray:
+    """(n+1)^3 -> (2n+1)^3 by linear interpolation along each axis."""
+    for ax in range(3):
+        shape = list(vol.shape)
+        shape[ax] = 2 * shape[ax] - 1
+        out = np.empty(shape, dtype=vol.dtype)
+        even = [slice(None)] * 3
+        odd = [slice(None)] * 3
+        even[ax] = slice(0, None, 2)
+        odd[ax] = slice(1, None, 2)
+        a = [slice(None)] * 3
+        b = [slice(None)] * 3
+        a[ax] = slice(0, -1)
+        b[ax] = slice(1, None)
+        out[tuple(even)] = vol
+        out[tuple(odd)] = 0.5 * (vol[tuple(a)] + vol[tuple(b)])
+        vol = out
+    return vol
+
+
+def _cell_points(cells: np.ndarray) -> np.ndarray:
+    """(n, n, n) bool cells -> (n+1)^3 bool: the points that are a corner of such a cell."""
+    n = cells.shape[0]
+    out = np.zeros((n + 1,) * 3, dtype=bool)
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                out[i:i + n, j:j + n, k:k + n] |= cells
+    return out
+
+
+def levels_of(resolution: int, coarse: int = COARSE) -> tuple[int, int]:
+    """(starting cells, halvings): resolution = start * 2^halvings, start >= coarse (or the
+    resolution itself when it is odd or small)."""
+    start, k = int(resolution), 0
+    while start % 2 == 0 and start // 2 >= coarse:
+        start //= 2
+        k += 1
+    return start, k
+
+
+def sample_grid(fn: Callable[[np.ndarray], np.ndarray], resolution: int = RESOLUTION,
+                box: float = BOX, *, level: float = 0.0, sdf: bool = True,
+                coarse: int | None = COARSE) -> tuple[np.ndarray, np.ndarray, int]:
+    """The function on the grid of ``resolution`` cells, evaluated coarse to fine.
+
+    fn: (N, 3) float32 points -> (N,) values (called a few times with the points still
+    needed). ``sdf``: values are signed distances (inside below ``level``; enables the
+    distance test), else occupancy-like (only the straddle test). ``coarse`` None: every grid
+    point is evaluated (dense). Returns (axis (R+1,), volume (R+1)^3 float32, number of points
+    evaluated).
+    """
+    if coarse is None:
+        start, k = int(resolution), 0
+    else:
+        start, k = levels_of(resolution, coarse)
+    axis, pts = grid_points(start, box)
+    vol = np.asarray(fn(pts), dtype=np.float32).reshape((start + 1,) * 3)
+    known = np.ones(vol.shape, dtype=bool)
+    n_eval = vol.size
+    cells = start
+    for _ in range(k):
+        spacing = box / cells
+        act = active_cells(vol, level, spacing, sdf)
+        act = binary_dilation(act, structure=np.ones((3, 3, 3), bool))
+        vol = _upsample(vol)
+        was = known
+        known = np.zeros(vol.shape, dtype=bool)
+        known[::2, ::2, ::2] = was
+        cells *= 2
+        fine = np.repeat(np.repeat(np.repeat(act, 2, 0), 2, 1), 2, 2)
+        need = _cell_points(fine) & ~known
+        idx = np.nonzero(need)
+        if len(idx[0]):
+            axis = grid_axis(cells, box)
+            p = np.stack([axis[idx[0]], axis[idx[1]], axis[idx[2]]], -1)
+            vol[idx] = np.asarray(fn(p), dtype=np.float32).reshape(-1)
+            known[idx] = True
+            n_eval += len(idx[0])
+    return grid_axis(cells, box), vol, n_eval
+
+
+def extract_mesh(volume: np.ndarray, axis: np.ndarray, level: float, inside_low: bool
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of a (R, R, R) volume sampled at ``axis`` per dimension at ``level`` ->
+    vertices (V, 3) float32 and faces (F, 3) int32, wound outward (empty when the level is
+    not crossed). ``inside_low``: True for SDF (inside below the level), False for occupancy.
+    The volume is padded with outside values so surfaces reaching the box still close."""
+    from skimage.measure import marching_cubes
+    fill = np.float32(level + 1.0) if inside_low else np.float32(level - 1.0)
+    vol = np.pad(volume.astype(np.float32), 1, constant_values=fill)
+    if not (vol.min() < level < vol.max()):
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+    step = float(axis[1] - axis[0])
+    verts, faces, _, _ = marching_cubes(vol, level=level, spacing=(step, step, step),
+                                        gradient_direction="descent" if inside_low
+                                        else "ascent")
+    verts = verts + (axis[0] - step)
+    return verts.astype(np.float32), faces.astype(np.int32)
+
+
+__all__ = ["BOX", "RESOLUTION", "COARSE", "grid_axis", "grid_points", "active_cells",
+           "levels_of", "sample_grid", "extract_mesh"]
