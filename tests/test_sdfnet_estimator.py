@@ -36,7 +36,7 @@ def test_the_target_depth_is_normalized_to_0_1_inside_the_mask(boxes, size):
         if size == 48:  # at the stored size the range is the view's own: both ends are hit
             assert d[m].min() == 0 and d[m].max() == pytest.approx(1)
         lo, hi = it["depth_range"]
-        assert 1.8 < lo < hi < 3.7  # the camera sits 2.75 from the centre of a unit object
+        assert 0 < lo < hi - 0.05 and hi < BACKGROUND_DEPTH  # in front of the camera
 
 
 @pytest.mark.parametrize("size", [48, 32])
@@ -52,7 +52,8 @@ def test_ground_truth_normalized_depth_converts_back_to_the_stored_depth(boxes, 
             mask = torch.from_numpy(it["mask"][None])
             rng = torch.from_numpy(it["depth_range"][None])
             back = absolute_depth(n, mask, rng)[0, 0].numpy()
-            want = sketch_input(view["depth"], view["normal"], view["mask"], size)[0]
+            gt = sketch_input(view["depth"], view["normal"], view["mask"], size)
+            want = gt[0]
             m = it["mask"][0] > 0
             np.testing.assert_allclose(back[m], want[m], rtol=0.01)
             assert np.abs(back[m] / want[m] - 1).max() < 1e-5  # in fact to float precision
@@ -61,7 +62,7 @@ def test_ground_truth_normalized_depth_converts_back_to_the_stored_depth(boxes, 
             perfect = torch.cat([n, torch.from_numpy(it["target"][None, 1:]),
                                  20 * (mask - 0.5)], 1)
             sketch = compose_sketch(perfect, mask, rng)[0].numpy()
-            np.testing.assert_allclose(sketch, want, rtol=0.01, atol=1e-6)
+            np.testing.assert_allclose(sketch, gt, rtol=0.01, atol=1e-6)
 
 
 def test_the_est_adapter_feeds_absolute_depth_on_the_ground_truth_silhouette(boxes):

@@ -29,7 +29,7 @@ def signed_volume(v, f):
 
 @pytest.mark.parametrize("rep", ["sdf", "occ"])
 def test_marching_cubes_finds_the_level_set_wound_outward(rep):
-    axis, pts = grid_points(40)
+    axis, pts = grid_points(39)  # 39 cells, 40 points a side
     assert np.allclose(pts.reshape(40, 40, 40, 3)[3, 5, 7], [axis[3], axis[5], axis[7]])
     r = 0.3
     sdf = np.linalg.norm(pts, axis=1) - r
