@@ -49,6 +49,23 @@ def context(device_type: str) -> DistContext:
     return DistContext(world, rank, local)
 
 
+class _AllReduceSum(torch.autograd.Function):
+    """Sum over the ranks; the gradient of each rank's input is the sum of the ranks'
+    output gradients (every rank's loss depends on every rank's input through the sum)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        y = x.clone()
+        dist.all_reduce(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        g = grad.clone()
+        dist.all_reduce(g)
+        return g
+
+
 class DistributedBatchNorm(nn.modules.batchnorm._BatchNorm):
     """Batch norm whose training-mode statistics are those of the global batch: per-channel
     sums and sums of squares all-reduced over the ranks (differentiably, so the gradient is
@@ -62,12 +79,11 @@ class DistributedBatchNorm(nn.modules.batchnorm._BatchNorm):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.training and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
         c = x.shape[1]
         dims = [0] + list(range(2, x.dim()))
         xf = x.float()
         count = torch.full((1,), float(x.numel() // c), dtype=torch.float32, device=x.device)
-        stats = all_reduce(torch.cat([xf.sum(dims), (xf * xf).sum(dims), count]))
+        stats = _AllReduceSum.apply(torch.cat([xf.sum(dims), (xf * xf).sum(dims), count]))
         n = stats[-1]
         mean = stats[:c] / n
         var = (stats[c:2 * c] / n - mean * mean).clamp_min(0.0)

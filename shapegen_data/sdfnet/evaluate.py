@@ -174,14 +174,14 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
              seed: int = 0, write_meshes: str | Path | None = None,
              pred_points: int | None = None, gt_points: int | None = None,
              convention: str = "paper", iou_points: int = 100_000, chunk: int | None = None,
-             coarse: int | None = None, last: bool = False, progress: bool | None = None
-             ) -> dict[str, Any]:
+             coarse: int | None = None, last: bool = False, box: float = BOX,
+             progress: bool | None = None) -> dict[str, Any]:
     """Reconstruct and score each object of ``subset``; ``dataset`` is a folder or a reader.
 
     ``run``: the run directory (best.pt, or checkpoint.pt with ``last``) or checkpoint; with
     ``oracle`` no run: the exact SDF of each watertight mesh in the frame of ``coords``
     (default ``oc``). ``coords`` with a run must be the run's. ``resolution``: grid cells a
-    side over the box of side 1.7; ``coarse``: the coarsest grid of the refinement (None: 16
+    side over the box of side ``box`` (1.7); ``coarse``: the coarsest grid of the refinement (None: 16
     for SDF, 32 for occupancy; 0: dense). Scoring is
     :func:`shapegen_data.eval.score_against_object`: ``pred_points`` samples on the prediction
     (None: 300K paper, 100K occnet) against the stored surface points (all, or ``gt_points``)
@@ -251,7 +251,7 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
             fn = network_field(loaded, torch.from_numpy(item["inputs"])[None],
                                torch.from_numpy(item["mask"])[None],
                                torch.from_numpy(item["depth_range"])[None], chunk)
-        axis, volume, n_eval = sample_grid(fn, resolution, BOX, level=level,
+        axis, volume, n_eval = sample_grid(fn, resolution, box, level=level,
                                            sdf=rep == "sdf", coarse=coarse or None)
         verts, faces = extract_mesh(volume, axis, level, inside_low=rep == "sdf")
         object_to_pred = np.eye(4)
