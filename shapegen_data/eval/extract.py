@@ -9,10 +9,10 @@ from the centre) turned into a viewer-centred frame.
 Coarse to fine (after Occupancy Networks' MISE): the function is sampled on a grid of
 ``resolution / 2^k`` cells (at least COARSE cells), then k times the grid is halved in spacing
 and the function is evaluated only at the new points of the cells next to the surface: cells
-whose corner values straddle the level, or for an SDF lie within the cell's diagonal of it
-(an SDF is 1-Lipschitz, so no surface passes through a cell whose corners are all farther),
-dilated by one cell. Elsewhere values are linear interpolations of the coarser grid, which
-keep the sign of cells the surface does not cross, so marching cubes finds no surface there.
+whose corner values straddle the level, or, for an exact SDF (the oracle), lie within the
+cell's diagonal of it (an SDF is 1-Lipschitz, so no surface passes through a cell whose
+corners are all farther), dilated by one cell. Elsewhere values are linear interpolations of
+the coarser grid, which keep the sign of cells the surface does not cross, so marching cubes finds no surface there.
 """
 
 from __future__ import annotations
@@ -106,9 +106,10 @@ def sample_grid(fn: Callable[[np.ndarray], np.ndarray], resolution: int = RESOLU
     """The function on the grid of ``resolution`` cells, evaluated coarse to fine.
 
     fn: (N, 3) float32 points -> (N,) values (called a few times with the points still
-    needed). ``sdf``: values are signed distances (inside below ``level``; enables the
-    distance test), else occupancy-like (only the straddle test). ``coarse`` None: every grid
-    point is evaluated (dense). Returns (axis (R+1,), volume (R+1)^3 float32, number of points
+    needed). ``sdf``: values are exact signed distances (1-Lipschitz; enables the distance
+    test, e.g. the oracle), else any function whose surface is the ``level`` set (a network's
+    SDF or occupancy: the straddle test alone, as MISE). ``coarse`` None: every grid point is
+    evaluated (dense). Returns (axis (R+1,), volume (R+1)^3 float32, number of points
     evaluated).
     """
     if coarse is None:

@@ -43,8 +43,8 @@ from .frames import frame_rotation, to_frame
 from .losses import ISO, OCC_THRESHOLD, inside
 from .models import SDFNet, SketchEstimator, SketchFromEstimate, build_model
 
-#: Coarsest grid of the refinement for occupancy (no distance bound to lean on): OccNet's 32.
-COARSE_OCC = 32
+#: Coarsest grid of the refinement for a network (straddle test only): OccNet's MISE's 32.
+COARSE_NET = 32
 
 
 @dataclass
@@ -181,8 +181,8 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
     ``run``: the run directory (best.pt, or checkpoint.pt with ``last``) or checkpoint; with
     ``oracle`` no run: the exact SDF of each watertight mesh in the frame of ``coords``
     (default ``oc``). ``coords`` with a run must be the run's. ``resolution``: grid cells a
-    side over the box of side ``box`` (1.7); ``coarse``: the coarsest grid of the refinement (None: 16
-    for SDF, 32 for occupancy; 0: dense). Scoring is
+    side over the box of side ``box`` (1.7); ``coarse``: the coarsest grid of the refinement
+    (None: 32 for a network, 16 for the oracle's exact SDF; 0: dense). Scoring is
     :func:`shapegen_data.eval.score_against_object`: ``pred_points`` samples on the prediction
     (None: 300K paper, 100K occnet) against the stored surface points (all, or ``gt_points``)
     in the run's frame; IoU as the module says.
@@ -223,7 +223,7 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
         raise InputError(f"{dataset}: no objects in subset '{subset}'"
                          + (f" with render set '{renders}'" if renders else ""))
     if coarse is None:
-        coarse = COARSE if rep == "sdf" else COARSE_OCC
+        coarse = COARSE if loaded is None else COARSE_NET
     table = object_table(reader)
     root = _dataset_root(reader, dataset)
     ds = None
@@ -252,7 +252,7 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
                                torch.from_numpy(item["mask"])[None],
                                torch.from_numpy(item["depth_range"])[None], chunk)
         axis, volume, n_eval = sample_grid(fn, resolution, box, level=level,
-                                           sdf=rep == "sdf", coarse=coarse or None)
+                                           sdf=loaded is None, coarse=coarse or None)
         verts, faces = extract_mesh(volume, axis, level, inside_low=rep == "sdf")
         object_to_pred = np.eye(4)
         object_to_pred[:3, :3] = rot
