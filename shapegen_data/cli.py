@@ -348,8 +348,8 @@ def train_sdfnet(out, **opts):
 @click.option("--resolution", type=int, default=64, show_default=True,
               help="Grid cells a side over the box of side 1.7 (the original's 64).")
 @click.option("--coarse", type=int, default=None,
-              help="Coarsest grid of the coarse-to-fine extraction (default 32 for a "
-                   "network, 16 for --oracle; 0: evaluate every grid point).")
+              help="Coarsest grid of the coarse-to-fine extraction (default 16, the "
+                   "original MISE's; 0: evaluate every grid point).")
 @click.option("--convention", type=click.Choice(["paper", "occnet"]), default="paper",
               show_default=True)
 @click.option("--limit", type=int, default=None)

@@ -43,8 +43,9 @@ from .frames import frame_rotation, to_frame
 from .losses import ISO, OCC_THRESHOLD, inside
 from .models import SDFNet, SketchEstimator, SketchFromEstimate, build_model
 
-#: Coarsest grid of the refinement for a network (straddle test only): OccNet's MISE's 32.
-COARSE_NET = 32
+#: Coarsest grid of the refinement for a network (straddle test only): the original's MISE
+#: (``utils.generate_mesh``: resolution0 16, two upsampling steps to 64).
+COARSE_NET = 16
 
 
 @dataclass
@@ -182,7 +183,7 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
     ``oracle`` no run: the exact SDF of each watertight mesh in the frame of ``coords``
     (default ``oc``). ``coords`` with a run must be the run's. ``resolution``: grid cells a
     side over the box of side ``box`` (1.7); ``coarse``: the coarsest grid of the refinement
-    (None: 32 for a network, 16 for the oracle's exact SDF; 0: dense). Scoring is
+    (None: 16, the original MISE's, for a network and the oracle; 0: dense). Scoring is
     :func:`shapegen_data.eval.score_against_object`: ``pred_points`` samples on the prediction
     (None: 300K paper, 100K occnet) against the stored surface points (all, or ``gt_points``)
     in the run's frame; IoU as the module says.

@@ -7,7 +7,15 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from torch.nn import functional as F
+
 from .resnet import ResNet18
+
+
+def _pointwise(conv: nn.Conv1d, x: torch.Tensor) -> torch.Tensor:
+    """A 1x1 Conv1d applied to features-last (B, T, C_in) -> (B, T, C_out): the same
+    parameters as a matrix product, about twice as fast on the CPU as the convolution."""
+    return F.linear(x, conv.weight[:, :, 0], conv.bias)
 
 
 class ShapeEncoder(nn.Module):
@@ -38,8 +46,23 @@ class CBatchNorm(nn.Module):
         nn.init.zeros_(self.conv_beta.bias)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """x (B, C, T), c (B, latent_dim) -> (B, C, T)."""
         c = c.unsqueeze(2)
         return self.conv_gamma(c) * self.bn(x) + self.conv_beta(c)
+
+    def forward_last(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """The same on features-last x (B, T, C) -> (B, T, C)."""
+        b, t, ch = x.shape
+        gamma = F.linear(c, self.conv_gamma.weight[:, :, 0], self.conv_gamma.bias)
+        beta = F.linear(c, self.conv_beta.weight[:, :, 0], self.conv_beta.bias)
+        if not self.training and self.bn.track_running_stats and self.bn.running_var is not None:
+            # eval: the normalization folds into the code's scale and shift (one pass)
+            s = torch.rsqrt(self.bn.running_var + self.bn.eps)
+            scale = gamma * s
+            shift = beta - scale * self.bn.running_mean
+            return torch.addcmul(shift[:, None, :], x, scale[:, None, :])
+        xn = self.bn(x.reshape(b * t, ch)).reshape(b, t, ch)
+        return gamma[:, None, :] * xn + beta[:, None, :]
 
 
 class CResnetBlock(nn.Module):
@@ -56,14 +79,21 @@ class CResnetBlock(nn.Module):
         nn.init.zeros_(self.fc_1.weight)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """x (B, width, T), c (B, latent_dim) -> (B, width, T)."""
         net = self.fc_0(self.actvn(self.bn_0(x, c)))
         return x + self.fc_1(self.actvn(self.bn_1(net, c)))
+
+    def forward_last(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """The same on features-last x (B, T, width)."""
+        net = _pointwise(self.fc_0, self.actvn(self.bn_0.forward_last(x, c)))
+        return x + _pointwise(self.fc_1, self.actvn(self.bn_1.forward_last(net, c)))
 
 
 class SDFDecoder(nn.Module):
     """Query points (B, T, 3) and codes (B, latent_dim) -> one value per point (B, T): a 1x1
     conv lifts xyz to ``width``, five conditional ResNet blocks, a final CBN, ReLU, and a 1x1
-    conv to one value (SDF, or occupancy logit)."""
+    conv to one value (SDF, or occupancy logit). The 1x1 convolutions run as matrix
+    products on features-last tensors (same parameters, faster)."""
 
     def __init__(self, point_dim: int = 3, latent_dim: int = 256, width: int = 256,
                  blocks: int = 5):
@@ -75,10 +105,10 @@ class SDFDecoder(nn.Module):
         self.fc_out = nn.Conv1d(width, 1, 1)
 
     def forward(self, points: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
-        net = self.fc_p(points.transpose(1, 2))
+        net = _pointwise(self.fc_p, points)
         for block in self.blocks:
-            net = block(net, code)
-        return self.fc_out(self.actvn(self.bn(net, code))).squeeze(1)
+            net = block.forward_last(net, code)
+        return _pointwise(self.fc_out, self.actvn(self.bn.forward_last(net, code))).squeeze(-1)
 
 
 class SDFNet(nn.Module):
