@@ -353,3 +353,36 @@ def test_metrics_cli_open_gt_empty_pred_and_bad_paths(tmp_path):
 
     r = CliRunner().invoke(main, ["metrics", str(tmp_path / "missing.obj"), str(gt)])
     assert r.exit_code == 2 and "not found" in r.output
+
+
+def test_metrics_paper_iou_is_on_the_original_strata_of_the_gt(tmp_path):
+    """`metrics PRED GT`: the paper IoU on the original's 32,768 grid strata drawn from the
+    ground truth's signed distances (inside <= 0), the prediction inside by its own test;
+    checked against the same strata scored in the test with analytic spheres."""
+    from shapegen_data.eval.volume import original_strata
+    from shapegen_data.seeding import rng_for
+    v, f = sphere(0.45, 4)
+    gt = _write(tmp_path, "gt.obj", v, f)
+    pred = _write(tmp_path, "pred.obj", v * (0.35 / 0.45) + [0.05, 0, 0], f)
+    r = CliRunner().invoke(main, ["metrics", str(pred), str(gt), "--pred-points", "5000",
+                                  "--gt-points", "5000", "--iou-points", "2000", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    pts, sdf = original_strata(v, f, rng_for(0, "pred.obj", "metrics", "iou_near"))
+    assert len(pts) == 32768
+    # the subdivided spheres are within 0.2 % of their radii: count with analytic insides,
+    # leaving out the few strata within that band of either surface
+    r_pred = np.linalg.norm(pts - [0.05, 0, 0], axis=1)
+    band = (np.abs(r_pred - 0.35) < 2e-3) | (np.abs(sdf) < 2e-3)
+    a, b = (r_pred < 0.35)[~band], (sdf <= 0)[~band]
+    want = (a & b).sum() / (a | b).sum()
+    assert out["iou"] == out["iou_near"]
+    assert out["iou"] == pytest.approx(want, abs=0.01)
+    # the strata crowd the surfaces, so they are stricter than uniform points ((0.35/0.45)^3)
+    assert 0.1 < out["iou"] < out["iou_uniform"] - 0.1
+    # occnet: the uniform IoU alone, and OccNet's 100,000 predicted points by default
+    r = CliRunner().invoke(main, ["metrics", str(pred), str(gt), "--gt-points", "5000",
+                                  "--iou-points", "20000", "--convention", "occnet", "--json"])
+    occ = json.loads(r.stdout)
+    assert occ["pred_points"] == 100_000 and occ["iou"] == occ["iou_uniform"]
+    assert occ["iou_near"] is None

@@ -133,3 +133,42 @@ def test_viewer_centred_coords_must_match_the_datasets_dof(boxes, tmp_path):
     with pytest.raises(InputError, match="3-DOF"):
         Trainer(small(coords="2dof"), tmp_path / "r", reader=boxes)
     Trainer(small(coords="oc"), tmp_path / "r", reader=boxes)  # oc fits any data
+
+
+def test_validation_every_epoch_keeps_best_by_iou_and_eval_reads_it(boxes, tmp_path):
+    """3 training boxes at batch 2: epochs end at steps 2, 3, 5, 6; each validation logs loss
+    and IoU, best.pt holds the state of the best IoU so far, eval reads it unless --last."""
+    from shapegen_data.sdfnet.checkpoint import eval_checkpoint
+    from shapegen_data.sdfnet.evaluate import load_run
+    run = tmp_path / "run"
+    out = train(small(steps=None, epochs=4, val_every=None, lr=3e-3), run, echo=lambda *_: None,
+                progress=False, reader=boxes)
+    assert out["step"] == 6  # 4 epochs of 3 objects at batch 2, no step limit
+    log = read_log(run)
+    vals = [r for r in log if "val_iou" in r]
+    assert [r["step"] for r in vals] == [2, 3, 5, 6]
+    assert all(np.isfinite(r["val_loss"]) and 0 <= r["val_iou"] <= 1 for r in vals)
+    best_step, best_iou = None, -1.0
+    for r in vals:  # best.pt moves only when the IoU improves
+        assert r["best"] == (r["val_iou"] > best_iou)
+        if r["best"]:
+            best_step, best_iou = r["step"], r["val_iou"]
+    best = load_checkpoint(run / "best.pt")
+    assert best["step"] == best_step and best["best"]["val_iou"] == pytest.approx(best_iou)
+    assert load_checkpoint(run)["step"] == 6
+    assert eval_checkpoint(run) == run / "best.pt"
+    assert eval_checkpoint(run, last=True) == run / "checkpoint.pt"
+    assert load_run(run, "cpu").step == best_step and load_run(run, "cpu", last=True).step == 6
+
+
+def test_presets_and_the_papers_defaults():
+    from shapegen_data.sdfnet.config import apply_preset
+    paper = TrainConfig()
+    assert (paper.batch_size, paper.points, paper.lr, paper.steps, paper.epochs) == (
+        128, 2048, 1e-4, None, None)
+    assert paper.val_every is None and paper.val_points == 0  # every epoch, all samples
+    small_cfg = TrainConfig(**apply_preset("small", {"batch_size": None, "lr": 3e-4}))
+    assert small_cfg.batch_size == 8 and small_cfg.steps == 1000 and small_cfg.lr == 3e-4
+    assert TrainConfig(**apply_preset("small", {"batch_size": 4})).batch_size == 4
+    with pytest.raises(InputError, match="preset"):
+        apply_preset("huge", {})
