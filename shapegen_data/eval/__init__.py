@@ -1,7 +1,10 @@
 """Metrics (CD, NC, F-score, IoU) and the sampling-floor analysis (numpy only).
 
 - :mod:`.metrics`: point-cloud metrics in the paper's and Occupancy Networks' conventions;
-- :mod:`.volume`: IoU points (uniform cube, near-surface) and inside tests;
+- :mod:`.volume`: IoU points (uniform cube, near-surface, the original's strata) and inside
+  tests;
+- :mod:`.extract`: the evaluation grid (box of side 1.7), coarse-to-fine sampling of an
+  implicit function, marching cubes;
 - :mod:`.score`: a predicted mesh against a ground-truth mesh or a dataset object;
 - :mod:`.visibility`: the visible / self-occluded split of one view;
 - :mod:`.floor`: the sampling floor, its JSON summary and its plot.

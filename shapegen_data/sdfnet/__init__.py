@@ -5,8 +5,12 @@
 - ``frames.py``, ``inputs.py``: the network's frame (oc / 2dof / 3dof) and inputs (img / gt /
   est) from one view (numpy).
 - ``data.py``: torch Datasets over the dataset reader and the step-indexed sampler.
-- ``losses.py``, ``train.py``, ``checkpoint.py``: losses, the loop, run directories.
-- ``evaluate.py``: grid prediction, marching cubes, scoring, per-category means.
+- ``config.py``: ``TrainConfig`` (the original's regime), presets, ``resolve_device``.
+- ``losses.py``, ``train.py``, ``checkpoint.py``: losses, the loop, run directories
+  (checkpoint.pt, best.pt, log.jsonl).
+- ``distributed.py``: torchrun / DistributedDataParallel, synchronized batch norm.
+- ``evaluate.py``: grid prediction (the grid itself: ``shapegen_data/eval/extract.py``),
+  marching cubes, scoring, the oracle, per-category means.
 - ``synthetic.py``: an in-memory box dataset behind the reader API (tests, benchmark).
 - ``cli.py``: what ``shapegen train`` and ``shapegen eval`` call.
 
