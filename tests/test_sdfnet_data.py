@@ -11,8 +11,8 @@ from shapegen_data.camera import back_project, random_rotation  # noqa: E402
 from shapegen_data.sdfnet.data import ViewDataset, ViewStream, select_uids  # noqa: E402
 from shapegen_data.sdfnet.frames import frame_rotation, to_frame  # noqa: E402
 from shapegen_data.sdfnet.inputs import (  # noqa: E402
-    BACKGROUND_DEPTH, IMAGENET_MEAN, IMAGENET_STD, compose_sketch, resize_nearest, rgb_input,
-    sketch_input)
+    BACKGROUND_DEPTH, IMAGENET_MEAN, IMAGENET_STD, compose_sketch, depth_range, resize_nearest,
+    rgb_input, sketch_input)
 from shapegen_data.sdfnet.synthetic import SyntheticDataset, box_sdf  # noqa: E402
 
 
@@ -85,9 +85,14 @@ def test_gt_input_sets_the_background_depth_and_keeps_the_object():
     assert x.shape == (4, 8, 8)
     assert np.all(x[0][~mask] == BACKGROUND_DEPTH) and np.all(x[0][mask] == np.float32(2.1))
     assert np.all(x[1:, ~mask] == 0) and np.all(x[3][mask] == -1)
-    # the est input is laid out the same way
-    est = compose_sketch(torch.from_numpy(np.where(mask, x, 7.0)[None]),
-                         torch.from_numpy(mask[None, None].astype(np.float32)))
+    # the est input is laid out the same way: normalized depth (0 at the view's nearest
+    # depth), made absolute with the silhouette and the view's range; junk off the mask
+    rng = depth_range(depth, mask)
+    estimate = np.concatenate([np.where(mask, 0.0, 0.7)[None], np.where(mask, x[1:], 7.0),
+                               np.ones((1, 8, 8))]).astype(np.float32)
+    est = compose_sketch(torch.from_numpy(estimate[None]),
+                         torch.from_numpy(mask[None, None].astype(np.float32)),
+                         torch.from_numpy(rng[None]))
     np.testing.assert_array_equal(est[0].numpy(), x)
 
 
