@@ -105,3 +105,13 @@ def test_paper_iou_follows_the_original_rule_on_a_fixed_prediction():
     assert 0.3 < ours < 0.95
     assert iou_from_values(inside(gt, "sdf"), gt) == 1.0
     assert iou_from_values(np.zeros(len(gt), bool), np.ones(len(gt))) == 0.0  # empty union
+
+
+def test_eval_takes_one_of_checkpoint_and_oracle(long_boxes, tmp_path):
+    r = CliRunner().invoke(main, ["eval", str(long_boxes)])
+    assert r.exit_code == 2 and "--oracle" in r.output
+    r = CliRunner().invoke(main, ["eval", str(long_boxes), "--oracle", "--checkpoint",
+                                  str(tmp_path)])
+    assert r.exit_code == 2 and "exactly one" in r.output
+    r = CliRunner().invoke(main, ["eval", str(long_boxes), "--oracle", "--last"])
+    assert r.exit_code == 2 and "--last" in r.output
