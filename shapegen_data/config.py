@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from .errors import ConfigError
 
 #: Bumped when a stage's code changes its output for the same configuration; part of the
@@ -482,7 +484,6 @@ def load_scene(name_or_path: str | os.PathLike) -> SceneConfig:
 
 
 def scene_to_toml(scene: SceneConfig) -> str:
-    import tomli_w
     return tomli_w.dumps(to_dict(scene))
 
 

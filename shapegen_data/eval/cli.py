@@ -11,6 +11,7 @@ import numpy as np
 
 from ..errors import InputError, MeshError
 from ..geometry.normalize import load_mesh, normalization
+from ..shards import open_dataset
 from .floor import FLOOR_THRESHOLDS, floor_summary, plot_floor, sampling_floor
 from .metrics import (DEFAULT_THRESHOLDS, EMPTY_NOTE, EmptyPredictionWarning,
                       parse_thresholds, threshold_key)
@@ -140,7 +141,6 @@ def floor_command(out, *, as_json: bool = False, echo=print, samples="10000,1000
     if not out.exists():
         raise InputError(f"{out}: dataset not found")
     ns = _parse_samples(samples)
-    from ..shards import open_dataset
 
     with open_dataset(out) as ds:
         uids = [u for u in ds.uids if ds.info(u).get("geometry")]  # not render-only ones

@@ -21,6 +21,7 @@ from typing import Callable
 
 import numpy as np
 from scipy.ndimage import binary_dilation
+from skimage.measure import marching_cubes
 
 #: The original's evaluation box side and grid (64 cells, 65 points a side).
 BOX = 1.7
@@ -148,7 +149,6 @@ def extract_mesh(volume: np.ndarray, axis: np.ndarray, level: float, inside_low:
     vertices (V, 3) float32 and faces (F, 3) int32, wound outward (empty when the level is
     not crossed). ``inside_low``: True for SDF (inside below the level), False for occupancy.
     The volume is padded with outside values so surfaces reaching the box still close."""
-    from skimage.measure import marching_cubes
     fill = np.float32(level + 1.0) if inside_low else np.float32(level - 1.0)
     vol = np.pad(volume.astype(np.float32), 1, constant_values=fill)
     if not (vol.min() < level < vol.max()):

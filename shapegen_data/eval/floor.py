@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from ..geometry.surface import sample_surface
 from ..seeding import rng_for
@@ -150,8 +152,6 @@ def plot_floor(result: FloorResult, path: str | Path) -> Path:
     Middle and right: CD and NC against N, mean with error bars and the worst object (CD and
     NC do not depend on the threshold).
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
 
     if len(result.uids) == 0:
         raise ValueError("no object was scored")

@@ -21,23 +21,26 @@ the dataset, in ``OUT/eval_cache/sdfnet-code/<uid>.npz``.
 
 from __future__ import annotations
 
-import numpy as np
-
 import hashlib
 import os
 from pathlib import Path
 
+import numpy as np
+
 from ..geometry.distance import MeshDistance
-from ..geometry.sampling import SDFNET_POINTS, sample_sdf_sdfnet_code
+from ..geometry.sampling import (CUBE_HALF, FAR_BAND, NEAR_BAND, PAPER_FRACTIONS,
+                                 SDFNET_POINTS, sample_sdf_sdfnet_code)
 from ..geometry.sdf import contains
 from ..geometry.surface import sample_surface
 from ..seeding import rng_for
 
 #: (fraction of the points, largest offset from the surface or None for uniform in the cube).
+#: The training layout of geometry/sampling.py (defined there once): 50 % within NEAR_BAND,
+#: 30 % more within FAR_BAND, 20 % uniform in the cube.
 NEAR_SURFACE_LAYOUT: tuple[tuple[float, float | None], ...] = (
-    (0.5, 0.03), (0.3, 0.1), (0.2, None))
+    (PAPER_FRACTIONS[0], NEAR_BAND), (PAPER_FRACTIONS[1], FAR_BAND), (PAPER_FRACTIONS[2], None))
 
-PAPER_CUBE_SIDE = 1.2
+PAPER_CUBE_SIDE = 2 * CUBE_HALF  # the paper's cube of side 1.2 (geometry/sampling.py)
 OCCNET_CUBE_SIDE = 1.1
 
 

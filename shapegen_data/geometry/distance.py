@@ -21,6 +21,7 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
+import igl
 import numpy as np
 
 try:  # optional accelerator; the fallback gives the same values, more slowly
@@ -185,7 +186,6 @@ class MeshDistance:
             if what != "face":
                 out[out >= np.finfo(np.float32).max] = np.inf
             return out
-        import igl  # noqa: PLC0415
 
         d2, idx, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(p), self.vertices,
                                                       self.faces)
@@ -278,7 +278,6 @@ class MeshDistance:
         times cheaper than a nearest-triangle query far from the surface); where the winding
         number is not clearly 0 or 1 (|w - 0.5| < 0.25: only on a mesh that is not closed),
         from the exact signed distance instead."""
-        import igl  # noqa: PLC0415
 
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if len(p) == 0:

@@ -33,6 +33,10 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
+def _set_geometry_threads(threads: str) -> None:
+    os.environ["SHAPEGEN_GEOMETRY_THREADS"] = threads
+
+
 class LocalExecutor:
     """Process pool for geometry, persistent Blender workers for rendering, on this machine."""
 
@@ -43,7 +47,13 @@ class LocalExecutor:
 
     def _geometry_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
+            # Each process's distance queries get their share of the cores, not all of them
+            # (the outputs are the same for any thread count).
+            threads = os.environ.get("SHAPEGEN_GEOMETRY_THREADS") or \
+                str(max(1, cpu_count() // self.workers))
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_set_geometry_threads,
+                                             initargs=(threads,))
         return self._pool
 
     def _reset_pool(self) -> None:

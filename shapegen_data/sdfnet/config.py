@@ -52,6 +52,7 @@ class TrainConfig:
     workers: int = 0
     device: str = "auto"
     threads: int = 0                # torch threads of the training process (0: torch's default)
+    amp: bool = True                # mixed precision (float16 autocast) on CUDA; no effect on CPU
     log_every: int = 10
     val_every: int | None = None
     val_objects: int | None = None

@@ -21,6 +21,7 @@ import numpy as np
 from torch.utils.data import Dataset, Sampler
 
 from ..errors import InputError
+from ..shards import open_dataset
 from .frames import frame_rotation, to_frame
 from .inputs import estimator_target, input_channels, rgb_input, sketch_input
 
@@ -31,7 +32,6 @@ TASKS = ("sdfnet", "estimator")
 def open_reader(source: Any):
     """A dataset reader from a path (``open_dataset``) or a reader object (returned as is)."""
     if isinstance(source, (str, Path)):
-        from ..shards import open_dataset
         return open_dataset(source)
     return source
 

@@ -27,6 +27,10 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+import trimesh
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from tqdm import tqdm
 
 from ..errors import InputError
 from ..eval import EmptyPredictionWarning, score_against_object
@@ -234,7 +238,6 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
     out_dir = Path(write_meshes) if write_meshes else None
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
-    from tqdm import tqdm
     objects: dict[str, dict] = {}
     for uid in tqdm(uids, desc="eval", disable=None if progress is None else not progress):
         g = reader.geometry(uid)
@@ -288,17 +291,15 @@ def write_prediction(out_dir: Path, uid: str, verts: np.ndarray, faces: np.ndarr
     """OUT/<uid>.ply (the predicted mesh, in the run's frame) and, when there is a view,
     OUT/<uid>.png: the input view, the predicted surface and the ground truth, both projected
     through the view's camera (colour: depth)."""
-    import trimesh
     if len(faces):
         trimesh.Trimesh(verts, faces, process=False).export(out_dir / f"{uid}.ply")
     if item is None:
         return
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     to_cam = item["camera_rotation"] @ rotation.T  # the run's frame -> the camera frame
     h, w = item["rgb"].shape[:2]
-    fig, axes = plt.subplots(1, 3, figsize=(9, 3))
+    fig = Figure(figsize=(9, 3))
+    FigureCanvasAgg(fig)  # no pyplot: no global figure state, no GUI backend
+    axes = fig.subplots(1, 3)
     axes[0].imshow(item["rgb"])
     axes[0].set_title("input")
     for ax, pts, title in ((axes[1], verts, "prediction"), (axes[2], gt_points, "ground truth")):
@@ -314,7 +315,6 @@ def write_prediction(out_dir: Path, uid: str, verts: np.ndarray, faces: np.ndarr
         ax.set_xticks([]), ax.set_yticks([])
     fig.tight_layout()
     fig.savefig(out_dir / f"{uid}.png", dpi=100)
-    plt.close(fig)
 
 
 def format_table(result: dict[str, Any], metrics: tuple[str, ...] = (

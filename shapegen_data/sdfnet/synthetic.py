@@ -10,13 +10,17 @@ planar camera-frame z (0 off the object), normals are camera-frame unit normals.
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from ..camera import sample_views
 from ..config import CameraConfig, PoseConfig
 from ..geometry.surface import sample_surface
+from ..shards.schema import SCHEMA, shard_name
+from ..shards.writer import ShardWriter
 
 
 def box_sdf(points: np.ndarray, half: np.ndarray) -> np.ndarray:
@@ -29,7 +33,6 @@ def box_sdf(points: np.ndarray, half: np.ndarray) -> np.ndarray:
 
 def box_mesh(half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (8, 3) float32 and outward-wound faces (12, 3) int32 of the box."""
-    import trimesh
     m = trimesh.creation.box(extents=2 * np.asarray(half))
     return m.vertices.astype(np.float32), m.faces.astype(np.int32)
 
@@ -129,10 +132,7 @@ class SyntheticDataset:
     def write(self, out) -> Path:
         """Write the boxes as a dataset folder (schema shapegen/1: index.json, geometry and
         render shards) through the shard writer; ``open_dataset(out)`` then reads them."""
-        import json
 
-        from ..shards.schema import SCHEMA, shard_name
-        from ..shards.writer import ShardWriter
         out = Path(out)
         scene = self.scenes[0]
         geo_rel = f"geometry/{shard_name(0)}"

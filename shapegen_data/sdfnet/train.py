@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import random
 import signal
 import threading
 import time
@@ -25,6 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import DataLoader
+from tqdm import tqdm
 
 from ..errors import InputError
 from .checkpoint import (append_log, best_path, checkpoint_path, load_checkpoint, read_log,
@@ -62,7 +64,6 @@ def dataset_dof(reader) -> int | None:
 
 def seed_everything(seed: int) -> None:
     """Seed torch (CPU and CUDA), numpy's and python's global generators."""
-    import random
 
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
@@ -118,7 +119,8 @@ class Trainer:
         self.adapter: nn.Module | None = None
         self.estimator_state = None
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.cuda)
+        self.amp = self.cuda and cfg.amp
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
         self.step = 0
         self.best: dict | None = None  # {"step", "val_iou" or "val_loss"} of best.pt
 
@@ -173,7 +175,7 @@ class Trainer:
                              + "; resume with the same options or use a new --out")
         self.net.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
-        if ckpt.get("scaler") and self.cuda:
+        if ckpt.get("scaler") and self.amp:
             self.scaler.load_state_dict(ckpt["scaler"])
         self.estimator_state = ckpt.get("estimator")
         self.step = int(ckpt["step"])
@@ -185,7 +187,7 @@ class Trainer:
     def _payload(self) -> dict:
         return {"config": dataclasses.asdict(self.cfg), "step": self.step,
                 "model": self.net.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "scaler": self.scaler.state_dict() if self.cuda else None,
+                "scaler": self.scaler.state_dict() if self.amp else None,
                 "estimator": self.estimator_state, "rng": rng_state(), "best": self.best}
 
     def save(self) -> Path:
@@ -213,7 +215,7 @@ class Trainer:
 
     def loss(self, batch: dict, model: nn.Module | None = None) -> torch.Tensor:
         """The loss of one batch (already on the device)."""
-        amp = torch.autocast("cuda", dtype=torch.float16) if self.cuda else nullcontext()
+        amp = torch.autocast("cuda", dtype=torch.float16) if self.amp else nullcontext()
         with amp:
             out = self._forward(model if model is not None else self.model, batch)
             if self.cfg.task == "estimator":
@@ -383,7 +385,6 @@ class Trainer:
 
 
 def _progress(total: int, initial: int, enabled: bool | None, desc: str):
-    from tqdm import tqdm
     # enabled None: a bar only on a terminal
     return tqdm(total=total, initial=initial, desc=desc, disable=None if enabled is None
                 else not enabled, dynamic_ncols=True)
