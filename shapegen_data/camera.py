@@ -11,8 +11,10 @@ Frames (CONTRACT.md):
 - 2-DOF view (azimuth a, elevation e, degrees): the camera sits at
   ``distance * (cos e sin a, sin e, cos e cos a)``, looks at the origin, and its up vector is
   the projection of +y; azimuth turns it about +y, elevation raises it toward +y.
-- camera rig frame (light positions in scene presets): z up, camera at (0, -distance, 0)
-  looking along +y; the rig turns with the camera.
+- the original's scene frame (light positions in scene presets): the camera at
+  (0, 0, frame_distance) looking down -z with +y up, the object at the origin; it turns with
+  the camera, and ``original_to_camera`` maps it (scaled to the render's camera distance) to
+  the camera frame: (x, y, z) -> s * (x, -y, frame_distance - z), s = distance / frame_distance.
 """
 
 from __future__ import annotations
@@ -129,12 +131,30 @@ def sample_views(seed: int, uid: str, poses: PoseConfig, cam: CameraConfig) -> V
     return Views(az, el, r_obj, w2c, intrinsics(cam))
 
 
-def rig_to_camera(distance: float) -> np.ndarray:
-    """(4, 4) camera rig frame (z up, camera at (0, -distance, 0) looking +y) -> camera frame."""
+def original_to_camera(frame_distance: float, distance: float) -> np.ndarray:
+    """(4, 4) the original's scene frame (camera at (0, 0, frame_distance) looking down -z, +y
+    up) -> the OpenCV camera frame, scaled by ``distance / frame_distance`` so that the camera
+    ends up at ``distance`` from the origin: (x, y, z) -> s * (x, -y, frame_distance - z)."""
+    s = distance / frame_distance
     m = np.eye(4)
-    m[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
-    m[:3, 3] = [0, 0, distance]
+    m[:3, :3] = np.diag([s, -s, -s])
+    m[:3, 3] = [0.0, 0.0, distance]
     return m
+
+
+#: A lamp's local frame (Blender: it emits along its local -z) -> the OpenCV camera frame, at
+#: the original's orientation (no rotation in the original's frame, so an area lamp faces -z
+#: there, i.e. +z, forward, in the camera frame).
+LAMP_TO_CAMERA_ROTATION = np.diag([1.0, -1.0, -1.0])
+
+
+def lamp_matrix_world(world_to_camera: np.ndarray, position_camera: np.ndarray) -> np.ndarray:
+    """(4, 4) Blender ``matrix_world`` of a lamp at ``position_camera`` (camera frame) facing
+    forward along the camera's view, for the view ``world_to_camera``."""
+    m = np.eye(4)
+    m[:3, :3] = LAMP_TO_CAMERA_ROTATION
+    m[:3, 3] = position_camera
+    return np.linalg.inv(world_to_camera) @ m
 
 
 def blender_camera_matrix(world_to_camera: np.ndarray) -> np.ndarray:
@@ -168,6 +188,7 @@ def back_project(depth: np.ndarray, K: np.ndarray, world_to_camera: np.ndarray,
 
 
 __all__ = ["intrinsics", "camera_position", "look_at", "rotation_matrix", "random_rotation",
-           "Views", "object_rotation", "sample_views", "rig_to_camera",
+           "Views", "object_rotation", "sample_views", "original_to_camera",
+           "lamp_matrix_world", "LAMP_TO_CAMERA_ROTATION",
            "blender_camera_matrix", "transform", "project", "back_project",
            "CV_TO_BLENDER_CAMERA"]

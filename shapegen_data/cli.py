@@ -78,10 +78,14 @@ def main(verbose: int) -> None:
 @click.option("--subset", type=click.Choice(["train", "val", "test", "all"]), default="all",
               show_default=True, help="Which subset of the split to build.")
 @click.option("--scene", "scenes", multiple=True,
-              help="Scene preset name (basic, lrbg) or TOML file; repeatable. "
-                   "Default: basic and lrbg.")
+              help="Scene preset name (basic, lrbg, abc-basic, abc-lrbg) or TOML file; "
+                   "repeatable. Default: basic and lrbg.")
 @click.option("--dof", type=click.Choice(["2", "3"]), default="3", show_default=True,
               help="2: azimuth/elevation views; 3: a random object rotation first.")
+@click.option("--pose-mode", type=click.Choice(["uniform", "original"]), default="uniform",
+              show_default=True,
+              help="3-DOF object rotation: uniform over all rotations, or the original's "
+                   "(azimuth [0, 360) about +y, then elevation [-90, 90] about +x).")
 @click.option("--views", type=int, default=25, show_default=True, help="Views per object.")
 @click.option("--resolution", type=int, default=256, show_default=True, help="Image size (px).")
 @click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
@@ -92,6 +96,13 @@ def main(verbose: int) -> None:
 @click.option("--iou-points", type=int, default=100_000, show_default=True)
 @click.option("--grid-resolution", type=int, default=256, show_default=True,
               help="Marching-cubes resolution of the watertight surface.")
+@click.option("--sdf-layout", type=click.Choice(["paper", "sdfnet-code"]), default="paper",
+              show_default=True,
+              help="SDF samples: the paper's (50% within 0.03 of the surface, 30% within 0.1, "
+                   "20% uniform) or the original code's 256^3 grid bins.")
+@click.option("--watertight-offset", type=float, default=0.003, show_default=True,
+              help="Offset of the watertight surface (normalized units; the original's "
+                   "0.003 isosurface).")
 @click.option("--shard-size", type=int, default=128, show_default=True,
               help="Objects per shard.")
 @click.option("--workers", type=int, default=0, help="Worker processes (0: one per core).")
@@ -130,11 +141,12 @@ def build(root, out, **opts):
     the build goes on; a rerun resumes and skips what is done.
     """
     from .pipeline import build_dataset
+    geometry = {"sdf_layout": opts.pop("sdf_layout"), "offset": opts.pop("watertight_offset")}
     slurm = {k: opts.pop(k) for k in list(opts) if k.startswith("slurm_")}
     cluster = slurm.pop("slurm_cluster")
     slurm["cluster"] = None if cluster == "auto" else cluster
     return build_dataset(root, out, executor_options=slurm if opts["executor"] == "slurm"
-                         else None, echo=click.echo, **opts)
+                         else None, echo=click.echo, geometry_overrides=geometry, **opts)
 
 
 @main.command()

@@ -4,8 +4,9 @@ Every stage reads one of these dataclasses. A stage's hash (`stable_hash`) cover
 fields that change its output: fields marked ``hash=False`` (names, worker counts, devices) are
 left out, so renaming a scene or adding workers never invalidates a finished shard.
 
-Defaults come from the paper (camera 2.2 units from the origin, 50 mm lens, 32 mm sensor,
-256 px, 25 views, elevation [-50, 50], azimuth [0, 360]) and from the original project's
+Defaults come from the paper and the original project (50 mm lens, 32 mm sensor, 256 px, 25
+views, elevation [-50, 50], azimuth [0, 360]; the camera 2.2 units from an object scaled to
+longest side 0.8, i.e. 2.75 in the normalized units used here) and from the original project's
 ``shapenet_rendering_parameters.json`` (light, material and Cycles values).
 """
 
@@ -25,7 +26,7 @@ from .errors import ConfigError
 
 #: Bumped when a stage's code changes its output for the same configuration; part of the
 #: keys that make builds incremental (issue: "keyed by source sha256, config hash, code version").
-CODE_VERSIONS = {"geometry": 1, "render": 1}
+CODE_VERSIONS = {"geometry": 1, "render": 2}
 
 
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
@@ -42,7 +43,9 @@ def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
 class CameraConfig:
     """Pinhole camera looking at the origin (paper, supplement: 'Camera Parameters')."""
 
-    distance: float = _f(2.2, lo=0.5, hi=100.0, doc="camera distance from the origin (units)")
+    distance: float = _f(2.75, lo=0.5, hi=100.0,
+                         doc="camera distance from the origin in normalized units (longest side "
+                             "1); the original's 2.2 to an object of longest side 0.8 is 2.75")
     focal_length_mm: float = _f(50.0, lo=1.0, hi=1000.0, doc="lens focal length (mm)")
     sensor_mm: float = _f(32.0, lo=1.0, hi=200.0, doc="sensor width (mm), square images")
     resolution: int = _f(256, lo=8, hi=8192, doc="image width = height (pixels)")
@@ -83,9 +86,12 @@ class GeometryConfig:
 # --------------------------------------------------------------------------- scenes
 @dataclass(frozen=True)
 class MaterialConfig:
-    """How surfaces look. 'lambertian' replaces every material; 'original' keeps the model's."""
+    """How surfaces look. 'lambertian' replaces every material; 'original' keeps the model's;
+    'random_color' replaces every material by one Principled material of a random colour (hue
+    uniform, saturation [0.5, 1), lightness [0.4, 0.6), drawn per object) with the specular and
+    roughness ranges below, as the original's ABC renders (``add_principled_material``)."""
 
-    mode: str = _f("original", choices=("lambertian", "original"))
+    mode: str = _f("original", choices=("lambertian", "original", "random_color"))
     color: tuple[float, float, float] = _f((0.8, 0.8, 0.8), lo=0.0, hi=1.0,
                                            doc="base colour of the lambertian material")
     specular_ior_level_range: tuple[float, float] = _f((0.5, 0.5), lo=0.0, hi=1.0,
@@ -98,20 +104,32 @@ class MaterialConfig:
         """Fields that cannot change the renders in this mode (left out of the hash)."""
         if self.mode == "lambertian":
             return {"specular_ior_level_range", "roughness_range"}
-        return {"color"}
+        return {"color"}  # original: the model's own; random_color: drawn
 
 
 @dataclass(frozen=True)
 class LightConfig:
-    """Lights, placed in the camera rig frame (z up, camera at (0, -distance, 0) looking along
-    +y); the rig turns with each view, so lights keep their place relative to the camera, as in
-    the original, which turned the object in front of a fixed camera and lights.
+    """Lights, given in the original's scene frame: the camera at (0, 0, frame_distance)
+    looking down -z with +y up, the object at the origin (``empty_scene.blend``). The original
+    turned the object in front of that fixed camera and lights, so the lights keep their place
+    relative to the camera whatever the view. Positions and sizes are in the original's units;
+    the renderer scales them by ``s = camera.distance / frame_distance`` and the powers by
+    ``s**2`` (the same light reaches the object as in the original: irradiance ~ P / d**2).
 
-    Per view one light type is drawn from ``types``; only that light is on for the view.
+    Powers are Blender 5.0 light powers in W. Blender 2.79 Cycles lamp strengths (the Emission
+    node's Strength on a lamp) carry over unchanged: Blender's own versioning code converts a
+    2.79 Cycles lamp with nodes by ``light.energy = emission_strength`` (blender/blender,
+    ``source/blender/blenloader/intern/versioning_280.cc``, ``light_emission_unify``), and
+    Cycles kept that unit since; so the JSON's numbers go in as they are.
+
+    ``light_jitter`` (SceneConfig) decides how the lamps are drawn per view.
     """
 
     types: tuple[str, ...] = _f(("AREA",), choices=("AREA", "POINT"))
-    area_location: tuple[float, float, float] = _f((0.0, 0.0, 5.0), lo=-100.0, hi=100.0)
+    frame_distance: float = _f(2.2, lo=0.01, hi=100.0,
+                               doc="the camera's distance in the frame the light positions are "
+                                   "given in (the original's 2.2)")
+    area_location: tuple[float, float, float] = _f((0.0, 0.0, 3.5), lo=-100.0, hi=100.0)
     area_size: float = _f(10.0, lo=0.01, hi=100.0)
     area_strength_range: tuple[float, float] = _f((400.0, 400.0), lo=0.0, hi=1e6,
                                                   doc="watts, drawn per view")
@@ -124,9 +142,10 @@ class LightConfig:
                                                doc="soft-shadow radius of the point light")
     temperature_range: tuple[float, float] = _f((6000.0, 6000.0), lo=1000.0, hi=20000.0,
                                                 doc="colour temperature (K), drawn per view")
-    ambient: float = _f(0.05, lo=0.0, hi=100.0,
-                        doc="grey world light from all sides (the original's Blender 2.79 "
-                            "default world, 0.05); the film is transparent, so it never shows")
+    ambient: float = _f(0.0509, lo=0.0, hi=100.0,
+                        doc="grey world light from all sides (the world colour of the original's "
+                            "empty_scene.blend, read with bpy 5.0.1); the film is transparent, "
+                            "so it never shows")
 
     def unused_fields(self) -> set[str]:
         """Fields of light types that are never drawn (left out of the hash)."""
@@ -137,6 +156,15 @@ class LightConfig:
             out |= {"point_locations", "point_jitter", "point_strength_range",
                     "point_size_range"}
         return out
+
+
+@dataclass(frozen=True)
+class SceneCameraConfig:
+    """Camera values a scene may fix (the original's ABC renders: 35 mm, 224 px); 0 keeps the
+    build's (``--resolution`` and the 50 mm default)."""
+
+    focal_length_mm: float = _f(0.0, lo=0.0, hi=1000.0, doc="0: the build's lens")
+    resolution: int = _f(0, lo=0, hi=8192, doc="0: the build's image size")
 
 
 @dataclass(frozen=True)
@@ -185,7 +213,31 @@ class SceneConfig:
     background: BackgroundConfig = field(default_factory=BackgroundConfig,
                                          metadata={"hash": True})
     cycles: CyclesConfig = field(default_factory=CyclesConfig, metadata={"hash": True})
+    camera: SceneCameraConfig = field(default_factory=SceneCameraConfig,
+                                      metadata={"hash": True})
     albedo: bool = _f(False, doc="also write the albedo (diffuse colour) pass")
+    shading: str = _f("smooth", choices=("smooth", "flat"),
+                      doc="smooth: as the original (custom normals cleared, normals made "
+                          "consistent outward, smooth shading with edges sharper than "
+                          "smooth_angle kept sharp); flat: the faces' own normals")
+    smooth_angle: float = _f(30.0, lo=0.0, hi=180.0,
+                             doc="degrees; edges between faces further apart stay sharp (the "
+                                 "2.79 OBJ importer's auto smooth, 30); 180: smooth everywhere")
+    light_jitter: str = _f("corrected", choices=("corrected", "original"),
+                           doc="corrected: per view one light type is drawn and only that lamp "
+                               "is on, each type with its own strength range; original: the "
+                               "original's jitter (one type drawn, applied to every lamp, the "
+                               "point strength range for both), for exact reproduction")
+
+    def unused_fields(self) -> set[str]:
+        return {"smooth_angle"} if self.shading == "flat" else set()
+
+    def render_camera(self, camera: "CameraConfig") -> "CameraConfig":
+        """The build's camera with the values this scene fixes."""
+        c = self.camera
+        return dataclasses.replace(
+            camera, focal_length_mm=c.focal_length_mm or camera.focal_length_mm,
+            resolution=c.resolution or camera.resolution)
 
 
 # --------------------------------------------------------------------------- the whole build
@@ -373,7 +425,7 @@ def scene_to_toml(scene: SceneConfig) -> str:
 
 __all__ = [
     "CODE_VERSIONS", "CameraConfig", "PoseConfig", "GeometryConfig", "MaterialConfig",
-    "LightConfig", "BackgroundConfig", "CyclesConfig", "SceneConfig", "BuildConfig",
+    "LightConfig", "SceneCameraConfig", "BackgroundConfig", "CyclesConfig", "SceneConfig", "BuildConfig",
     "stable_hash", "geometry_key", "render_key", "to_dict", "from_dict", "replace",
     "load_scene", "scene_to_toml", "scenes_dir", "preset_names",
 ]

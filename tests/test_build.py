@@ -56,7 +56,7 @@ def _copy(src: Path, dst: Path) -> Path:
 def test_index_lists_everything(tiny_dataset):
     idx = json.loads((tiny_dataset / "index.json").read_text())
     assert idx["schema"] == "shapegen/1" and idx["config_hash"]
-    assert idx["config"]["camera"]["distance"] == 2.2
+    assert idx["config"]["camera"]["distance"] == 2.75
     assert {"bpy", "numpy", "h5py", "shapegen"} <= set(idx["versions"])
     assert set(idx["renders"]) == {"basic", "lrbg"}
     assert len(idx["objects"]) == len(TINY_MODELS)

@@ -16,7 +16,7 @@ def test_look_at_conventions():
     cam = CameraConfig()
     m = camera.look_at(0.0, 0.0, cam.distance)
     # Azimuth 0, elevation 0: camera on +z, looking at the origin, +y up (image y down).
-    assert np.allclose(camera.transform(m, np.zeros((1, 3))), [[0, 0, 2.2]])
+    assert np.allclose(camera.transform(m, np.zeros((1, 3))), [[0, 0, 2.75]])
     assert np.allclose(m[:3, :3] @ [0, 1, 0], [0, -1, 0])
     assert np.allclose(m[:3, :3] @ [1, 0, 0], [1, 0, 0])  # +x is image right
     # Elevation raises the camera toward +y; azimuth turns it about +y.
@@ -39,7 +39,7 @@ def test_sample_views_ranges_distance_and_determinism():
     assert (v.azimuth >= 0).all() and (v.azimuth < 360).all()
     assert (v.elevation >= -50).all() and (v.elevation <= 50).all()
     centres = np.linalg.inv(v.world_to_camera)[:, :3, 3]
-    assert np.allclose(np.linalg.norm(centres, axis=1), 2.2)
+    assert np.allclose(np.linalg.norm(centres, axis=1), 2.75)
     assert np.allclose(v.object_rotation, np.eye(3))
     again = camera.sample_views(0, "uid_a", poses, cam)
     assert np.array_equal(v.world_to_camera, again.world_to_camera)
@@ -81,8 +81,14 @@ def test_blender_camera_and_rig():
     # Blender's camera looks along its local -z: that axis points at the origin.
     fwd = -bl[:3, 2]
     assert np.allclose(fwd, -bl[:3, 3] / np.linalg.norm(bl[:3, 3]))
-    rig = camera.rig_to_camera(2.2)
-    # The rig's camera position maps to the camera centre; rig +z (up) is image up (-y).
-    assert np.allclose(camera.transform(rig, np.array([[0, -2.2, 0]])), 0)
-    assert np.allclose(rig[:3, :3] @ [0, 0, 1], [0, -1, 0])
-    assert np.allclose(camera.transform(rig, np.zeros((1, 3))), [[0, 0, 2.2]])
+    # The original's frame: camera at (0, 0, 2.2) looking down -z, +y up; scaled to 2.75.
+    m = camera.original_to_camera(2.2, 2.75)
+    assert np.allclose(camera.transform(m, np.array([[0, 0, 2.2]])), 0)        # the camera
+    assert np.allclose(camera.transform(m, np.zeros((1, 3))), [[0, 0, 2.75]])  # the object
+    assert np.allclose(camera.transform(m, np.array([[0, 1.0, 2.2]]))[0], [0, -1.25, 0])  # up
+    assert np.allclose(camera.transform(m, np.array([[1.0, 0, 2.2]]))[0], [1.25, 0, 0])  # right
+    # A lamp faces along the camera's view (+z in the camera frame: its local -z).
+    lamp = camera.lamp_matrix_world(w2c, np.array([0.0, 0.0, -1.0]))
+    facing = (w2c[:3, :3] @ -lamp[:3, 2])
+    assert np.allclose(facing, [0, 0, 1])
+    assert np.allclose(camera.transform(w2c, lamp[None, :3, 3]), [[0, 0, -1.0]])

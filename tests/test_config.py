@@ -8,7 +8,7 @@ from shapegen_data.errors import ConfigError
 
 def test_paper_defaults():
     cfg = c.BuildConfig()
-    assert cfg.camera.distance == 2.2
+    assert cfg.camera.distance == 2.75          # the original's 2.2 to an object of side 0.8
     assert cfg.camera.focal_length_mm == 50.0 and cfg.camera.sensor_mm == 32.0
     assert cfg.camera.resolution == 256
     assert cfg.poses.views == 25 and cfg.poses.dof == 3
@@ -73,7 +73,7 @@ def test_hash_changes_exactly_with_output_affecting_values():
     # Not affecting output: names, workers, devices, shard size.
     assert c.render_key(cfg, c.replace(scene, name="other", description="x")) == base_r
     assert c.geometry_key(c.replace(cfg, workers=7, device="cpu", shard_size=3)) == base_g
-    assert c.stable_hash(c.replace(cfg.camera, distance=2.2)) == c.stable_hash(cfg.camera)
+    assert c.stable_hash(c.replace(cfg.camera, distance=2.750)) == c.stable_hash(cfg.camera)
     # Affecting output.
     assert c.geometry_key(c.replace(cfg, **{"geometry.offset": 0.004})) != base_g
     assert c.geometry_key(c.replace(cfg, seed=1)) != base_g

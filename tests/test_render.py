@@ -160,8 +160,8 @@ def test_K_matches_lens_and_sensor(car):
 def test_camera_sits_at_the_distance_looking_at_the_origin(car):
     for w2c in car[0]["world_to_camera"].astype(float):
         centre = np.linalg.inv(w2c)[:3, 3]
-        assert abs(np.linalg.norm(centre) - 2.2) < 1e-5
-        assert np.allclose(w2c @ [0, 0, 0, 1], [0, 0, 2.2, 1], atol=1e-5)
+        assert abs(np.linalg.norm(centre) - 2.75) < 1e-5        # the original's 2.2 / 0.8
+        assert np.allclose(w2c @ [0, 0, 0, 1], [0, 0, 2.75, 1], atol=1e-5)
 
 
 def test_basic_background_is_white_and_the_object_is_not(car):

@@ -17,7 +17,7 @@ from shapegen_data.geometry.normalize import load_normalized
 from shapegen_data.geometry.sdf import unsigned_distance
 from shapegen_data.render import RenderJob, RenderWorker
 from shapegen_data.render.backgrounds import PhotoCache, list_photos
-from shapegen_data.render.plan import draw_light
+from shapegen_data.render.plan import draw_light, draw_lights_original
 from shapegen_data.render.post import composite
 
 from conftest import FIXTURES as FIX, SHAPENET  # noqa: E402
@@ -115,32 +115,75 @@ def test_material_jitter_within_ranges(sofa):
 
 def test_lights_one_per_view_with_its_own_ranges():
     L = SCENE.lights
+    s = 2.75 / L.frame_distance
     seen = set()
     for v in range(200):
-        lp = draw_light(SCENE, 0, "x", v, np.eye(4), 2.2)
+        lp = draw_light(SCENE, 0, "x", v, np.eye(4), 2.75)
         seen.add(lp.type)
         assert 5000 <= lp.temperature <= 7000
+        assert lp.power == pytest.approx(lp.strength * s * s)  # scaled to normalized units
         if lp.type == "AREA":     # the original drew the area strength from the point range
             assert L.area_strength_range[0] <= lp.strength <= L.area_strength_range[1]
             assert lp.location == tuple(L.area_location)
+            assert lp.size == pytest.approx(L.area_size * s)
         else:
             corner = min(L.point_locations, key=lambda c: np.linalg.norm(np.subtract(c, lp.location)))
             assert np.abs(np.subtract(lp.location, corner)).max() <= L.point_jitter
             assert L.point_strength_range[0] <= lp.strength <= L.point_strength_range[1]
     assert seen == {"AREA", "POINT"}
-    assert draw_light(SCENE, 0, "x", 3, np.eye(4), 2.2).strength == \
-        draw_light(SCENE, 0, "x", 3, np.eye(4), 2.2).strength
+    assert draw_light(SCENE, 0, "x", 3, np.eye(4), 2.75).strength == \
+        draw_light(SCENE, 0, "x", 3, np.eye(4), 2.75).strength
 
 
-def test_lights_sit_in_the_camera_rig(sofa):
-    """The rig turns with the camera: a light's place in the camera frame is fixed."""
+def test_original_light_jitter_moves_and_powers_every_lamp():
+    """light_jitter = "original": one type per view applied to every lamp, both on, whole-watt
+    strengths from the point range for both, lamps staying where the last POINT draw left
+    them."""
+    sc = replace(SCENE, light_jitter="original")
+    L = sc.lights
+    w2c = np.repeat(np.eye(4)[None], 60, axis=0)
+    views = draw_lights_original(sc, 0, "x", w2c, 2.75)
+    moved_area = False
+    for v, lamps in enumerate(views):
+        assert [lp.type for lp in lamps] == ["AREA", "POINT"]
+        for lp in lamps:
+            assert L.point_strength_range[0] <= lp.strength < L.point_strength_range[1]
+            assert lp.strength == int(lp.strength)
+        area = lamps[0]
+        if area.location != tuple(L.area_location):
+            moved_area = True                              # a POINT draw moved the area lamp
+            corner = min(L.point_locations,
+                         key=lambda c: np.linalg.norm(np.subtract(c, area.location)))
+            assert np.abs(np.subtract(area.location, corner)).max() <= L.point_jitter
+        if v and lamps[0].location != views[v - 1][0].location:
+            assert lamps[1].location != views[v - 1][1].location   # both moved together
+    assert moved_area
+    # the record holds both lamps
+    from shapegen_data.render.plan import light_record, plan_object
+    job, _ = job_for(SOFA, "sofa")
+    plan = plan_object(job, sc, CAM, PoseConfig(dof=3, views=VIEWS), [(100, 100)] * len(PHOTOS))
+    rec = light_record(plan)
+    assert rec["light_on"].all() and rec["light_position"].shape == (VIEWS, 2, 3)
+
+
+def test_lights_sit_on_the_camera_side_in_the_original_places(sofa):
+    """The lamps keep the original's place relative to the camera (its frame turns with the
+    view), behind the camera (negative z in the camera frame), and the record says where."""
     r, _ = sofa
-    w2c = r["world_to_camera"][0].astype(float)
-    lp = draw_light(SCENE, 0, "sofa", 0, w2c, CAM.distance)
-    in_camera = C.transform(w2c, lp.matrix_world[None, :3, 3])[0]
-    expected = C.transform(C.rig_to_camera(CAM.distance), np.array([lp.location]))[0]
-    assert np.allclose(in_camera, expected)
-    assert in_camera[1] < 0                                    # above the camera: y down
+    s = CAM.distance / SCENE.lights.frame_distance
+    for v in range(VIEWS):
+        w2c = r["world_to_camera"][v].astype(float)
+        lp = draw_light(SCENE, 0, "sofa", v, w2c, CAM.distance)
+        k = 0 if lp.type == "AREA" else 1
+        assert r["light_on"][v].tolist() == [k == 0, k == 1]
+        in_camera = C.transform(w2c, lp.matrix_world[None, :3, 3])[0]
+        x, y, z = lp.location                                  # the original's frame
+        expected = s * np.array([x, -y, SCENE.lights.frame_distance - z])
+        assert np.allclose(in_camera, expected) and np.allclose(r["light_position"][v, k],
+                                                                expected, atol=1e-5)
+        assert in_camera[2] < 0                                # the camera's side
+        assert r["light_power"][v, k] == pytest.approx(lp.strength * s * s, rel=1e-5)
+        assert r["light_power"][v, 1 - k] == 0 and not r["light_on"][v, 1 - k]
 
 
 def test_texture_outside_root_is_not_used(worker, tmp_path):

@@ -334,7 +334,8 @@ def _parse_stages(stages: str) -> set[str]:
 
 
 def build_dataset(root, out, *, source="shapenet", split=None, subset="all", scenes=(),
-                  dof="3", views=25, resolution=256, samples=None, backgrounds=None,
+                  dof="3", pose_mode="uniform", views=25, resolution=256, samples=None,
+                  backgrounds=None,
                   sdf_points=100_000, surface_points=100_000, iou_points=100_000,
                   grid_resolution=256, shard_size=128, workers=0, executor="local",
                   limit=None, seed=0, stages="geometry,render", device="auto",
@@ -351,7 +352,8 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                            grid_resolution=grid_resolution, **(geometry_overrides or {}))
         cfg = BuildConfig(seed=seed, geometry=geometry,
                           camera=replace(CameraConfig(), resolution=resolution),
-                          poses=replace(PoseConfig(), dof=int(dof), views=views),
+                          poses=replace(PoseConfig(), dof=int(dof), views=views,
+                                        rotation=pose_mode),
                           shard_size=shard_size, workers=workers, device=device)
         cfg = from_dict(BuildConfig, to_dict(cfg), "command line")  # validate every value
     except TypeError as e:

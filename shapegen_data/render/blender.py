@@ -167,15 +167,16 @@ def set_camera(plan: ObjectPlan, view: ViewPlan) -> None:
 
 
 def set_light(view: ViewPlan) -> None:
-    lp = view.light
+    """Turn on the view's lamps (at most one of each type) and hide the others."""
+    by_type = {lp.type: lp for lp in view.lights}
     for name, kind in (("shapegen_area", "AREA"), ("shapegen_point", "POINT")):
         obj = bpy.data.objects[name]
-        on = kind == lp.type
-        obj.hide_render = not on
-        if not on:
+        lp = by_type.get(kind)
+        obj.hide_render = lp is None
+        if lp is None:
             continue
         light = obj.data
-        light.energy = lp.strength
+        light.energy = lp.power
         light.color = (1.0, 1.0, 1.0)
         light.use_temperature = True
         light.temperature = lp.temperature
@@ -215,22 +216,41 @@ def load_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
         if o.parent is None:  # importer objects have identity transforms
             o.matrix_world = _matrix(m @ np.asarray(o.matrix_world))
     for o in meshes:
-        _geometric_normals(o.data)
+        _shade(o.data, plan.shading, plan.smooth_angle)
     if plan.material_mode == "lambertian":
         _assign_lambertian(meshes, plan.color)
+    elif plan.material_mode == "random_color":
+        _assign_principled(meshes, plan.color, plan.specular_ior_level, plan.roughness)
     else:
         _jitter_materials(meshes, plan.specular_ior_level, plan.roughness)
     return san.warnings
 
 
-def _geometric_normals(mesh) -> None:
-    """Shade with the faces' own normals: ShapeNet's stored normals (``vn``) often point
-    into the object, which darkens those faces (black patches in Basic) and puts wrong
-    normals into the Normal pass; Cycles turns each face's normal toward the viewer."""
+def _shade(mesh, shading: str, smooth_angle: float) -> None:
+    """Normals as the original set them up: the OBJ's stored normals (``vn``) cleared (they
+    often disagree with the faces: black patches, bent Normal pass), then either the faces' own
+    normals ("flat") or, as the original did, faces turned consistently outward and smooth
+    shading ("smooth"), edges sharper than ``smooth_angle`` kept sharp in files that store
+    normals (the 2.79 OBJ importer turned auto smooth on for them, at its default 30 degrees,
+    and clearing the normals left it on). The Normal pass follows these normals;
+    Cycles turns each hit's normal toward the viewer."""
     custom = mesh.attributes.get("custom_normal")
-    if custom is not None:
+    if custom is not None:  # the importer makes them from vn lines only
         mesh.attributes.remove(custom)
-    mesh.shade_flat()
+    if shading == "flat":
+        mesh.shade_flat()
+        return
+    import bmesh
+    bm = bmesh.new()
+    bm.from_mesh(mesh)
+    bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
+    bm.to_mesh(mesh)
+    bm.free()
+    mesh.shade_smooth()
+    # 2.79's importer turned auto smooth on only for files with vn (ShapeNet's); files
+    # without (ABC's) were smooth everywhere
+    if custom is not None and smooth_angle < 180.0:
+        mesh.set_sharp_from_angle(angle=float(np.radians(smooth_angle)))
 
 
 def _assign_lambertian(meshes, color) -> None:
@@ -242,6 +262,20 @@ def _assign_lambertian(meshes, color) -> None:
     bsdf.inputs["Roughness"].default_value = 0.0
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    for o in meshes:
+        o.data.materials.clear()
+        o.data.materials.append(mat)
+
+
+def _assign_principled(meshes, color, specular: float, roughness: float) -> None:
+    """One Principled material of the given colour for every mesh (the original's ABC
+    renders: ``add_principled_material``)."""
+    mat = bpy.data.materials.new("shapegen_principled")
+    nt = mat.node_tree
+    bsdf = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+    bsdf.inputs["Base Color"].default_value = (*color, 1.0)
+    bsdf.inputs["Specular IOR Level"].default_value = specular
+    bsdf.inputs["Roughness"].default_value = roughness
     for o in meshes:
         o.data.materials.clear()
         o.data.materials.append(mat)

@@ -23,7 +23,7 @@ from ..config import CameraConfig, PoseConfig, SceneConfig
 from ..errors import RenderError
 from .backgrounds import bundled_backgrounds, list_photos, photo_sizes
 from .job import RenderJob
-from .plan import plan_attrs, plan_object
+from .plan import light_record, plan_attrs, plan_object
 
 log = logging.getLogger("shapegen.render")
 
@@ -46,7 +46,8 @@ class RenderWorker:
                  memory_limit_mb: int = 4000, timeout_s: float = 600.0, threads: int = 0):
         if device not in ("auto", "cpu", "gpu") and not device.startswith(("gpu:", "auto:")):
             raise ValueError(f"device must be auto, cpu, gpu, gpu:I,J or auto:I, not {device!r}")
-        self.scene, self.camera, self.poses = scene, camera, poses
+        # a scene may fix the lens and the image size (the ABC presets do)
+        self.scene, self.camera, self.poses = scene, scene.render_camera(camera), poses
         self.device = device
         self.log_path = Path(log_path) if log_path else None
         self.recycle_every = max(1, int(recycle_every))
@@ -148,7 +149,9 @@ class RenderWorker:
         normal (V,H,W,3) float16 unit camera-frame normals facing the camera (0 off the
         object), mask (V,H,W) bool (== depth > 0), K (3,3) float32, world_to_camera (V,4,4)
         float32, azimuth and elevation (V,) float32 degrees, object_rotation (3,3) float32,
-        albedo (V,H,W,3) uint8 sRGB when the scene asks for it, and attrs (JSON-able:
+        albedo (V,H,W,3) uint8 sRGB when the scene asks for it, the per-view light record
+        (``plan.light_record``: light_on, light_position, light_power, light_temperature,
+        light_size; slot 0 the area lamp, 1 the point lamp), and attrs (JSON-able:
         warnings, material and light draws, background crops, timing, device).
         Raises RenderError naming the object on a failure, crash or timeout.
         """
@@ -188,7 +191,7 @@ class RenderWorker:
                    azimuth=np.asarray(plan.azimuth, np.float32),
                    elevation=np.asarray(plan.elevation, np.float32),
                    object_rotation=np.asarray(plan.object_rotation, np.float32),
-                   attrs=attrs)
+                   **light_record(plan), attrs=attrs)
         return out
 
     def close(self) -> None:

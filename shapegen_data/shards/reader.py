@@ -21,7 +21,7 @@ import h5py
 import numpy as np
 
 from ..errors import ShardError
-from .schema import INDEX, SCHEMA, object_group
+from .schema import INDEX, RENDER_LIGHTS, SCHEMA, object_group
 
 #: Raw chunk cache per file: a few views' worth (HDF5's default is 1 MiB).
 CHUNK_CACHE_BYTES = 16 << 20
@@ -173,7 +173,9 @@ class Dataset:
 
     def view(self, uid: str, scene: str, i: int) -> dict[str, np.ndarray]:
         """One view: rgb (H,W,3) uint8, depth (H,W) f32, normal (H,W,3), mask (H,W) bool,
-        K (3,3) f32, world_to_camera (4,4) f32, azimuth, elevation (degrees)."""
+        K (3,3) f32, world_to_camera (4,4) f32, azimuth, elevation (degrees), and the light
+        record where the set has one: light_on (2,), light_position (2,3) camera frame,
+        light_power (2,) W, light_temperature (2,) K, light_size (2,)."""
         g = self._render_group(uid, scene)
         n = g["rgb"].shape[0]
         if not -n <= i < n:
@@ -185,6 +187,9 @@ class Dataset:
         out["object_rotation"] = g["object_rotation"][()]
         if "albedo" in g:
             out["albedo"] = g["albedo"][i]
+        for k in RENDER_LIGHTS:  # the lamps that were on (slot 0 area, 1 point)
+            if k in g:
+                out[k] = g[k][i]
         return out
 
     def sdf(self, uid: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -39,7 +39,16 @@ RENDER_OTHER = {
     "azimuth": (("V",), (np.float32,)),
     "elevation": (("V",), (np.float32,)),
     "object_rotation": ((3, 3), (np.float32,)),
+    # the per-view light record: slot 0 the area lamp, 1 the point lamp (zeros when off)
+    "light_on": (("V", 2), (np.bool_,)),
+    "light_position": (("V", 2, 3), (np.float32,)),
+    "light_power": (("V", 2), (np.float32,)),
+    "light_temperature": (("V", 2), (np.float32,)),
+    "light_size": (("V", 2), (np.float32,)),
 }
+#: The light record's datasets (render sets written before it lack them).
+RENDER_LIGHTS = ("light_on", "light_position", "light_power", "light_temperature",
+                 "light_size")
 RENDER_REQUIRED = ("rgb", "depth", "normal", "mask", "K", "world_to_camera", "azimuth",
                    "elevation", "object_rotation")
 
