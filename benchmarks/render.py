@@ -1,20 +1,25 @@
-"""Render stage benchmark: seconds per object, ours against the original's process model.
+"""Render stage benchmark: seconds per object on Basic and LRBg, ours against the original's
+process model, at equal Cycles and denoiser settings, in one run.
 
-    python benchmarks/render.py                 # 3 fixture objects, 25 views, 256 px, 25 samples
-    python benchmarks/render.py --quick         # 1 object, PSNR on 3 views
+    python benchmarks/render.py                   # basic and lrbg, 2 objects, 25 views, 256 px
+    python benchmarks/render.py --quick           # 1 object, 10 views, PSNR on 3 views
+    python benchmarks/render.py --denoisers preset  # only the presets' own denoiser settings
+    python benchmarks/render.py --scenes lrbg --objects 3 --json
 
-Prints, in one run:
-- seconds per object, ours (one persistent worker, one render per view, the scene's denoiser
-  settings) against a baseline with the original's process model: a fresh Python + bpy
-  process per object, and every view rendered twice (image passes, then normals through an
-  emission material), at Blender's default denoiser (OIDN HIGH, ACCURATE prefilter), both at
-  equal samples, resolution and bounces; ours at the baseline's denoiser too, to separate
-  the process model from the denoiser settings;
-- the share of our wall time spent outside Cycles' own rendering (``render.render`` calls);
-- PSNR of the RGB at each denoiser setting against a 256-sample render (HIGH denoiser),
-  over the whole image and over the object's pixels.
-
-The machine is shared: timings are noisy; run it alone for figures to quote.
+For each preset, interleaved per object (a shared machine's load hits all alike):
+- ours: one persistent worker (started and warmed on another object first, as in a build,
+  where it renders object after object), one render per view, each view traced, denoised
+  and written only inside the object's projected bounding box (``cycles.crop_to_object``),
+  no light tree (``cycles.light_tree``: with one or two lamps it only costs time);
+- baseline, the original's process model: a fresh Python + bpy process per object, the whole
+  frame, and every view rendered twice (image passes, then normals through an emission
+  material); the same samples, bounces, resolution and denoiser quality and prefilter as ours,
+  once at each preset's own denoiser settings and once at Blender's default (HIGH quality,
+  ACCURATE prefilter).
+Both as wall seconds and as CPU seconds (all threads; steadier on a loaded machine), and the
+share of our wall time outside Cycles' ``render.render`` calls. Then the quality check: PSNR
+of the RGB on the object's pixels against a reference of 256 samples (denoiser HIGH), for
+today's images (the same scene without the crop) and ours; ours must stay within 1 dB.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import argparse
 import json
 import os
 import pickle
+import resource
 import subprocess
 import sys
 import tempfile
@@ -37,6 +43,8 @@ sys.path.insert(0, str(REPO))
 from shapegen_data.config import CameraConfig, PoseConfig, load_scene, replace  # noqa: E402
 from shapegen_data.geometry.normalize import load_normalized  # noqa: E402
 from shapegen_data.render import RenderJob, RenderWorker  # noqa: E402
+from shapegen_data.render.backgrounds import bundled_backgrounds, list_photos  # noqa: E402
+from shapegen_data.render.backgrounds import photo_sizes  # noqa: E402
 from shapegen_data.render.plan import plan_object  # noqa: E402
 
 
@@ -49,10 +57,10 @@ def fixtures() -> Path:
     sys.exit("fixture meshes not found: set SHAPEGEN_FIXTURES")
 
 
-OBJECTS = [  # car (29k faces), airplane (9k), sofa (8k, textured)
+OBJECTS = [  # sofa (8k faces, textured), car (29k), airplane (9k)
+    "04256520/756f665c27b349f705d26c901a1a5fe2",
     "02958343/2cbe6850de4fa5a34a6a7ab072f22d7d",
     "02691156/a0d3a490ee1b74762a4947824596dce3",
-    "04256520/756f665c27b349f705d26c901a1a5fe2",
 ]
 
 
@@ -89,7 +97,7 @@ def baseline_child(plan_file: str, out_file: str) -> None:
     vl.use_pass_object_index = True  # the original's segmentation
     cycles = 0.0
     for view in plan.views:
-        cycles += blender.render_view(plan, view, str(work / f"image_{view.index}.exr"))
+        cycles += blender.render_view(plan, view, str(work / f"image_{view.index}.exr"))[0]
     # second pass: every material replaced by an emission of the camera-space normal
     mat = bpy.data.materials.new("normals")
     nt = mat.node_tree
@@ -111,25 +119,31 @@ def baseline_child(plan_file: str, out_file: str) -> None:
         if o.type == "MESH":
             o.data.materials.clear()
             o.data.materials.append(mat)
+    bpy.context.scene.cycles.use_denoising = False  # the original's normals pass
     vl.use_pass_z = vl.use_pass_diffuse_color = vl.use_pass_object_index = False
     for view in plan.views:
-        cycles += blender.render_view(plan, view, str(work / f"normal_{view.index}.exr"))
+        cycles += blender.render_view(plan, view, str(work / f"normal_{view.index}.exr"))[0]
     Path(out_file).write_text(json.dumps({"cycles_s": cycles, "import_s": t_import,
                                           "child_s": time.perf_counter() - t0}))
 
 
-def run_baseline(job, scene, cam, poses) -> dict:
-    plan = plan_object(job, scene, cam, poses)
+def run_baseline(job, scene, cam, poses, sizes) -> dict:
+    """The original's process model for one object; wall and CPU seconds (the child's)."""
+    plan = plan_object(job, replace(scene, **{"cycles.crop_to_object": False}), cam, poses,
+                       sizes)
     with tempfile.TemporaryDirectory() as tmp:
         pf, of = Path(tmp) / "plan.pkl", Path(tmp) / "out.json"
         pf.write_bytes(pickle.dumps(plan))
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
         env = dict(os.environ, PYTHONPATH=str(REPO))
         subprocess.run([sys.executable, __file__, "--baseline-child", str(pf), str(of)],
                        check=True, env=env)
         wall = time.perf_counter() - t
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
         res = json.loads(of.read_text())
     res["total_s"] = wall
+    res["cpu_s"] = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return res
 
 
@@ -148,42 +162,89 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
 
 
-def denoiser_quality(job, scene, cam, views: int, ref_samples: int) -> list[dict]:
-    poses = PoseConfig(dof=2, views=views)
-    settings = [("reference", ref_samples, True, "HIGH", "ACCURATE"),
-                ("none", scene.cycles.samples, False, "HIGH", "ACCURATE"),
-                ("FAST", scene.cycles.samples, True, "FAST", "FAST"),
-                ("BALANCED", scene.cycles.samples, True, "BALANCED", "FAST"),
-                ("HIGH", scene.cycles.samples, True, "HIGH", "ACCURATE")]
-    ref = None
-    rows = []
-    for name, samples, denoise, quality, prefilter in settings:
-        sc = replace(scene, **{"cycles.samples": samples, "cycles.denoise": denoise,
-                               "cycles.denoiser_quality": quality,
-                               "cycles.denoise_prefilter": prefilter})
-        with RenderWorker(sc, cam, poses, device="cpu") as w:
+def quality(job, scene, cam, views: int, ref_samples: int, photos) -> list[dict]:
+    """PSNR on the object's pixels against a many-sample reference: today's images (no crop)
+    and ours."""
+    poses = PoseConfig(dof=3, views=views)
+    settings = [("reference", {"cycles.samples": ref_samples, "cycles.denoiser_quality": "HIGH",
+                               "cycles.denoise_prefilter": "ACCURATE",
+                               "cycles.crop_to_object": False}),
+                ("today (whole frame)", {"cycles.crop_to_object": False}),
+                ("ours (cropped)", {"cycles.crop_to_object": True})]
+    ref, rows = None, []
+    for name, ch in settings:
+        with RenderWorker(replace(scene, **ch), cam, poses, device="cpu",
+                          backgrounds=photos) as w:
             r = w.render(job)
         if ref is None:
             ref = r
             continue
         obj = np.repeat(ref["mask"][..., None], 3, axis=-1)
-        rows.append({"setting": name, "samples": samples, "prefilter": prefilter,
-                     "cycles_s_per_view": r["attrs"]["timing"]["cycles_s"] / views,
-                     "psnr_image": psnr(r["rgb"], ref["rgb"]),
-                     "psnr_object": psnr(r["rgb"][obj], ref["rgb"][obj])})
+        rows.append({"setting": name, "cycles_s_per_view": r["attrs"]["timing"]["cycles_s"]
+                     / views, "psnr_object": psnr(r["rgb"][obj], ref["rgb"][obj]),
+                     "psnr_image": psnr(r["rgb"], ref["rgb"])})
     return rows
+
+
+def bench_scene(name: str, a, js, photos, denoiser: str) -> dict:
+    """One preset at its own denoiser settings ("preset") or at Blender's default, HIGH
+    quality with the ACCURATE prefilter ("HIGH"), the same for ours and the baseline."""
+    scene = replace(load_scene(name), **{"cycles.samples": a.samples})
+    if denoiser == "HIGH":
+        scene = replace(scene, **{"cycles.denoiser_quality": "HIGH",
+                                  "cycles.denoise_prefilter": "ACCURATE"})
+    cam = CameraConfig(resolution=a.resolution)
+    poses = PoseConfig(dof=3, views=a.views)
+    sizes = photo_sizes(photos) if scene.background.mode == "photos" else None
+    rep: dict = {"scene": name, "denoiser": scene.cycles.denoiser_quality,
+                 "prefilter": scene.cycles.denoise_prefilter, "ours": [], "baseline": []}
+    t_made = time.perf_counter()
+    with RenderWorker(scene, cam, poses, device="cpu", backgrounds=photos) as w:
+        # a persistent worker starts once per build: time it apart from the objects
+        warm = jobs(len(OBJECTS))[-1]
+        rep["worker_start_and_first_object_s"] = timed_render(w, warm, t_made)["wall_s"]
+        for job in js:
+            row = timed_render(w, job, None)
+            row["uid"] = job.uid
+            rep["ours"].append(row)
+            if not a.skip_baseline:
+                b = run_baseline(job, scene, cam, poses, sizes)
+                b["uid"] = job.uid
+                rep["baseline"].append(b)
+    ours = rep["ours"]
+    s = {"ours_s_per_object": float(np.mean([r["wall_s"] for r in ours])),
+         "ours_cpu_s_per_object": float(np.mean([r["cpu_s"] for r in ours])),
+         "ours_outside_cycles_share": 1.0 - sum(r["cycles_s"] for r in ours)
+         / sum(r["wall_s"] for r in ours)}
+    if rep["baseline"]:
+        base = rep["baseline"]
+        s["baseline_s_per_object"] = float(np.mean([r["total_s"] for r in base]))
+        s["baseline_cpu_s_per_object"] = float(np.mean([r["cpu_s"] for r in base]))
+        s["speedup"] = s["baseline_s_per_object"] / s["ours_s_per_object"]
+        s["speedup_cpu"] = s["baseline_cpu_s_per_object"] / s["ours_cpu_s_per_object"]
+    else:
+        del rep["baseline"]
+    if not a.skip_psnr and denoiser == "preset":
+        rep["psnr"] = quality(js[0], scene, cam, a.psnr_views, a.reference_samples, photos)
+        today, new = rep["psnr"]
+        s["psnr_object_change_db"] = new["psnr_object"] - today["psnr_object"]
+    rep["summary"] = s
+    return rep
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--objects", type=int, default=3)
+    ap.add_argument("--scenes", default="basic,lrbg")
+    ap.add_argument("--denoisers", default="preset,HIGH",
+                    help="preset: each scene's own denoiser settings; HIGH: Blender's default "
+                         "(HIGH, ACCURATE prefilter); both sides always alike")
+    ap.add_argument("--objects", type=int, default=2)
     ap.add_argument("--views", type=int, default=25)
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--samples", type=int, default=25)
-    ap.add_argument("--scene", default="basic")
     ap.add_argument("--psnr-views", type=int, default=5)
     ap.add_argument("--reference-samples", type=int, default=256)
-    ap.add_argument("--quick", action="store_true", help="1 object, PSNR on 3 views")
+    ap.add_argument("--quick", action="store_true", help="1 object, 10 views, PSNR on 3 views")
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument("--skip-psnr", action="store_true")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -193,89 +254,43 @@ def main() -> None:
         baseline_child(*a.baseline_child)
         return
     if a.quick:
-        a.objects, a.psnr_views = 1, 3
-    scene = replace(load_scene(a.scene), **{"cycles.samples": a.samples})
-    cam = CameraConfig(resolution=a.resolution)
-    poses = PoseConfig(dof=2, views=a.views)
+        a.objects, a.views, a.psnr_views = 1, 10, 3
     js = jobs(a.objects)
-    report: dict = {"settings": {"objects": len(js), "views": a.views,
-                                 "resolution": a.resolution, "samples": a.samples,
-                                 "scene": a.scene, "cpu_count": os.cpu_count(),
-                                 "denoiser": scene.cycles.denoiser_quality,
-                                 "prefilter": scene.cycles.denoise_prefilter}}
-    high = replace(scene, **{"cycles.denoiser_quality": "HIGH",
-                             "cycles.denoise_prefilter": "ACCURATE"})
-    report["ours"], report["ours_high"], report["baseline"] = [], [], []
-    t_made = time.perf_counter()
-    # interleaved per object, so the load of a shared machine hits all three alike
-    with RenderWorker(scene, cam, poses, device="cpu") as w_ours, \
-            RenderWorker(high, cam, poses, device="cpu") as w_high:
-        for k, job in enumerate(js):
-            report["ours"].append(timed_render(w_ours, job, t_made if k == 0 else None))
-            t_high = time.perf_counter() if k == 0 else None
-            report["ours_high"].append(timed_render(w_high, job, t_high))
-            if not a.skip_baseline:
-                report["baseline"].append(run_baseline(job, high, cam, poses))
-            report["ours"][-1]["uid"] = report["ours_high"][-1]["uid"] = job.uid
-            if not a.skip_baseline:
-                report["baseline"][-1]["uid"] = job.uid
-    if a.skip_baseline:
-        del report["baseline"]
-    ours = report["ours"]
-    if not a.skip_psnr:
-        report["psnr"] = denoiser_quality(js[0], scene, cam, a.psnr_views,
-                                          a.reference_samples)
-
-    def per_object(rows, key="wall_s"):
-        return float(np.mean([r.get(key, r["total_s"]) for r in rows]))
-
-    def outside(rows, key="wall_s"):
-        total = sum(r.get(key, r["total_s"]) for r in rows)
-        return 1.0 - sum(r["cycles_s"] for r in rows) / total
-
-    summary = {
-        "ours_s_per_object": per_object(ours),
-        "ours_s_per_object_steady": per_object(ours[1:] or ours, "total_s"),
-        "ours_outside_cycles_share": outside(ours),
-        "ours_outside_cycles_share_steady": outside(ours[1:] or ours, "total_s"),
-        "ours_high_denoiser_s_per_object": per_object(report["ours_high"]),
-    }
-    if "baseline" in report:
-        summary["baseline_s_per_object"] = per_object(report["baseline"], "total_s")
-        summary["baseline_outside_cycles_share"] = outside(report["baseline"], "total_s")
-        summary["speedup"] = summary["baseline_s_per_object"] / summary["ours_s_per_object"]
-        summary["speedup_process_model_only"] = (summary["baseline_s_per_object"]
-                                                 / summary["ours_high_denoiser_s_per_object"])
-    report["summary"] = summary
+    photos = list_photos(bundled_backgrounds())
+    report = {"settings": {"objects": len(js), "views": a.views, "resolution": a.resolution,
+                           "samples": a.samples, "cpu_count": os.cpu_count(),
+                           "load_average": os.getloadavg()[0]},
+              "scenes": [bench_scene(n, a, js, photos, d) for d in a.denoisers.split(",")
+                         for n in a.scenes.split(",")]}
     if a.json:
         print(json.dumps(report))
         return
-    s = report["settings"]
-    print(f"{s['objects']} objects x {s['views']} views, {s['resolution']} px, "
-          f"{s['samples']} samples, scene {s['scene']}, {s['cpu_count']} CPUs (shared: noisy)")
-    print(f"  ours ({s['denoiser']}/{s['prefilter']}):  {summary['ours_s_per_object']:6.2f} "
-          f"s/object (first includes worker start; steady "
-          f"{summary['ours_s_per_object_steady']:.2f}), outside Cycles "
-          f"{100 * summary['ours_outside_cycles_share']:.1f} % "
-          f"(steady {100 * summary['ours_outside_cycles_share_steady']:.1f} %)")
-    print(f"  ours (HIGH/ACCURATE): {summary['ours_high_denoiser_s_per_object']:6.2f} s/object")
-    if "baseline" in report:
-        print(f"  baseline (fresh process + normals pass, HIGH): "
-              f"{summary['baseline_s_per_object']:6.2f} s/object, outside Cycles "
-              f"{100 * summary['baseline_outside_cycles_share']:.1f} %")
-        print(f"  speed-up {summary['speedup']:.2f}x (process model alone, equal denoiser: "
-              f"{summary['speedup_process_model_only']:.2f}x)")
-    for k, row in enumerate(report["ours"]):
-        line = f"    {row['uid']}: ours {row['wall_s']:.2f} s, ours HIGH " \
-               f"{report['ours_high'][k]['wall_s']:.2f} s"
-        if "baseline" in report:
-            line += f", baseline {report['baseline'][k]['total_s']:.2f} s"
-        print(line + (" (ours include the workers' start)" if k == 0 else ""))
-    for row in report.get("psnr", []):
-        print(f"  denoiser {row['setting']:8s} ({row['samples']} samples): "
-              f"{row['cycles_s_per_view']:.3f} s/view in Cycles, PSNR vs "
-              f"{a.reference_samples} samples: image {row['psnr_image']:.2f} dB, object "
-              f"{row['psnr_object']:.2f} dB")
+    st = report["settings"]
+    print(f"{st['objects']} objects x {st['views']} views, {st['resolution']} px, "
+          f"{st['samples']} samples, {st['cpu_count']} CPUs, load {st['load_average']:.1f} "
+          f"at the start (shared: noisy; the CPU-second ratio is the steadier one)")
+    for rep in report["scenes"]:
+        s = rep["summary"]
+        print(f"{rep['scene']} (denoiser {rep['denoiser']}, prefilter {rep['prefilter']}, "
+              f"both):")
+        print(f"  ours:     {s['ours_s_per_object']:6.2f} s/object, "
+              f"{s['ours_cpu_s_per_object']:6.2f} CPU s/object, outside Cycles "
+              f"{100 * s['ours_outside_cycles_share']:.1f} % (worker start and a first object, "
+              f"untimed: {rep['worker_start_and_first_object_s']:.1f} s, once per build)")
+        if "baseline" in rep:
+            print(f"  baseline: {s['baseline_s_per_object']:6.2f} s/object, "
+                  f"{s['baseline_cpu_s_per_object']:6.2f} CPU s/object (fresh process, whole "
+                  f"frame, normals pass)")
+            print(f"  speed-up {s['speedup']:.2f}x wall, {s['speedup_cpu']:.2f}x CPU")
+            for o, b in zip(rep["ours"], rep["baseline"]):
+                print(f"    {o['uid']}: ours {o['wall_s']:.2f} s / {o['cpu_s']:.2f} CPU s, "
+                      f"baseline {b['total_s']:.2f} s / {b['cpu_s']:.2f} CPU s")
+        for row in rep.get("psnr", []):
+            print(f"  {row['setting']:20s} {row['cycles_s_per_view']:.3f} s/view in Cycles, "
+                  f"PSNR vs {a.reference_samples} samples: object {row['psnr_object']:.2f} dB, "
+                  f"image {row['psnr_image']:.2f} dB")
+        if "psnr_object_change_db" in s:
+            print(f"  PSNR change on object pixels: {s['psnr_object_change_db']:+.2f} dB")
 
 
 if __name__ == "__main__":

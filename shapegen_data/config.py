@@ -200,6 +200,11 @@ class CyclesConfig:
                              doc="OIDN guide passes")
     adaptive_threshold: float = _f(0.0, lo=0.0, hi=1.0, doc="0 turns adaptive sampling off")
     pixel_filter_width: float = _f(1.5, lo=0.01, hi=10.0)
+    light_tree: bool = _f(False, doc="Cycles' light tree: with the one or two lamps of a scene "
+                                     "it only costs time (about 10 %)")
+    crop_to_object: bool = _f(True, doc="trace and denoise only the object's projected "
+                                        "bounding box (plus a margin) of each view; the film "
+                                        "is transparent, so nothing else shows")
 
 
 @dataclass(frozen=True)

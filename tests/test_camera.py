@@ -75,7 +75,7 @@ def test_project_back_project_round_trip():
     assert np.allclose(proj[:, 2], 2.0)
 
 
-def test_blender_camera_and_rig():
+def test_blender_camera_and_the_originals_frame():
     w2c = camera.look_at(45.0, 10.0, 2.2)
     bl = camera.blender_camera_matrix(w2c)
     # Blender's camera looks along its local -z: that axis points at the origin.

@@ -20,6 +20,10 @@ from .materials import sanitize_obj
 from .plan import ObjectPlan, ViewPlan
 
 _KEEP = {"shapegen_camera", "shapegen_area", "shapegen_point"}
+#: The loaded object's vertices in the normalized frame, (N, 3), for the per-view crop.
+_OBJECT = {"vertices": np.zeros((0, 3))}
+#: Pixels added around the projected bounding box (the pixel filter reaches 0.75 px beyond).
+CROP_MARGIN_PX = 3
 GPU_TYPES = ("OPTIX", "CUDA", "HIP")
 
 
@@ -80,8 +84,9 @@ def reset_blender() -> None:
 
 
 def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: float,
-                device: str) -> None:
-    """Render settings, passes, output format, camera, the two lights and the world."""
+                device: str, albedo: bool = True) -> None:
+    """Render settings, passes, output format, camera, the two lights and the world.
+    albedo: write the Diffuse Color pass (the denoiser makes its own guides without it)."""
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     c = scene.cycles
@@ -96,6 +101,7 @@ def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: fl
     c.transmission_bounces = cycles.transmission_bounces
     c.transparent_max_bounces = cycles.transparent_max_bounces
     c.volume_bounces = 0
+    c.use_light_tree = cycles.light_tree
     c.caustics_reflective = False
     c.caustics_refractive = False
     c.use_denoising = cycles.denoise
@@ -130,7 +136,7 @@ def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: fl
     vl.use_pass_z = True
     vl.use_pass_normal = True
     vl.use_pass_position = False
-    vl.use_pass_diffuse_color = True
+    vl.use_pass_diffuse_color = albedo
     # Data passes take the first surface hit even where a material is see-through (glass,
     # ShapeNet windows, MTL "d" < 0.5): the mask and depth must follow the geometry.
     vl.pass_alpha_threshold = 0.0
@@ -215,8 +221,14 @@ def load_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
     for o in new:
         if o.parent is None:  # importer objects have identity transforms
             o.matrix_world = _matrix(m @ np.asarray(o.matrix_world))
+    verts = []
     for o in meshes:
         _shade(o.data, plan.shading, plan.smooth_angle)
+        co = np.empty(len(o.data.vertices) * 3, np.float32)
+        o.data.vertices.foreach_get("co", co)
+        mw = np.asarray(o.matrix_world, dtype=np.float64)
+        verts.append(co.reshape(-1, 3).astype(np.float64) @ mw[:3, :3].T + mw[:3, 3])
+    _OBJECT["vertices"] = np.concatenate(verts) if verts else np.zeros((0, 3))
     if plan.material_mode == "lambertian":
         _assign_lambertian(meshes, plan.color)
     elif plan.material_mode == "random_color":
@@ -308,15 +320,52 @@ def clear_object() -> int:
 
 
 # --------------------------------------------------------------------------- rendering
-def render_view(plan: ObjectPlan, view: ViewPlan, exr_path: str) -> float:
-    """Render one view to a multilayer EXR; return the seconds spent in Cycles."""
+def crop_box(vertices: np.ndarray, K: np.ndarray, world_to_camera: np.ndarray,
+             resolution: int, margin: int = CROP_MARGIN_PX) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) pixel box (columns x0..x1-1, rows y0..y1-1 from the top) around the
+    projected bounding box of ``vertices`` plus ``margin`` pixels, or None for the whole
+    frame. A triangle in front of the camera projects inside the box of its projected
+    corners, so nothing of the object lies outside."""
+    pc = vertices @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+    if len(pc) == 0 or (pc[:, 2] <= 1e-6).any():  # empty, or reaching behind the camera
+        return None
+    uv = pc @ np.asarray(K, float).T
+    x, y = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+    box = (int(np.floor(x.min())) - margin, int(np.floor(y.min())) - margin,
+           int(np.ceil(x.max())) + margin, int(np.ceil(y.max())) + margin)
+    x0, y0 = max(box[0], 0), max(box[1], 0)
+    x1, y1 = min(box[2], resolution), min(box[3], resolution)
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        return None
+    if (x0, y0, x1, y1) == (0, 0, resolution, resolution):
+        return None
+    return x0, y0, x1, y1
+
+
+def render_view(plan: ObjectPlan, view: ViewPlan, exr_path: str
+                ) -> tuple[float, tuple[int, int, int, int] | None]:
+    """Render one view to a multilayer EXR; return the seconds spent in Cycles and the pixel
+    box rendered (None: the whole frame). With ``cycles.crop_to_object`` only the object's
+    box is traced, denoised and written; the rest of the frame is empty (transparent film)."""
     set_camera(plan, view)
     set_light(view)
     scene = bpy.context.scene
+    r = scene.render
+    box = crop_box(_OBJECT["vertices"], plan.K, view.world_to_camera, plan.resolution) \
+        if plan.cycles.crop_to_object else None
+    r.use_border = box is not None
+    if box is not None:
+        x0, y0, x1, y1 = box
+        R = float(plan.resolution)
+        # Blender truncates border * size to whole pixels: aim half a pixel in; its y runs
+        # from the bottom
+        r.use_crop_to_border = True
+        r.border_min_x, r.border_max_x = (x0 + 0.5) / R, (x1 + 0.5) / R
+        r.border_min_y, r.border_max_y = (R - y1 + 0.5) / R, (R - y0 + 0.5) / R
     scene.render.filepath = exr_path
     t = time.perf_counter()
     bpy.ops.render.render(write_still=True)
-    return time.perf_counter() - t
+    return time.perf_counter() - t, box
 
 
 def read_passes(exr_path: str) -> dict[str, np.ndarray]:
@@ -360,5 +409,5 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 
 
-__all__ = ["select_device", "reset_blender", "setup_scene", "set_camera", "set_light",
+__all__ = ["crop_box", "select_device", "reset_blender", "setup_scene", "set_camera", "set_light",
            "load_object", "clear_object", "render_view", "read_passes", "temp_dir", "rss_mb"]

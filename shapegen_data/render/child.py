@@ -47,10 +47,11 @@ def render_object(plan, photos, log, threads: int, cycles_device: str) -> dict:
     from . import blender  # bpy: imported once, on the first object after start-up
 
     t0 = time.perf_counter()
+    c0 = time.process_time()
     work = blender.temp_dir()
     try:
         blender.setup_scene(plan.resolution, plan.cycles, threads, plan.ambient,
-                            cycles_device)
+                            cycles_device, albedo=plan.albedo)
         warnings = blender.load_object(plan, Path(work))
         t_load = time.perf_counter() - t0
         V, R = len(plan.views), plan.resolution
@@ -65,19 +66,29 @@ def render_object(plan, photos, log, threads: int, cycles_device: str) -> dict:
                                   (R, R, 3))
         for v, view in enumerate(plan.views):
             exr = os.path.join(work, f"view_{v:03d}.exr")
-            t_cycles += blender.render_view(plan, view, exr)
+            dt, box = blender.render_view(plan, view, exr)
+            t_cycles += dt
             t = time.perf_counter()
             p = blender.read_passes(exr)
             os.unlink(exr)
             bg = photos.crop(view.background.photo, view.background.box, R) \
                 if view.background is not None else flat_bg
-            rgb[v] = composite(p["Combined"], bg)
-            mask[v], depth[v], n = data_passes(p["Depth"], p["Normal"], plan.K,
-                                                view.world_to_camera)
-            normal[v] = n
+            x0, y0, x1, y1 = box or (0, 0, R, R)
+            if box is None:
+                rgb[v] = composite(p["Combined"], bg)
+            else:  # the rest of the frame is the background alone
+                rgb[v] = to_uint8(srgb_encode(bg))
+                rgb[v, y0:y1, x0:x1] = composite(p["Combined"], bg[y0:y1, x0:x1])
+            win = (slice(y0, y1), slice(x0, x1))
+            K = np.array(plan.K, dtype=np.float64)
+            K[0, 2] -= x0  # the box's own pixel grid
+            K[1, 2] -= y0
+            mask[v][win], depth[v][win], n = data_passes(p["Depth"], p["Normal"], K,
+                                                          view.world_to_camera)
+            normal[v][win] = n
             if albedo is not None:
-                albedo[v] = np.where(mask[v][..., None],
-                                     to_uint8(srgb_encode(p["Diffuse Color"])), 0)
+                albedo[v][win] = np.where(mask[v][win][..., None],
+                                          to_uint8(srgb_encode(p["Diffuse Color"])), 0)
             t_post += time.perf_counter() - t
         t = time.perf_counter()
         purged = blender.clear_object()
@@ -87,6 +98,7 @@ def render_object(plan, photos, log, threads: int, cycles_device: str) -> dict:
     out = {"rgb": rgb, "depth": depth, "normal": normal, "mask": mask,
            "warnings": warnings,
            "timing": {"child_s": time.perf_counter() - t0, "load_s": t_load,
+                      "cpu_s": time.process_time() - c0,
                       "cycles_s": t_cycles, "post_s": t_post, "clear_s": t_clear},
            "purged_ids": purged, "rss_mb": blender.rss_mb()}
     if albedo is not None:
