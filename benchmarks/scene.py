@@ -4,8 +4,11 @@
 
 For every render set of every dataset: the camera distance (from ``world_to_camera``, in
 normalized units) and, per view, the light direction fitted from the image and the stored
-normals (``light_direction``: the lit pixels' shading, luminance / albedo less the world light, fitted
-to b . n; direction b / |b| in the camera frame; negative z = from the camera's side), with the share of views lit from the camera side.
+normals (``light_direction``: the lit pixels' shading, luminance / albedo less the world
+light, fitted to b . n; direction b / |b| in the camera frame; negative z = from the camera's
+side), with the share of views lit from the camera side, the share within 45 degrees of the
+camera axis and, where the render set records its lamps, the median angle between the fitted
+direction and the recorded lamp. Textured scenes need the albedo pass (``albedo = true``).
 ``--sheet OLD NEW FILE`` writes a contact sheet of the same views of two objects from two
 datasets built alike (before and after a change).
 """
@@ -131,6 +134,9 @@ def main() -> None:
     ap.add_argument("--scenes", default="basic,lrbg,abc-basic,abc-lrbg")
     ap.add_argument("--sheet", nargs=3, type=Path, metavar=("OLD", "NEW", "PNG"))
     a = ap.parse_args()
+    if not a.datasets and not a.sheet:  # `make bench` runs every script bare
+        print("scene.py: give built datasets to check (see --help); nothing to time here")
+        return
     for out in a.datasets:
         check(out, a.scenes.split(","))
     if a.sheet:

@@ -430,7 +430,8 @@ def scene_to_toml(scene: SceneConfig) -> str:
 
 __all__ = [
     "CODE_VERSIONS", "CameraConfig", "PoseConfig", "GeometryConfig", "MaterialConfig",
-    "LightConfig", "SceneCameraConfig", "BackgroundConfig", "CyclesConfig", "SceneConfig", "BuildConfig",
+    "LightConfig", "SceneCameraConfig", "BackgroundConfig", "CyclesConfig", "SceneConfig",
+    "BuildConfig",
     "stable_hash", "geometry_key", "render_key", "to_dict", "from_dict", "replace",
     "load_scene", "scene_to_toml", "scenes_dir", "preset_names",
 ]

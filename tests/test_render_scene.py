@@ -121,7 +121,8 @@ def write_sphere(path: Path, segments: int = 10, rings: int = 6, flip_every: int
         t = np.pi * i / rings
         for j in range(segments):
             p = 2 * np.pi * j / segments
-            verts.append((0.5 * np.sin(t) * np.cos(p), 0.5 * np.cos(t), 0.5 * np.sin(t) * np.sin(p)))
+            verts.append((0.5 * np.sin(t) * np.cos(p), 0.5 * np.cos(t),
+                          0.5 * np.sin(t) * np.sin(p)))
     verts.append((0.0, -0.5, 0.0))
     faces = []
     ring = lambda i, j: 1 + (i - 1) * segments + j % segments  # noqa: E731
@@ -266,3 +267,42 @@ def test_render_shards_hold_the_lights_of_every_view(tiny_dataset):
             assert np.allclose(g["light_size"][()][area, 0], 10.0 * s)
             v = ds.view(uid, scene, 0)
             assert v["light_on"].shape == (2,) and v["light_position"].shape == (2, 3)
+
+
+# --------------------------------------------------------------------------- the crop
+def test_crop_box_holds_every_projected_vertex():
+    from shapegen_data.render.plan import CROP_MARGIN_PX, crop_box
+    mesh, _, _ = load_normalized(REFERENCE_OBJECTS["car"])
+    v = np.asarray(mesh.vertices, float)
+    cam = CameraConfig(resolution=128)
+    K = C.intrinsics(cam)
+    for az, el in ((0, 0), (90, 30), (200, -45)):
+        w2c = C.look_at(az, el, cam.distance)
+        x0, y0, x1, y1 = crop_box(v, K, w2c, 128)
+        uvz = C.project(v, K, w2c)
+        assert uvz[:, 0].min() - x0 >= CROP_MARGIN_PX - 1 and x1 - uvz[:, 0].max() >= \
+            CROP_MARGIN_PX - 1
+        assert uvz[:, 1].min() - y0 >= CROP_MARGIN_PX - 1 and y1 - uvz[:, 1].max() >= \
+            CROP_MARGIN_PX - 1
+    assert crop_box(v, K, C.look_at(0, 0, 0.3), 128) is None   # reaching behind the camera
+    assert crop_box(v * 10, K, C.look_at(0, 0, cam.distance), 128) is None  # fills the frame
+
+
+@pytest.mark.slow
+def test_the_crop_changes_no_data_pass_and_no_background_pixel(tmp_path):
+    """Rendering only the object's box gives the same mask, depth and normals as the whole
+    frame, the same background around it, and the same object up to denoiser noise."""
+    out = {}
+    for crop in (False, True):
+        scene = replace(load_scene("lrbg"), **{"cycles.samples": 2,
+                                               "cycles.crop_to_object": crop})
+        with RenderWorker(scene, CameraConfig(resolution=64), PoseConfig(dof=3, views=3),
+                          device="cpu", log_path=tmp_path / "blender.log") as w:
+            out[crop] = w.render(job_for(REFERENCE_OBJECTS["car"], "car")[0])
+    a, b = out[False], out[True]
+    for k in ("mask", "depth", "normal"):
+        assert np.array_equal(a[k], b[k]), k
+    far = ~ndimage.binary_dilation(a["mask"], iterations=2, axes=(1, 2))
+    assert np.array_equal(a["rgb"][far], b["rgb"][far])
+    diff = np.abs(a["rgb"].astype(int) - b["rgb"])[a["mask"]]
+    assert diff.mean() < 3, diff.mean()

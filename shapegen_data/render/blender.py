@@ -17,13 +17,12 @@ import OpenEXR
 from ..camera import blender_camera_matrix
 from ..config import CyclesConfig
 from .materials import sanitize_obj
-from .plan import ObjectPlan, ViewPlan
+from .plan import ObjectPlan, ViewPlan, crop_box
 
 _KEEP = {"shapegen_camera", "shapegen_area", "shapegen_point"}
 #: The loaded object's vertices in the normalized frame, (N, 3), for the per-view crop.
 _OBJECT = {"vertices": np.zeros((0, 3))}
-#: Pixels added around the projected bounding box (the pixel filter reaches 0.75 px beyond).
-CROP_MARGIN_PX = 3
+
 GPU_TYPES = ("OPTIX", "CUDA", "HIP")
 
 
@@ -320,28 +319,6 @@ def clear_object() -> int:
 
 
 # --------------------------------------------------------------------------- rendering
-def crop_box(vertices: np.ndarray, K: np.ndarray, world_to_camera: np.ndarray,
-             resolution: int, margin: int = CROP_MARGIN_PX) -> tuple[int, int, int, int] | None:
-    """(x0, y0, x1, y1) pixel box (columns x0..x1-1, rows y0..y1-1 from the top) around the
-    projected bounding box of ``vertices`` plus ``margin`` pixels, or None for the whole
-    frame. A triangle in front of the camera projects inside the box of its projected
-    corners, so nothing of the object lies outside."""
-    pc = vertices @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
-    if len(pc) == 0 or (pc[:, 2] <= 1e-6).any():  # empty, or reaching behind the camera
-        return None
-    uv = pc @ np.asarray(K, float).T
-    x, y = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
-    box = (int(np.floor(x.min())) - margin, int(np.floor(y.min())) - margin,
-           int(np.ceil(x.max())) + margin, int(np.ceil(y.max())) + margin)
-    x0, y0 = max(box[0], 0), max(box[1], 0)
-    x1, y1 = min(box[2], resolution), min(box[3], resolution)
-    if x1 - x0 < 1 or y1 - y0 < 1:
-        return None
-    if (x0, y0, x1, y1) == (0, 0, resolution, resolution):
-        return None
-    return x0, y0, x1, y1
-
-
 def render_view(plan: ObjectPlan, view: ViewPlan, exr_path: str
                 ) -> tuple[float, tuple[int, int, int, int] | None]:
     """Render one view to a multilayer EXR; return the seconds spent in Cycles and the pixel
@@ -409,5 +386,5 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 
 
-__all__ = ["crop_box", "select_device", "reset_blender", "setup_scene", "set_camera", "set_light",
+__all__ = ["select_device", "reset_blender", "setup_scene", "set_camera", "set_light",
            "load_object", "clear_object", "render_view", "read_passes", "temp_dir", "rss_mb"]

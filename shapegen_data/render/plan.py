@@ -242,6 +242,32 @@ def plan_attrs(plan: ObjectPlan) -> dict:
     return out
 
 
+#: Pixels added around the projected bounding box (the pixel filter reaches 0.75 px beyond).
+CROP_MARGIN_PX = 3
+
+
+def crop_box(vertices: np.ndarray, K: np.ndarray, world_to_camera: np.ndarray,
+             resolution: int, margin: int = CROP_MARGIN_PX) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) pixel box (columns x0..x1-1, rows y0..y1-1 from the top) around the
+    projected bounding box of ``vertices`` plus ``margin`` pixels, or None for the whole
+    frame. A triangle in front of the camera projects inside the box of its projected
+    corners, so nothing of the object lies outside."""
+    pc = vertices @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+    if len(pc) == 0 or (pc[:, 2] <= 1e-6).any():  # empty, or reaching behind the camera
+        return None
+    uv = pc @ np.asarray(K, float).T
+    x, y = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+    box = (int(np.floor(x.min())) - margin, int(np.floor(y.min())) - margin,
+           int(np.ceil(x.max())) + margin, int(np.ceil(y.max())) + margin)
+    x0, y0 = max(box[0], 0), max(box[1], 0)
+    x1, y1 = min(box[2], resolution), min(box[3], resolution)
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        return None
+    if (x0, y0, x1, y1) == (0, 0, resolution, resolution):
+        return None
+    return x0, y0, x1, y1
+
+
 def light_record(plan: ObjectPlan) -> dict[str, np.ndarray]:
     """The per-view light record of the render group: one slot per lamp of ``LAMPS`` (0 the
     area lamp, 1 the point lamp). light_on (V, 2) bool; light_position (V, 2, 3) float32 in the
@@ -262,5 +288,6 @@ def light_record(plan: ObjectPlan) -> dict[str, np.ndarray]:
             "light_temperature": temp, "light_size": size}
 
 
-__all__ = ["LAMPS", "light_record", "draw_lights_original", "LightPlan", "CropPlan",
-           "ViewPlan", "ObjectPlan", "draw_light", "draw_crop", "plan_object", "plan_attrs"]
+__all__ = ["CROP_MARGIN_PX", "crop_box", "LAMPS", "light_record", "draw_lights_original",
+           "LightPlan", "CropPlan", "ViewPlan", "ObjectPlan", "draw_light", "draw_crop",
+           "plan_object", "plan_attrs"]
