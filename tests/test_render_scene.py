@@ -217,6 +217,7 @@ def test_presets_for_both_datasets_follow_their_json():
             assert basic.render_camera(CameraConfig()) == CameraConfig()
 
 
+@pytest.mark.slow
 def test_build_flags_reach_the_config_and_the_stage_hash(tmp_path):
     from shapegen_data.cli import main
     from shapegen_data.config import BuildConfig, from_dict, geometry_key, render_key
