@@ -225,7 +225,8 @@ def _parse_stages(stages: str) -> set[str]:
 
 
 def build_dataset(root, out, *, source="shapenet", split=None, subset="all", scenes=(),
-                  dof="3", views=25, resolution=256, samples=None, backgrounds=None,
+                  dof="3", pose_mode="uniform", views=25, resolution=256, samples=None,
+                  backgrounds=None,
                   sdf_points=100_000, surface_points=100_000, iou_points=100_000,
                   grid_resolution=256, shard_size=128, workers=0, executor="local",
                   limit=None, seed=0, stages="geometry,render", device="auto",
@@ -245,7 +246,7 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                           "geometry.iou_points": iou_points,
                           "geometry.grid_resolution": grid_resolution,
                           "camera.resolution": resolution, "poses.dof": int(dof),
-                          "poses.views": views},
+                          "poses.views": views, "poses.rotation": pose_mode},
         **{f"geometry.{k}": v for k, v in (geometry_overrides or {}).items()})
     scene_cfgs = [_with_samples(load_scene(s), samples) for s in (scenes or ("basic", "lrbg"))]
     if limit is not None and limit < 1:

@@ -17,9 +17,12 @@ import OpenEXR
 from ..camera import blender_camera_matrix
 from ..config import CyclesConfig
 from .materials import sanitize_obj
-from .plan import ObjectPlan, ViewPlan
+from .plan import ObjectPlan, ViewPlan, crop_box
 
 _KEEP = {"shapegen_camera", "shapegen_area", "shapegen_point"}
+#: The loaded object's vertices in the normalized frame, (N, 3), for the per-view crop.
+_OBJECT = {"vertices": np.zeros((0, 3))}
+
 GPU_TYPES = ("OPTIX", "CUDA", "HIP")
 
 
@@ -80,8 +83,9 @@ def reset_blender() -> None:
 
 
 def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: float,
-                device: str) -> None:
-    """Render settings, passes, output format, camera, the two lights and the world."""
+                device: str, albedo: bool = True) -> None:
+    """Render settings, passes, output format, camera, the two lights and the world.
+    albedo: write the Diffuse Color pass (the denoiser makes its own guides without it)."""
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     c = scene.cycles
@@ -96,6 +100,7 @@ def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: fl
     c.transmission_bounces = cycles.transmission_bounces
     c.transparent_max_bounces = cycles.transparent_max_bounces
     c.volume_bounces = 0
+    c.use_light_tree = cycles.light_tree
     c.caustics_reflective = False
     c.caustics_refractive = False
     c.use_denoising = cycles.denoise
@@ -130,7 +135,7 @@ def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: fl
     vl.use_pass_z = True
     vl.use_pass_normal = True
     vl.use_pass_position = False
-    vl.use_pass_diffuse_color = True
+    vl.use_pass_diffuse_color = albedo
     # Data passes take the first surface hit even where a material is see-through (glass,
     # ShapeNet windows, MTL "d" < 0.5): the mask and depth must follow the geometry.
     vl.pass_alpha_threshold = 0.0
@@ -167,15 +172,16 @@ def set_camera(plan: ObjectPlan, view: ViewPlan) -> None:
 
 
 def set_light(view: ViewPlan) -> None:
-    lp = view.light
+    """Turn on the view's lamps (at most one of each type) and hide the others."""
+    by_type = {lp.type: lp for lp in view.lights}
     for name, kind in (("shapegen_area", "AREA"), ("shapegen_point", "POINT")):
         obj = bpy.data.objects[name]
-        on = kind == lp.type
-        obj.hide_render = not on
-        if not on:
+        lp = by_type.get(kind)
+        obj.hide_render = lp is None
+        if lp is None:
             continue
         light = obj.data
-        light.energy = lp.strength
+        light.energy = lp.power
         light.color = (1.0, 1.0, 1.0)
         light.use_temperature = True
         light.temperature = lp.temperature
@@ -214,23 +220,48 @@ def load_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
     for o in new:
         if o.parent is None:  # importer objects have identity transforms
             o.matrix_world = _matrix(m @ np.asarray(o.matrix_world))
+    verts = []
     for o in meshes:
-        _geometric_normals(o.data)
+        _shade(o.data, plan.shading, plan.smooth_angle)
+        co = np.empty(len(o.data.vertices) * 3, np.float32)
+        o.data.vertices.foreach_get("co", co)
+        mw = np.asarray(o.matrix_world, dtype=np.float64)
+        verts.append(co.reshape(-1, 3).astype(np.float64) @ mw[:3, :3].T + mw[:3, 3])
+    _OBJECT["vertices"] = np.concatenate(verts) if verts else np.zeros((0, 3))
     if plan.material_mode == "lambertian":
         _assign_lambertian(meshes, plan.color)
+    elif plan.material_mode == "random_color":
+        _assign_principled(meshes, plan.color, plan.specular_ior_level, plan.roughness)
     else:
         _jitter_materials(meshes, plan.specular_ior_level, plan.roughness)
     return san.warnings
 
 
-def _geometric_normals(mesh) -> None:
-    """Shade with the faces' own normals: ShapeNet's stored normals (``vn``) often point
-    into the object, which darkens those faces (black patches in Basic) and puts wrong
-    normals into the Normal pass; Cycles turns each face's normal toward the viewer."""
+def _shade(mesh, shading: str, smooth_angle: float) -> None:
+    """Normals as the original set them up: the OBJ's stored normals (``vn``) cleared (they
+    often disagree with the faces: black patches, bent Normal pass), then either the faces' own
+    normals ("flat") or, as the original did, faces turned consistently outward and smooth
+    shading ("smooth"), edges sharper than ``smooth_angle`` kept sharp in files that store
+    normals (the 2.79 OBJ importer turned auto smooth on for them, at its default 30 degrees,
+    and clearing the normals left it on). The Normal pass follows these normals;
+    Cycles turns each hit's normal toward the viewer."""
     custom = mesh.attributes.get("custom_normal")
-    if custom is not None:
+    if custom is not None:  # the importer makes them from vn lines only
         mesh.attributes.remove(custom)
-    mesh.shade_flat()
+    if shading == "flat":
+        mesh.shade_flat()
+        return
+    import bmesh
+    bm = bmesh.new()
+    bm.from_mesh(mesh)
+    bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
+    bm.to_mesh(mesh)
+    bm.free()
+    mesh.shade_smooth()
+    # 2.79's importer turned auto smooth on only for files with vn (ShapeNet's); files
+    # without (ABC's) were smooth everywhere
+    if custom is not None and smooth_angle < 180.0:
+        mesh.set_sharp_from_angle(angle=float(np.radians(smooth_angle)))
 
 
 def _assign_lambertian(meshes, color) -> None:
@@ -242,6 +273,20 @@ def _assign_lambertian(meshes, color) -> None:
     bsdf.inputs["Roughness"].default_value = 0.0
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    for o in meshes:
+        o.data.materials.clear()
+        o.data.materials.append(mat)
+
+
+def _assign_principled(meshes, color, specular: float, roughness: float) -> None:
+    """One Principled material of the given colour for every mesh (the original's ABC
+    renders: ``add_principled_material``)."""
+    mat = bpy.data.materials.new("shapegen_principled")
+    nt = mat.node_tree
+    bsdf = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+    bsdf.inputs["Base Color"].default_value = (*color, 1.0)
+    bsdf.inputs["Specular IOR Level"].default_value = specular
+    bsdf.inputs["Roughness"].default_value = roughness
     for o in meshes:
         o.data.materials.clear()
         o.data.materials.append(mat)
@@ -274,15 +319,30 @@ def clear_object() -> int:
 
 
 # --------------------------------------------------------------------------- rendering
-def render_view(plan: ObjectPlan, view: ViewPlan, exr_path: str) -> float:
-    """Render one view to a multilayer EXR; return the seconds spent in Cycles."""
+def render_view(plan: ObjectPlan, view: ViewPlan, exr_path: str
+                ) -> tuple[float, tuple[int, int, int, int] | None]:
+    """Render one view to a multilayer EXR; return the seconds spent in Cycles and the pixel
+    box rendered (None: the whole frame). With ``cycles.crop_to_object`` only the object's
+    box is traced, denoised and written; the rest of the frame is empty (transparent film)."""
     set_camera(plan, view)
     set_light(view)
     scene = bpy.context.scene
+    r = scene.render
+    box = crop_box(_OBJECT["vertices"], plan.K, view.world_to_camera, plan.resolution) \
+        if plan.cycles.crop_to_object else None
+    r.use_border = box is not None
+    if box is not None:
+        x0, y0, x1, y1 = box
+        R = float(plan.resolution)
+        # Blender truncates border * size to whole pixels: aim half a pixel in; its y runs
+        # from the bottom
+        r.use_crop_to_border = True
+        r.border_min_x, r.border_max_x = (x0 + 0.5) / R, (x1 + 0.5) / R
+        r.border_min_y, r.border_max_y = (R - y1 + 0.5) / R, (R - y0 + 0.5) / R
     scene.render.filepath = exr_path
     t = time.perf_counter()
     bpy.ops.render.render(write_still=True)
-    return time.perf_counter() - t
+    return time.perf_counter() - t, box
 
 
 def read_passes(exr_path: str) -> dict[str, np.ndarray]:
