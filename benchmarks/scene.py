@@ -110,7 +110,7 @@ def sheet(old: Path, new: Path, png: Path, scenes=("basic", "lrbg"), objects=2, 
     from PIL import Image, ImageDraw
     a, b = open_dataset(old), open_dataset(new)
     uids = uids or [u for u in b.uids if u in a.uids][-objects:]
-    tiles, labels = [], []
+    tiles = []
     for uid in uids:
         for v in range(views):
             row = []

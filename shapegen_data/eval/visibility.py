@@ -23,9 +23,10 @@ from .metrics import (DEFAULT_THRESHOLDS, empty_scores, match_point_clouds,
                       scores_from_matching, warn_empty)
 from .volume import has_surface
 
-#: Default depth tolerance (units of the unit side): about two pixels' footprint at the
-#: paper's camera (distance 2.2, 256 px, 50 mm lens on a 32 mm sensor), for depth maps
-#: rendered with anti-aliasing or stored at reduced precision.
+#: Default depth tolerance (units of the unit side): about one and a half pixels' footprint
+#: at the original's framing (camera 2.75 normalized units away, 256 px, 50 mm lens on a
+#: 32 mm sensor: 0.0069 per pixel), for depth maps rendered with anti-aliasing or stored at
+#: reduced precision.
 DEPTH_TOLERANCE = 0.01
 
 

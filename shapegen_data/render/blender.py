@@ -6,13 +6,16 @@ Imported only in the render worker's child process. Checked against bpy 5.0.1.
 from __future__ import annotations
 
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
 
 import bpy
+import bmesh  # noqa: I001 - bpy's modules exist once bpy is imported
 import numpy as np
 import OpenEXR
+from mathutils import Matrix  # bpy's, as bmesh
 
 from ..camera import blender_camera_matrix
 from ..config import CyclesConfig
@@ -46,7 +49,12 @@ def select_device(device: str) -> tuple[str, list[str], str]:
         if any(i < 0 for i in wanted):
             raise RuntimeError(f"device {device!r}: GPU indices must be 0 or more")
     prefs = bpy.context.preferences.addons["cycles"].preferences
-    for kind in GPU_TYPES:
+    # SHAPEGEN_CYCLES_BACKEND=OPTIX|CUDA|HIP: try that backend only (benchmarks compare them)
+    forced = os.environ.get("SHAPEGEN_CYCLES_BACKEND", "").strip().upper()
+    if forced and forced not in GPU_TYPES:
+        raise RuntimeError(f"SHAPEGEN_CYCLES_BACKEND={forced!r}: expected one of "
+                           f"{', '.join(GPU_TYPES)}")
+    for kind in ((forced,) if forced else GPU_TYPES):
         try:
             prefs.compute_device_type = kind
         except TypeError:  # this build lacks the backend
@@ -194,7 +202,6 @@ def set_light(view: ViewPlan) -> None:
 
 
 def _matrix(m: np.ndarray):
-    from mathutils import Matrix
     return Matrix([list(map(float, row)) for row in np.asarray(m)])
 
 
@@ -251,7 +258,6 @@ def _shade(mesh, shading: str, smooth_angle: float) -> None:
     if shading == "flat":
         mesh.shade_flat()
         return
-    import bmesh
     bm = bmesh.new()
     bm.from_mesh(mesh)
     bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
@@ -382,7 +388,6 @@ def rss_mb() -> float:
         with open("/proc/self/statm") as f:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
     except OSError:
-        import resource
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 
 

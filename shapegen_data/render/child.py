@@ -11,15 +11,20 @@ remembered), ("error", message) for any other failure (retried on a later run).
 
 from __future__ import annotations
 
+import glob
 import os
 import shutil
 import sys
+import tempfile
+import threading
 import time
 import traceback
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
 
+from .backgrounds import PhotoCache
 from .post import composite, data_passes, srgb_decode, srgb_encode, to_uint8
 
 
@@ -125,7 +130,6 @@ def render_object(plan, photos, log, threads: int, cycles_device: str,
 def _exit_with_parent() -> None:
     """End this process when the worker that started it is gone, even mid-render (a parent
     killed with SIGKILL cannot tell its child, and a hung Cycles never reads the pipe)."""
-    import threading
     parent = os.getppid()
 
     def watch() -> None:
@@ -139,8 +143,6 @@ def _exit_with_parent() -> None:
 
 def _remove_stale_scratch() -> None:
     """Scratch folders of render children that died without cleaning up (timeouts, crashes)."""
-    import glob
-    import tempfile
     for base in ("/dev/shm", tempfile.gettempdir()):
         for d in glob.glob(os.path.join(base, "shapegen-render-*-*")):
             pid = os.path.basename(d)[len("shapegen-render-"):].split("-", 1)[0]
@@ -159,7 +161,6 @@ def main(argv: list[str]) -> int:
     _exit_with_parent()
     _redirect_output(log_path)
     _remove_stale_scratch()
-    from multiprocessing.connection import Connection
     conn = Connection(fd)
 
     def log(msg: str) -> None:
@@ -168,7 +169,6 @@ def main(argv: list[str]) -> int:
     try:
         import bpy  # noqa: F401 - once per process
         from . import blender
-        from .backgrounds import PhotoCache
         blender.reset_blender()
         cycles_device, names, line = blender.select_device(device)
         log(line)

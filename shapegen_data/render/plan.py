@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import lamp_matrix_world, original_to_camera, sample_views, transform
-from ..config import CameraConfig, CyclesConfig, PoseConfig, SceneConfig, to_dict
+from ..config import CameraConfig, PoseConfig, SceneConfig, to_dict
 from ..seeding import rng_for
 from .job import RenderJob
 
@@ -75,31 +75,39 @@ class ViewPlan:
 
 @dataclass(frozen=True)
 class ObjectPlan:
-    """Everything the Blender side needs for one object (picklable)."""
+    """Everything the Blender side needs for one object (picklable): the job, the scene and
+    the camera it is rendered with, and the random draws; no value is restated."""
 
-    uid: str
-    mesh_path: str
-    root: str
-    norm_center: tuple[float, float, float]
-    norm_scale: float
-    material_mode: str               # "lambertian" | "original" | "random_color"
-    color: tuple[float, float, float]
+    job: RenderJob
+    scene: SceneConfig
+    camera: CameraConfig
+    color: tuple[float, float, float]  # drawn for random_color, else the scene's
     specular_ior_level: float
     roughness: float
-    ambient: float
-    shading: str                     # "smooth" | "flat"
-    smooth_angle: float              # degrees
-    resolution: int
-    focal_length_mm: float
-    sensor_mm: float
     K: np.ndarray                    # (3, 3)
     azimuth: np.ndarray              # (V,) degrees
     elevation: np.ndarray            # (V,) degrees
     object_rotation: np.ndarray      # (3, 3)
     views: tuple[ViewPlan, ...]
-    cycles: CyclesConfig
-    albedo: bool
-    background_color: tuple[float, float, float]
+
+    # the job's
+    uid = property(lambda self: self.job.uid)
+    mesh_path = property(lambda self: str(self.job.mesh_path))
+    root = property(lambda self: str(self.job.root))
+    norm_center = property(lambda self: tuple(float(x) for x in self.job.norm_center))
+    norm_scale = property(lambda self: float(self.job.norm_scale))
+    # the scene's
+    material_mode = property(lambda self: self.scene.material.mode)
+    ambient = property(lambda self: float(self.scene.lights.ambient))
+    shading = property(lambda self: self.scene.shading)
+    smooth_angle = property(lambda self: float(self.scene.smooth_angle))
+    cycles = property(lambda self: self.scene.cycles)
+    albedo = property(lambda self: self.scene.albedo)
+    background_color = property(lambda self: tuple(self.scene.background.color))
+    # the camera's
+    resolution = property(lambda self: self.camera.resolution)
+    focal_length_mm = property(lambda self: self.camera.focal_length_mm)
+    sensor_mm = property(lambda self: self.camera.sensor_mm)
 
 
 def draw_light(scene: SceneConfig, seed: int, uid: str, view: int,
@@ -216,17 +224,9 @@ def plan_object(job: RenderJob, scene: SceneConfig, camera: CameraConfig, poses:
             if photos else None
         vplans.append(ViewPlan(v, w2c, lights[v], crop))
     return ObjectPlan(
-        uid=job.uid, mesh_path=str(job.mesh_path), root=str(job.root),
-        norm_center=tuple(float(x) for x in job.norm_center),
-        norm_scale=float(job.norm_scale),
-        material_mode=scene.material.mode, color=color,
-        specular_ior_level=spec, roughness=rough, ambient=float(scene.lights.ambient),
-        shading=scene.shading, smooth_angle=float(scene.smooth_angle),
-        resolution=camera.resolution, focal_length_mm=camera.focal_length_mm,
-        sensor_mm=camera.sensor_mm, K=views.K, azimuth=views.azimuth,
-        elevation=views.elevation, object_rotation=views.object_rotation,
-        views=tuple(vplans), cycles=scene.cycles, albedo=scene.albedo,
-        background_color=tuple(scene.background.color))
+        job=job, scene=scene, camera=camera, color=color, specular_ior_level=spec,
+        roughness=rough, K=views.K, azimuth=views.azimuth, elevation=views.elevation,
+        object_rotation=views.object_rotation, views=tuple(vplans))
 
 
 def plan_attrs(plan: ObjectPlan) -> dict:
