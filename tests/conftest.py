@@ -38,6 +38,10 @@ _FIXTURE_FIXTURES = ("fixtures_dir", "tiny_dataset")
 
 
 def pytest_collection_modifyitems(config, items):
+    slow = pytest.mark.slow  # the shared tiny dataset is built with Cycles renders
+    for item in items:
+        if "tiny_dataset" in getattr(item, "fixturenames", ()):
+            item.add_marker(slow)
     if HAVE_FIXTURES:
         return
     skip = pytest.mark.skip(reason="fixture meshes not found: set SHAPEGEN_FIXTURES to "

@@ -24,6 +24,10 @@ from shapegen_data.shards import open_dataset
 from shapegen_data.shards.verify import verify_dataset
 
 
+import pytest
+
+pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
+
 def _all_arrays(out: Path) -> dict[tuple, np.ndarray]:
     """Every array of every object, keyed by (kind, scene, uid, name), via the index."""
     ds = open_dataset(out)

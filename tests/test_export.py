@@ -25,6 +25,8 @@ from shapegen_data.shards import open_dataset
 
 
 # --------------------------------------------------------------------------- the reader
+pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
+
 def apply_rotate(points, rotate_dict):
     """utils.apply_rotate of the original: R_x(elev) @ R_y(pi + azim) @ points.T."""
     a = np.pi + rotate_dict["azim"] / 180 * np.pi

@@ -7,7 +7,6 @@ manifold3d). Sizes are small (grid 128, a few thousand points) to keep the suite
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import igl

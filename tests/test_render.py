@@ -34,6 +34,8 @@ CAM = CameraConfig(resolution=RES)
 POSES = PoseConfig(dof=2, views=VIEWS)
 
 
+pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
+
 def job_for(path: Path, uid: str, root: Path = SHAPENET, seed: int = 0):
     mesh, center, scale = load_normalized(path)
     return RenderJob(uid, str(path), str(root), tuple(center), scale, seed), mesh

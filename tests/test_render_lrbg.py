@@ -29,6 +29,8 @@ CAM = CameraConfig(resolution=RES)
 SCENE = replace(load_scene("lrbg"), **{"cycles.samples": 4, "albedo": True})
 
 
+pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
+
 def job_for(path: Path, uid: str, root: Path = SHAPENET, seed: int = 0):
     mesh, center, scale = load_normalized(path)
     return RenderJob(uid, str(path), str(root), tuple(center), scale, seed), mesh

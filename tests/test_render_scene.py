@@ -39,6 +39,8 @@ RES, VIEWS, SAMPLES = 128, 2, 8
 CV_TO_BL = np.diag([1.0, -1.0, -1.0])
 
 
+pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
+
 def job_for(path: Path, uid: str, root: Path = SHAPENET):
     mesh, center, scale = load_normalized(path)
     return RenderJob(uid, str(path), str(root), tuple(center), scale, 0), mesh

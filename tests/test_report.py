@@ -20,6 +20,8 @@ from shapegen_data.report import images, meshdata
 from shapegen_data.shards import open_dataset
 
 
+pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory, worker_id):
     return dataset_with_failure(tmp_path_factory, worker_id)

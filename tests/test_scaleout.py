@@ -25,6 +25,8 @@ SMALL = dict(source="shapenet", scenes=("basic",), views=2, resolution=32, sampl
              shard_size=1, workers=2, seed=3, dof="3")
 
 
+pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
+
 @pytest.fixture(scope="module")
 def local_reference(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("scaleout")

@@ -18,6 +18,8 @@ from shapegen_data.shards import open_dataset  # noqa: E402
 from test_sdfnet_train import fixed_batch_loss as batch_loss  # noqa: E402
 
 
+pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
+
 @pytest.fixture(autouse=True)
 def _one_thread():
     torch.set_num_threads(1)
