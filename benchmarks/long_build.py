@@ -165,7 +165,7 @@ class Recorder:
     """Replaces the build's progress bar: counts objects per stage and reads /proc every
     ``window`` objects (and, for the workers' peaks, every ``poll_s`` seconds)."""
 
-    def __init__(self, window: int, poll_s: float = 1.0):
+    def __init__(self, window: int, poll_s: float = 0.1):
         self.window = window
         self.poll_s = poll_s
         self.rows: list[dict] = []
@@ -250,6 +250,7 @@ def run_long_build(n_objects: int, work: Path, *, window: int = 50, views: int =
                    recycle_every: int = 50, workers: int = 0, scene: str = "basic",
                    seed: int = 0) -> dict:
     """Write the objects, build them, and return {"rows": [...], "exit": status, ...}."""
+    from shapegen_data.config import RenderWorkerConfig  # noqa: PLC0415
     from shapegen_data.pipeline import build as build_mod  # noqa: PLC0415
 
     src = work / "meshes"
@@ -268,7 +269,7 @@ def run_long_build(n_objects: int, work: Path, *, window: int = 50, views: int =
             samples=samples, sdf_points=points, surface_points=points, iou_points=points,
             grid_resolution=grid, shard_size=max(1, window), workers=workers, seed=seed,
             echo=lambda s: None,
-            executor_options={"render_options": {"recycle_every": recycle_every}})
+            render_worker=RenderWorkerConfig(recycle_every=recycle_every))
         seconds = time.perf_counter() - t0
     finally:
         build_mod._progress = original_progress

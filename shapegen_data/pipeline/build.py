@@ -23,9 +23,9 @@ from typing import Callable
 from tqdm import tqdm
 
 from .. import __version__
-from ..config import (BuildConfig, CameraConfig, PoseConfig, SceneConfig, from_dict,
-                      geometry_key, load_scene, render_key, replace, replace_checked,
-                      stable_hash, to_dict)
+from ..config import (BuildConfig, CameraConfig, PoseConfig, RenderWorkerConfig, SceneConfig,
+                      from_dict, geometry_key, load_scene, render_key, replace,
+                      replace_checked, stable_hash, to_dict)
 from ..errors import InputError
 from ..fileio import file_sha256
 from ..render.backgrounds import resolve_backgrounds
@@ -232,9 +232,10 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                   limit=None, seed=0, stages="geometry,render", device="auto",
                   ray_address=None, merge_only=False, retry_failed=False,
                   echo: Callable[[str], None] | None = None,
-                  geometry_overrides: dict | None = None, executor_options: dict | None = None
-                  ) -> int:
-    """Build (or resume) the dataset at ``out`` from the tree at ``root``; -> exit status."""
+                  geometry_overrides: dict | None = None, executor_options: dict | None = None,
+                  render_worker: RenderWorkerConfig | None = None) -> int:
+    """Build (or resume) the dataset at ``out`` from the tree at ``root``; -> exit status.
+    ``render_worker``: how the render workers run (recycling, memory, timeout, threads)."""
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
     todo = _parse_stages(stages)
@@ -247,7 +248,8 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                           "geometry.grid_resolution": grid_resolution,
                           "camera.resolution": resolution, "poses.dof": int(dof),
                           "poses.views": views, "poses.rotation": pose_mode},
-        **{f"geometry.{k}": v for k, v in (geometry_overrides or {}).items()})
+        **{f"geometry.{k}": v for k, v in (geometry_overrides or {}).items()},
+        **({"render_worker": render_worker} if render_worker is not None else {}))
     scene_cfgs = [_with_samples(load_scene(s), samples) for s in (scenes or ("basic", "lrbg"))]
     if limit is not None and limit < 1:
         raise InputError(f"--limit {limit}: expected a positive number of objects")
@@ -303,7 +305,8 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
 def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgrounds=None,
                    workers=0, device="auto", executor="local", ray_address=None,
                    retry_failed=False, echo: Callable[[str], None] | None = None,
-                   executor_options: dict | None = None) -> int:
+                   executor_options: dict | None = None,
+                   render_worker: RenderWorkerConfig | None = None) -> int:
     """Render the objects of an existing dataset with ``scene`` into ``renders/<name>``,
     with the poses of its existing render sets (paired data); geometry is untouched."""
     echo = echo or (lambda s: print(s, file=sys.stderr))
@@ -315,7 +318,7 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
         index = state.index
         where = f"{Path(out) / 'index.json'}"
         cfg = replace(from_dict(BuildConfig, index["config"], where), workers=workers,
-                      device=device)
+                      device=device, render_worker=render_worker or RenderWorkerConfig())
         # Poses come from the render sets already there (a later `build --stages geometry`
         # with other pose options rewrites the config, not those sets).
         existing = [e for n, e in sorted(index["renders"].items()) if n != name and "poses" in e]
