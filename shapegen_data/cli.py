@@ -84,6 +84,43 @@ def main(verbose: int) -> None:
     logging.captureWarnings(True)
 
 
+def _executor_options(fn):
+    """The Ray and SLURM options, shared by `build` and `render`."""
+    opts = [
+        click.option("--ray-render-cpus", type=click.IntRange(min=1), default=None,
+                     help="Cores per render actor on a CPU Ray cluster (default: one actor "
+                          "per node using all its cores)."),
+        click.option("--slurm-partition", default=None,
+                     help="SLURM partition (--executor slurm)."),
+        click.option("--slurm-gpus", type=click.IntRange(min=0), default=0, show_default=True,
+                     help="GPUs per SLURM array task."),
+        click.option("--slurm-cpus", type=click.IntRange(min=1), default=8, show_default=True,
+                     help="CPUs per SLURM array task."),
+        click.option("--slurm-mem-gb", type=click.IntRange(min=1), default=32,
+                     show_default=True, help="Memory per SLURM array task (GB)."),
+        click.option("--slurm-time-min", type=click.IntRange(min=1), default=240,
+                     show_default=True, help="Time limit per SLURM array task (minutes)."),
+        click.option("--slurm-array-parallelism", type=click.IntRange(min=1), default=256,
+                     show_default=True, help="At most this many array tasks run at once."),
+        click.option("--slurm-cluster", type=click.Choice(["auto", "slurm", "local"]),
+                     default="auto", show_default=True,
+                     help="local: run the array tasks as processes on this machine (to try "
+                          "a SLURM set-up without a cluster)."),
+    ]
+    for o in reversed(opts):
+        fn = o(fn)
+    return fn
+
+
+def _pop_executor_options(opts: dict) -> dict | None:
+    """The chosen executor's own options out of the parsed command line (removed from it)."""
+    slurm = {k: opts.pop(k) for k in list(opts) if k.startswith("slurm_")}
+    cluster = slurm.pop("slurm_cluster")
+    slurm["cluster"] = None if cluster == "auto" else cluster
+    ray = {"render_cpus": opts.pop("ray_render_cpus")}
+    return {"slurm": slurm, "ray": ray}.get(opts["executor"])
+
+
 # --------------------------------------------------------------------------- build / render
 @main.command()
 @click.argument("root", type=click.Path(path_type=Path))
@@ -133,29 +170,12 @@ def main(verbose: int) -> None:
 @click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto",
               show_default=True, help="Render device.")
 @click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
-@click.option("--ray-render-cpus", type=int, default=None,
-              help="Cores per render actor on a CPU Ray cluster (default: one actor per "
-                   "node using all its cores).")
 @click.option("--merge-only", is_flag=True,
               help="Only merge the shards of finished SLURM tasks into index.json.")
 @click.option("--retry-failed", is_flag=True,
               help="Try again the objects whose failures are remembered (input failures, "
                    "and crashes that reached 3 attempts).")
-@click.option("--slurm-partition", default=None, help="SLURM partition (--executor slurm).")
-@click.option("--slurm-gpus", type=int, default=0, show_default=True,
-              help="GPUs per SLURM array task.")
-@click.option("--slurm-cpus", type=int, default=8, show_default=True,
-              help="CPUs per SLURM array task.")
-@click.option("--slurm-mem-gb", type=int, default=32, show_default=True,
-              help="Memory per SLURM array task (GB).")
-@click.option("--slurm-time-min", type=int, default=240, show_default=True,
-              help="Time limit per SLURM array task (minutes).")
-@click.option("--slurm-array-parallelism", type=int, default=256, show_default=True,
-              help="At most this many array tasks run at once.")
-@click.option("--slurm-cluster", type=click.Choice(["auto", "slurm", "local"]), default="auto",
-              show_default=True,
-              help="local: run the array tasks as processes on this machine (to try a "
-                   "SLURM set-up without a cluster).")
+@_executor_options
 @_run
 def build(root, out, **opts):
     """Build a dataset from the meshes under ROOT into OUT (geometry, renders, shards).
@@ -165,11 +185,7 @@ def build(root, out, **opts):
     the build goes on; a rerun resumes and skips what is done.
     """
     geometry = {"sdf_layout": opts.pop("sdf_layout"), "offset": opts.pop("watertight_offset")}
-    slurm = {k: opts.pop(k) for k in list(opts) if k.startswith("slurm_")}
-    cluster = slurm.pop("slurm_cluster")
-    slurm["cluster"] = None if cluster == "auto" else cluster
-    ray = {"render_cpus": opts.pop("ray_render_cpus")}
-    options = {"slurm": slurm, "ray": ray}.get(opts["executor"])
+    options = _pop_executor_options(opts)
     return build_dataset(root, out, executor_options=options, echo=click.echo,
                          geometry_overrides=geometry, **opts)
 
@@ -188,10 +204,12 @@ def build(root, out, **opts):
 @click.option("--ray-address", default=None)
 @click.option("--retry-failed", is_flag=True,
               help="Try again the objects whose render failures are remembered.")
+@_executor_options
 @_run
 def render(out, **opts):
     """(Re)render an existing dataset with a scene, reusing its geometry and poses."""
-    return render_dataset(out, **opts)
+    options = _pop_executor_options(opts)
+    return render_dataset(out, executor_options=options, echo=click.echo, **opts)
 
 
 # --------------------------------------------------------------------------- checks

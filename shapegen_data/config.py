@@ -422,6 +422,8 @@ def _checked(obj: Any, where: str, key: str, value: Any, prefix: str = "") -> An
         if not isinstance(value, hints[head]):
             raise ConfigError(f"{where}: key '{prefix}{head}' must be a "
                               f"{hints[head].__name__}")
+        for f in dataclasses.fields(value):  # every value of it, as a preset's would be
+            _checked(value, where, f.name, getattr(value, f.name), f"{prefix}{head}.")
         return value
     return _check_value(where, prefix + head, value, hints[head], dict(fields[head].metadata))
 

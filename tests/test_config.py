@@ -97,3 +97,15 @@ def test_values_a_scene_never_uses_leave_its_hash_alone():
     assert c.stable_hash(c.replace(lrbg, **{"lights.point_strength_range": (1.0, 2.0)})) != h
     assert c.stable_hash(c.replace(lrbg, **{"material.color": (0.1, 0.1, 0.1)})) == h
     assert c.stable_hash(c.replace(lrbg, **{"background.color": (0.0, 0.0, 0.0)})) == h
+
+
+def test_replace_checked_validates_values_and_nested_configs():
+    from shapegen_data.config import BuildConfig, RenderWorkerConfig, replace_checked
+    cfg = replace_checked(BuildConfig(), "cli", **{"camera.resolution": 64, "seed": 3})
+    assert cfg.camera.resolution == 64 and cfg.seed == 3
+    with pytest.raises(ConfigError, match="camera.resolution"):
+        replace_checked(BuildConfig(), "cli", **{"camera.resolution": 2})
+    with pytest.raises(ConfigError, match="render_worker.threads"):
+        replace_checked(BuildConfig(), "cli", render_worker=RenderWorkerConfig(threads=-1))
+    with pytest.raises(ConfigError, match="unknown key 'camera.colour'"):
+        replace_checked(BuildConfig(), "cli", **{"camera.colour": 1})

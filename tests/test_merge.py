@@ -151,3 +151,28 @@ def test_lost_unit_fails_every_object_transiently(tmp_path):
     assert {(f["uid"], f["class"], f["error"]) for f in lines} == {
         ("a", "transient", "ray task failed: node died"),
         ("b", "transient", "ray task failed: node died")}
+
+
+def test_attempts_start_again_when_the_input_changes(tmp_path):
+    recs = _records(tmp_path, "ab")
+    out = tmp_path / "out"
+    for _ in range(2):
+        _run(out, recs, FakeExecutor({"a": "transient"}))
+    with DatasetState(out) as st:  # the source changed: its stage key changes
+        st.objects["a"]["source_sha256"] = "sha-a-edited"
+        st.save()
+    with DatasetState(out) as st:
+        rep = run_stage(st, make_stage_geometry(CFG), recs, CFG, str(out),
+                        FakeExecutor({"a": "transient"}), lambda s: None)
+    assert rep.failed == 1
+    lines = [json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()]
+    assert [(f["uid"], f["attempts"]) for f in lines] == [("a", 1)]
+
+
+def test_a_bad_thread_setting_fails_once_before_any_object(tmp_path, monkeypatch):
+    from shapegen_data.errors import InputError
+    from shapegen_data.pipeline import build_dataset
+    monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", "0")
+    with pytest.raises(InputError, match="SHAPEGEN_GEOMETRY_THREADS"):
+        build_dataset(tmp_path / "nowhere", tmp_path / "out", echo=lambda s: None)
+    assert not (tmp_path / "out").exists()

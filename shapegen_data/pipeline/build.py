@@ -28,6 +28,7 @@ from ..config import (BuildConfig, CameraConfig, PoseConfig, RenderWorkerConfig,
                       replace_checked, stable_hash, to_dict)
 from ..errors import InputError
 from ..fileio import file_sha256
+from ..geometry.distance import default_threads as geometry_threads
 from ..render.backgrounds import resolve_backgrounds
 from ..shards.index import DatasetState
 from ..shards.schema import GEOMETRY_DIR, RENDERS_DIR
@@ -203,7 +204,10 @@ def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
 
 def _render_entry(cfg: BuildConfig, scene: SceneConfig, stage: Stage) -> dict:
     """index.json's record of a render set: its scene, and the poses it was rendered with."""
+    # "camera" is the build's (what `shapegen render` starts from); "render_camera" the one
+    # the images were made with, after the values the scene fixes (the abc presets' 35 mm).
     return {"scene": to_dict(scene), "scene_hash": stable_hash(scene), "key": stage.key,
+            "render_camera": to_dict(scene.render_camera(cfg.camera)),
             "seed": cfg.seed, "camera": to_dict(cfg.camera), "poses": to_dict(cfg.poses),
             "backgrounds": len(stage.backgrounds)}
 
@@ -239,6 +243,10 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
     todo = _parse_stages(stages)
+    try:  # a bad setting fails here, once, not as a failure of every object
+        geometry_threads()
+    except ValueError as e:
+        raise InputError(str(e)) from e
     # every value validated as a preset value is (ConfigError names the key and the value)
     cfg = replace_checked(
         BuildConfig(), "command line", seed=seed, shard_size=shard_size, workers=workers,

@@ -74,14 +74,21 @@ class LocalExecutor:
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
         if stage.kind == "geometry":
             for spec in units:
+                seen: set[str] = set()
+
+                def once(uid: str, ok: bool) -> None:  # a retried unit reports each once
+                    if uid not in seen:
+                        seen.add(uid)
+                        on_object(uid, ok)
+
                 try:
                     res = run_unit(spec, geometry_results(spec.objects, spec.config,
-                                                          self._geometry_pool()), on_object)
+                                                          self._geometry_pool()), once)
                 except BrokenProcessPool:
                     log.warning("a geometry worker crashed in %s; retrying its objects one "
                                 "by one", spec.shard_path)
                     self._reset_pool()
-                    res = run_unit(spec, self._isolated(spec), on_object)
+                    res = run_unit(spec, self._isolated(spec), once)
                 on_unit(spec, res)
             return
         workers = make_render_workers(stage, self.cfg, units[0].out, stage.name)

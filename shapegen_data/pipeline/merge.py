@@ -78,13 +78,16 @@ def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
             entry.get("render_keys", {}).pop(stage.name, None)
         # Input failures keep their key (skipped while the input is the same); failures of
         # the machinery get none, so the next run tries again, until MAX_ATTEMPTS.
+        # Attempts count tries of the same input (the same key) failing the same way; a
+        # changed source or stage setting starts again at 1.
         prev = state.failure(uid, stage.plan_name) or {}
+        key = res.keys.get(uid, "")
         cls = "transient" if uid in transient else "input"
-        attempts = int(prev.get("attempts", 0)) + 1 if prev.get("class") == cls else 1
+        same = prev.get("class") == cls and prev.get("tried_key") == key
+        attempts = int(prev.get("attempts", 0)) + 1 if same else 1
         remembered = cls == "input" or attempts >= MAX_ATTEMPTS
-        state.record_failure(uid, stage.plan_name, error,
-                             res.keys.get(uid, "") if remembered else "",
-                             cls=cls, attempts=attempts)
+        state.record_failure(uid, stage.plan_name, error, key if remembered else "",
+                             cls=cls, attempts=attempts, tried_key=key)
     if res.entry is not None:
         state.add_shard(res.entry)
     state.finish_unit(stage.plan_name, res.shard_path)

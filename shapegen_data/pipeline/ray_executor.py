@@ -122,7 +122,9 @@ def _import_ray():
 
 
 def geometry_unit_task(spec: UnitSpec) -> UnitResult:
-    """Body of the Ray geometry task: one shard, its objects in sequence."""
+    """Body of the Ray geometry task: one shard, its objects in sequence. The task holds one
+    CPU, so its distance queries get one thread (Ray runs a task per core)."""
+    os.environ.setdefault("SHAPEGEN_GEOMETRY_THREADS", "1")
     return run_unit(spec, geometry_results(spec.objects, spec.config))
 
 
@@ -212,17 +214,28 @@ class RayExecutor:
             self._lost = True
             raise
 
-    def _collect(self, ref, spec: UnitSpec, on_object, on_unit) -> None:
+    def _collect(self, ref, spec: UnitSpec, on_object, on_unit, *,
+                 requeue_if_actor_died: bool = False) -> bool:
         """Merge one finished unit; a unit whose task failed on every retry is recorded as a
-        failure of each of its objects, and the build goes on."""
+        failure of each of its objects, and the build goes on. With
+        ``requeue_if_actor_died``, a unit whose actor is gone for good (restarts used up) is
+        not merged: -> False, and the caller gives it to another actor."""
         try:
             res = self.ray.get(ref)
+        except self.ray.exceptions.ActorDiedError as e:
+            if requeue_if_actor_died:
+                log.warning("ray: a render actor died for good (%s); %s goes to another",
+                            str(e).splitlines()[0][:120], spec.shard_path)
+                return False
+            res = UnitResult.lost(spec, f"ray task for {spec.shard_path} failed: "
+                                        f"{type(e).__name__}: {e}")
         except Exception as e:  # noqa: BLE001 - RayTaskError, WorkerCrashedError, ...
             res = UnitResult.lost(spec, f"ray task for {spec.shard_path} failed: "
                                         f"{type(e).__name__}: {e}")
         for o in spec.objects:
             on_object(o.uid, o.uid in res.done)
         on_unit(spec, res)
+        return True
 
     def run(self, stage: Stage, units: list[UnitSpec],
             on_object: Callable[[str, bool], None],
@@ -248,8 +261,14 @@ class RayExecutor:
                     pending[actor.run.remote(spec)] = (spec, actor)
                 ref = self._wait_one(pending, progress)
                 spec, actor = pending.pop(ref)
-                self._collect(ref, spec, on_object, on_unit)
-                idle.append(actor)
+                if self._collect(ref, spec, on_object, on_unit, requeue_if_actor_died=True):
+                    idle.append(actor)
+                    continue
+                queue.insert(0, spec)  # its actor is gone for good: another one takes it
+                if not idle and not pending:
+                    self._lost = True
+                    raise ClusterLost("every render actor died (restarts used up); finished "
+                                      "shards are kept, rerun to resume")
         finally:
             if not self._lost:  # a dead cluster answers no call: leave the actors be
                 for a in actors:
@@ -270,7 +289,7 @@ class RayExecutor:
                              **ray_opts)(RenderActorBody)
             return cls.remote(stage, cfg, units[0].out, i)
 
-        if self.gpus:
+        if self.gpus and self.cfg.device != "cpu":
             gpu_cfg = replace(self.cfg, device="gpu")
             return [make(i, gpu_cfg, num_gpus=1) for i in range(min(self.gpus, len(units)))]
         actors = []

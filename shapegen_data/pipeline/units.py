@@ -41,6 +41,8 @@ ObjectResult = tuple[str, dict[str, np.ndarray] | None, Any]
 #: (``render_timing``: what `shapegen report` summarizes).
 RUN_SPECIFIC_ATTRS = ("timing", "rss_mb")
 RUN_KEY = "_run"  # where an ObjectResult's attrs carry them to run_unit
+#: The render timings kept per object and scene in the index (seconds, to the ms).
+TIMING_KEPT = ("total_s", "cycles_s", "load_s", "post_s")
 
 
 class Transient(str):
@@ -109,8 +111,9 @@ def geometry_object(obj: ObjectSpec, cfg: BuildConfig) -> ObjectResult:
     except (MeshError, ShapegenError) as e:
         return obj.uid, None, str(e)
     except Exception as e:  # noqa: BLE001 - a bug on one mesh must not stop the build
+        # Not a MeshError: the machinery, not (known to be) the mesh; retried, then capped.
         log.debug("geometry of %s crashed:\n%s", obj.uid, traceback.format_exc())
-        return obj.uid, None, f"{obj.path}: {type(e).__name__}: {e}"
+        return obj.uid, None, Transient(f"{obj.path}: {type(e).__name__}: {e}")
     attrs = dict(attrs)
     attrs.update(dataset=obj.dataset, category=obj.category, source_path=obj.rel_path,
                  source_sha256=obj.source_sha256)
@@ -198,8 +201,9 @@ def run_unit(spec: UnitSpec, results: Iterable[ObjectResult],
                 run = attrs.pop(RUN_KEY, {})
                 writer.add(uid, arrays, attrs)
                 res.done[uid] = _summary(stage.kind, arrays, attrs)
-                if run.get("timing"):
-                    res.done[uid]["timing"] = {k: float(v) for k, v in run["timing"].items()}
+                if run.get("timing"):  # what the report shows, in ms: the index stays small
+                    res.done[uid]["timing"] = {k: round(float(run["timing"][k]), 3)
+                                               for k in TIMING_KEPT if k in run["timing"]}
             if on_object is not None:
                 on_object(uid, arrays is not None)
         if writer is not None:

@@ -97,15 +97,17 @@ class DatasetState:
         self.index["shards"].sort(key=lambda s: s["path"])
 
     def record_failure(self, uid: str, stage: str, error: str, key: str, *,
-                       cls: str = "input", attempts: int = 1) -> None:
+                       cls: str = "input", attempts: int = 1, tried_key: str = "") -> None:
         """Remember that ``uid`` failed at ``stage``. ``key`` is the input's stage key while
         the failure is remembered (skipped until the input changes or ``--retry-failed``),
         "" while a later run should try again. ``cls``: "input" (the object's own fault) or
-        "transient" (a crash, a hang, a lost worker); ``attempts``: tries so far."""
+        "transient" (a crash, a hang, a lost worker); ``attempts``: tries so far of the input
+        whose stage key is ``tried_key``."""
         if cls not in ("input", "transient"):
             raise ValueError(f"failure class must be input or transient, not {cls!r}")
         self.index["failures"].setdefault(uid, {})[stage] = {
-            "error": error, "key": key, "class": cls, "attempts": int(attempts)}
+            "error": error, "key": key, "class": cls, "attempts": int(attempts),
+            "tried_key": tried_key}
 
     def clear_failure(self, uid: str, stage: str) -> None:
         f = self.index["failures"].get(uid)
