@@ -323,11 +323,11 @@ def test_replanning_after_a_kill_never_reuses_a_shard_path(tmp_path):
                           source_sha256="s", key="k")
 
     with DatasetState(tmp_path / "ds") as st:
-        first = plan_units(st, stage, [spec(u) for u in "abcdef"], 2, cfg, "/")
+        first = plan_units(st, stage, [spec(u) for u in "abcdef"], cfg, "/")
         assert [u.shard_path for u in first] == [f"geometry/shard-0000{i}.h5" for i in range(3)]
         st.add_shard({"path": first[0].shard_path, "sha256": "", "bytes": 0, "objects": 2})
         st.finish_unit("geometry", first[0].shard_path)  # unit 0 finished, then the kill
-        again = plan_units(st, stage, [spec(u) for u in "cdefgh"], 2, cfg, "/")
+        again = plan_units(st, stage, [spec(u) for u in "cdefgh"], cfg, "/")
     paths = [u.shard_path for u in again]
     assert len(set(paths)) == len(paths)
     assert first[0].shard_path not in paths

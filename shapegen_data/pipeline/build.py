@@ -134,7 +134,7 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
     if not pending:
         report.seconds = time.perf_counter() - t0
         return report
-    units = plan_units(state, stage, pending, cfg.shard_size, cfg, root)
+    units = plan_units(state, stage, pending, cfg, root)
     label = "geometry" if stage.kind == "geometry" else f"render {stage.name}"
     bar = _progress(len(pending), label)
 

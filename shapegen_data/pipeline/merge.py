@@ -20,10 +20,12 @@ from .units import ObjectSpec, UnitResult, UnitSpec, load_result, result_path
 MAX_ATTEMPTS = 3
 
 
-def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec], shard_size: int,
+def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec],
                cfg: BuildConfig, root: str) -> list[UnitSpec]:
-    """Cut the pending objects into units of one shard each, reusing the plan a killed run
-    left (so a resumed build has the same shards as an uninterrupted one)."""
+    """Cut the pending objects into units of ``cfg.shard_size`` objects, one shard each,
+    reusing the plan a killed run left (so a resumed build has the same shards as an
+    uninterrupted one)."""
+    shard_size = cfg.shard_size
     by_uid = {o.uid: o for o in pending}
     plan = state.plan(stage.plan_name)
     units: list[tuple[str, list[str]]] = []
