@@ -115,3 +115,23 @@ def test_matches_the_original_eval_mesh_definitions(clouds):
     for t in M.DEFAULT_THRESHOLDS:  # float32 distances may move a point across a threshold
         k = M.threshold_key(t)
         assert ours[k] == pytest.approx(float(orig[k]), abs=5e-4), k
+
+
+def test_order_free_matching_gives_the_same_scores_as_the_callers_order(clouds):
+    p, pn, g, gn = clouds
+    a = M.match_point_clouds(p, g, pn, gn)
+    b = M.match_point_clouds(p, g, pn, gn, caller_order=False)
+    # the same multisets of distances and normal terms, in another order
+    for x, y in ((a.pred_to_gt, b.pred_to_gt), (a.gt_to_pred, b.gt_to_pred),
+                 (a.pred_normal_dot, b.pred_normal_dot), (a.gt_normal_dot, b.gt_normal_dot)):
+        np.testing.assert_array_equal(np.sort(x), np.sort(y))
+    assert not np.array_equal(a.pred_to_gt, b.pred_to_gt)  # really another order
+    sa, sb = M.scores_from_matching(a), M.scores_from_matching(b)
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        assert sb[k] == pytest.approx(sa[k], rel=1e-12, abs=1e-15), k
+    # caller order: the index of each point's neighbour really is its nearest point
+    d_ref, _ = cKDTree(np.asarray(g, np.float64)).query(np.asarray(p, np.float64), k=1)
+    np.testing.assert_array_equal(a.pred_to_gt, d_ref)
+    np.testing.assert_allclose(np.linalg.norm(p.astype(np.float64) - g[a.pred_nearest], axis=1),
+                               d_ref, rtol=1e-6)

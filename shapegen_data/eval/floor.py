@@ -62,7 +62,7 @@ def floor_of_mesh(vertices: np.ndarray, faces: np.ndarray, n: int, rng_a: np.ran
     """
     a, an = sample_surface(vertices, faces, n, rng_a)
     b, bn = sample_surface(vertices, faces, n, rng_b)
-    m = match_point_clouds(a, b, an, bn, workers)
+    m = match_point_clouds(a, b, an, bn, workers, caller_order=False)
     fs, _, _ = fscore_curve(m.pred_to_gt, m.gt_to_pred, thresholds)
     cd = float(m.pred_to_gt.mean() + m.gt_to_pred.mean())
     nc = 0.5 * float(m.pred_normal_dot.mean() + m.gt_normal_dot.mean())

@@ -16,9 +16,13 @@ Speed: one KD-tree per cloud (the tree of the GT cloud answers pred -> gt, the t
 prediction gt -> pred) and one query per direction, with every core (pykdtree when installed,
 else scipy's cKDTree); the queries are made in Morton (Z-curve) order, so neighbouring queries
 walk the same branches of the tree (about 2x faster on 300K surface samples, which arrive in
-random order) and the answers are put back in the caller's order: each query's answer depends
-on that query alone, so the values are exactly those of unordered float64 queries. All
-thresholds are counted on the same distances (nothing is computed twice).
+random order), and each tree is built on its cloud in that order (3x faster than on random
+order). Each query's answer depends on that query alone, so the values are exactly those of
+unordered float64 queries. Scores, which are means and counts, are taken in that order; only
+:func:`match_point_clouds` and :func:`nearest` put the answers back in the caller's order.
+The larger cloud is ordered and its tree built on a second thread while the smaller one and
+both clouds' normals are prepared. All thresholds are counted on the same distances (nothing
+is computed twice).
 """
 
 from __future__ import annotations
@@ -90,9 +94,12 @@ def _check_convention(convention: str) -> None:
 
 def _unit(normals: np.ndarray) -> np.ndarray:
     """Unit float64 normals; zero normals stay zero (they count as |n . n| = 0, never NaN)."""
-    n = np.asarray(normals, dtype=np.float64)
-    length = np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
-    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+    n = np.array(normals, dtype=np.float64)  # a copy: scaled in place
+    length = np.sqrt(np.einsum("ij,ij->i", n, n))
+    inv = np.zeros_like(length)
+    np.divide(1.0, length, out=inv, where=length > 0)
+    n *= inv[:, None]  # a broadcast product: 5x faster than a broadcast divide with where=
+    return n
 
 
 MORTON_BITS = 10  # cells per axis 2**10: far finer than any tree leaf at 100K+ points
@@ -123,7 +130,7 @@ def morton_order(points: np.ndarray) -> np.ndarray:
     code = np.zeros(len(p), dtype=np.uint32)
     for k in range(3):
         cell = ((cols[k] - lo[k]) * scale).astype(np.intp)
-        code |= _SPREAD[cell] << np.uint32(k)
+        code |= np.take(_SPREAD, cell) << np.uint32(k)  # take: 3x faster than a[idx]
     return np.argsort(code)
 
 
@@ -131,36 +138,53 @@ class _Cloud:
     """A cloud in Morton order with its KD-tree (and unit normals, in the same order): built
     once, used for both directions."""
 
-    def __init__(self, points: np.ndarray, workers: int, normals: np.ndarray | None = None):
+    def __init__(self, points: np.ndarray, workers: int, unit_normals: np.ndarray | None = None):
         pts = np.asarray(points).reshape(-1, 3)
         self.order = morton_order(pts)  # on the caller's dtype: it only orders
-        self.sorted = np.ascontiguousarray(pts[self.order], dtype=np.float64)
-        self.normals = (None if normals is None
-                        else _unit(np.asarray(normals).reshape(-1, 3)[self.order]))
-        if workers == -1 and _FastKDTree is not None:
-            self.tree = _FastKDTree(self.sorted)
-            self._query = lambda q: self.tree.query(q, k=1)
+        self.sorted = np.take(pts, self.order, axis=0).astype(np.float64, copy=False)
+        self.normals: np.ndarray | None = None
+        self.set_normals(unit_normals)
+        self.squared = workers == -1 and _FastKDTree is not None
+        if self.squared:  # squared distances: the root taken once, in numpy, below
+            tree = _FastKDTree(self.sorted)
+            self._query = lambda q: tree.query(q, k=1, sqr_dists=True)
         else:
-            self.tree = cKDTree(self.sorted)
-            self._query = lambda q: self.tree.query(q, k=1, workers=workers)
+            tree = cKDTree(self.sorted)
+            self._query = lambda q: tree.query(q, k=1, workers=workers)
+
+    def set_normals(self, unit_normals: np.ndarray | None) -> None:
+        """Take (N, 3) float64 unit normals in the caller's order (see _unit), or None."""
+        if unit_normals is not None:
+            self.normals = np.take(unit_normals, self.order, axis=0)
+
+    def nearest_sorted(self, queries: "_Cloud"
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """For each point of ``queries``, in ``queries``' sorted order: the float64 distance to
+        and index (into this cloud's sorted order) of its nearest point here, and |n . n_nn|
+        (float64) when both have normals, else None."""
+        d, i = self._query(queries.sorted)
+        i = np.asarray(i, dtype=np.intp)
+        d = np.sqrt(d) if self.squared else np.asarray(d, dtype=np.float64)
+        dot = None
+        if self.normals is not None and queries.normals is not None:
+            # in the sorted order: the gathered normals lie close together in memory
+            dot = np.abs(np.einsum("ij,ij->i", queries.normals,
+                                   np.take(self.normals, i, axis=0)))
+        return d, i, dot
 
     def nearest_of(self, queries: "_Cloud") -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """For each point of ``queries``, in its caller's order: distance (float64) to and
-        index (int64, this cloud's caller's order) of its nearest point in this cloud, and
-        |n . n_nn| (float64) when both have normals, else None."""
-        d_sorted, i_sorted = self._query(queries.sorted)
-        i_sorted = np.asarray(i_sorted, dtype=np.int64)
+        """:meth:`nearest_sorted` put back in the caller's order: distance (float64), index
+        (int64, into this cloud's caller's order) and |n . n_nn| (float64) or None."""
+        d_sorted, i_sorted, dot_sorted = self.nearest_sorted(queries)
         n = len(d_sorted)
         d = np.empty(n, dtype=np.float64)
         i = np.empty(n, dtype=np.int64)
         d[queries.order] = d_sorted
-        i[queries.order] = self.order[i_sorted]
+        i[queries.order] = np.take(self.order, i_sorted)
         dot = None
-        if self.normals is not None and queries.normals is not None:
-            # in the sorted order: the gathered normals lie close together in memory
+        if dot_sorted is not None:
             dot = np.empty(n, dtype=np.float64)
-            dot[queries.order] = np.abs(np.einsum("ij,ij->i", queries.normals,
-                                                  self.normals[i_sorted]))
+            dot[queries.order] = dot_sorted
         return d, i, dot
 
 
@@ -178,16 +202,24 @@ if hasattr(os, "register_at_fork"):
 
 def _clouds(a: np.ndarray, b: np.ndarray, workers: int, a_normals=None, b_normals=None
             ) -> tuple[_Cloud, _Cloud]:
-    """Both clouds ordered, their normals made unit and their trees built side by side (numpy
-    and the tree builds release the GIL)."""
+    """Both clouds ordered, their normals made unit and their trees built side by side: the
+    larger cloud's order and tree on a second thread, the smaller's and both clouds' normals
+    here (numpy, the sort and the tree builds release the GIL)."""
     global _BUILD_POOL
+    units = lambda n: None if n is None else _unit(np.asarray(n).reshape(-1, 3))  # noqa: E731
     if workers == 1:
-        return _Cloud(a, workers, a_normals), _Cloud(b, workers, b_normals)
+        return _Cloud(a, workers, units(a_normals)), _Cloud(b, workers, units(b_normals))
     if _BUILD_POOL is None:
         _BUILD_POOL = ThreadPoolExecutor(1, thread_name_prefix="shapegen-kdtree")
-    fut = _BUILD_POOL.submit(_Cloud, a, workers, a_normals)
-    cb = _Cloud(b, workers, b_normals)
-    return fut.result(), cb
+    a_first = len(np.asarray(a).reshape(-1, 3)) >= len(np.asarray(b).reshape(-1, 3))
+    big, small, big_n, small_n = (a, b, a_normals, b_normals) if a_first else (
+        b, a, b_normals, a_normals)
+    fut = _BUILD_POOL.submit(_Cloud, big, workers)
+    c_small = _Cloud(small, workers, units(small_n))
+    big_unit = units(big_n)
+    c_big = fut.result()
+    c_big.set_normals(big_unit)
+    return (c_big, c_small) if a_first else (c_small, c_big)
 
 
 def nearest(source: np.ndarray, target: np.ndarray, workers: int = -1
@@ -211,7 +243,9 @@ class Matching:
     (the original's 'accuracy' terms); pred_nearest (N,) int64: that GT point's index.
     gt_to_pred (M,) float64, gt_nearest (M,) int64: the same from GT to prediction
     ('completeness'). pred_normal_dot (N,), gt_normal_dot (M,) float64: |n . n_nn| in [0, 1],
-    or None when normals were not given.
+    or None when normals were not given. With ``caller_order=False`` (see
+    :func:`match_point_clouds`) each cloud's arrays are in an order of its own and the indices
+    point into the other cloud's: fit only for order-free statistics (means, counts).
     """
 
     pred_to_gt: np.ndarray
@@ -225,20 +259,27 @@ class Matching:
 def match_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
                        pred_normals: np.ndarray | None = None,
                        gt_normals: np.ndarray | None = None,
-                       workers: int = -1) -> Matching:
+                       workers: int = -1, caller_order: bool = True) -> Matching:
     """Both directions' nearest neighbours, one tree and one query each.
 
     pred_points (N, 3), gt_points (M, 3) float; pred_normals (N, 3), gt_normals (M, 3) float
     or None (any length: they are normalized here; a zero normal scores 0). N, M >= 1.
+
+    Exact float64 throughout. ``caller_order=False`` skips putting the answers back in the
+    callers' orders (see :class:`Matching`); the scores are the same.
     """
-    p = np.asarray(pred_points).reshape(-1, 3)  # float64 once ordered (_Cloud)
+    p = np.asarray(pred_points).reshape(-1, 3)  # ordered and typed in _Cloud
     g = np.asarray(gt_points).reshape(-1, 3)
     if len(p) == 0 or len(g) == 0:
         raise ValueError("match_point_clouds needs at least one point on each side")
     with_normals = pred_normals is not None and gt_normals is not None
     cp, cg = _clouds(p, g, workers, *((pred_normals, gt_normals) if with_normals else ()))
-    d_pg, i_pg, dot_p = cg.nearest_of(cp)  # one tree per cloud, for both directions
-    d_gp, i_gp, dot_g = cp.nearest_of(cg)
+    if caller_order:
+        d_pg, i_pg, dot_p = cg.nearest_of(cp)  # one tree per cloud, for both directions
+        d_gp, i_gp, dot_g = cp.nearest_of(cg)
+    else:
+        d_pg, i_pg, dot_p = cg.nearest_sorted(cp)
+        d_gp, i_gp, dot_g = cp.nearest_sorted(cg)
     return Matching(d_pg, i_pg, d_gp, i_gp, dot_p, dot_g)
 
 
@@ -363,7 +404,7 @@ def score_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
     if len(p) == 0 or not np.isfinite(p).all():
         warn_empty("prediction point cloud is empty or not finite")
         return empty_scores(thresholds, convention)
-    m = match_point_clouds(p, g, pred_normals, gt_normals, workers)
+    m = match_point_clouds(p, g, pred_normals, gt_normals, workers, caller_order=False)
     return scores_from_matching(m, thresholds, convention)
 
 

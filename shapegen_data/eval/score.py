@@ -98,7 +98,8 @@ def score_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray,
                            rng_for(seed, uid, "metrics", "pred_surface"))
     g, gn = sample_surface(gt_vertices, gt_faces, gt_points,
                            rng_for(seed, uid, "metrics", "gt_surface"))
-    out = scores_from_matching(match_point_clouds(p, g, pn, gn, workers), thresholds,
+    out = scores_from_matching(match_point_clouds(p, g, pn, gn, workers, caller_order=False),
+                               thresholds,
                                convention)
     if compute_iou:
         uni = sample_uniform_cube(iou_points, rng_for(seed, uid, "metrics", "iou_uniform"),
@@ -159,7 +160,8 @@ def score_against_object(pred_vertices: np.ndarray, pred_faces: np.ndarray,
 
     p, pn = sample_surface(pred_vertices, pred_faces, pred_points,
                            rng_for(seed, uid, "metrics", "pred_surface"))
-    out = scores_from_matching(match_point_clouds(p, g, pn, gn, workers), thresholds,
+    out = scores_from_matching(match_point_clouds(p, g, pn, gn, workers, caller_order=False),
+                               thresholds,
                                convention)
     if compute_iou:
         gt_v = _transform(m, geometry["mesh_vertices"])
