@@ -18,7 +18,8 @@ cd "$(dirname "$0")/.."
 t0=$(date +%s)
 log=$(mktemp)
 if ! make install >"$log" 2>&1; then
-  echo "gpu.sh: make install failed:"; tail -20 "$log"; exit 1
+  echo "gpu.sh: make install failed (it needs the package index, or a .venv made beforehand"
+  echo "        from requirements.lock on a machine like this one):"; tail -20 "$log"; exit 1
 fi
 echo "gpu.sh: installed in $(( $(date +%s) - t0 )) s"
 PY=.venv/bin/python
@@ -28,7 +29,8 @@ if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L 2>/dev/null | grep -q 
     ver=$($PY -c 'import torch; print(torch.__version__.split("+")[0])')
     idx=${TORCH_CUDA_INDEX:-https://download.pytorch.org/whl/cu124}
     echo "gpu.sh: torch $ver in .venv has no CUDA; installing its CUDA build from $idx"
-    $PY -m pip install -q "torch==$ver" --index-url "$idx" >"$log" 2>&1 \
+    # a machine that reaches no index fails here in seconds, not after pip's default retries
+    $PY -m pip install -q --retries 1 --timeout 15 "torch==$ver" --index-url "$idx" >"$log" 2>&1 \
       || { echo "gpu.sh: could not install a CUDA torch (trainer rows on the CPU):"; tail -3 "$log"; }
   fi
 else

@@ -291,6 +291,17 @@ def main() -> None:
                   f"image {row['psnr_image']:.2f} dB")
         if "psnr_object_change_db" in s:
             print(f"  PSNR change on object pixels: {s['psnr_object_change_db']:+.2f} dB")
+    parts = []
+    for rep in report["scenes"]:
+        s = rep["summary"]
+        text = f"{rep['scene']} ({rep['denoiser']}) ours {s['ours_s_per_object']:.2f} s/object"
+        if "speedup" in s:
+            text += (f" vs original process model {s['baseline_s_per_object']:.2f} s/object "
+                     f"= {s['speedup']:.2f}x ({s['speedup_cpu']:.2f}x cpu)")
+        if "psnr_object_change_db" in s:
+            text += f", PSNR {s['psnr_object_change_db']:+.2f} dB"
+        parts.append(text)
+    print("BENCH render: " + " | ".join(parts))
 
 
 if __name__ == "__main__":

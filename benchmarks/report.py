@@ -174,6 +174,9 @@ def main(argv=None) -> int:
           f"CPU {cpu:.1f} s ({cpu / a.objects * 1000:.1f} ms per object; "
           f"{cpu / 60 / max(os.cpu_count() or 1, 1):.1f} min on {os.cpu_count()} idle cores), "
           f"load average {load:.1f}; report {size / 1e9:.2f} GB, exit {code}")
+    print(f"BENCH report: {a.objects + a.failed} objects in {dt:.1f} s wall, "
+          f"{cpu / a.objects * 1000:.1f} CPU ms per object | no baseline (the original wrote "
+          f"no report)")
     if not a.keep:
         shutil.rmtree(a.dir, ignore_errors=True)
     return code

@@ -136,6 +136,7 @@ def main() -> None:
     a = ap.parse_args()
     if not a.datasets and not a.sheet:  # `make bench` runs every script bare
         print("scene.py: give built datasets to check (see --help); nothing to time here")
+        print("BENCH scene: a check of built datasets, not a timing (no figure, no baseline)")
         return
     for out in a.datasets:
         check(out, a.scenes.split(","))

@@ -201,6 +201,9 @@ class CyclesConfig:
                                                            "RGB_ALBEDO_NORMAL"),
                              doc="OIDN guide passes")
     adaptive_threshold: float = _f(0.0, lo=0.0, hi=1.0, doc="0 turns adaptive sampling off")
+    adaptive_min_samples: int = _f(0, lo=0, hi=100_000,
+                                   doc="samples every pixel takes before adaptive sampling may "
+                                       "stop it; 0: Cycles' own choice")
     pixel_filter_width: float = _f(1.5, lo=0.01, hi=10.0)
     light_tree: bool = _f(False, doc="Cycles' light tree: with the one or two lamps of a scene "
                                      "it only costs time (about 10 %)")

@@ -102,6 +102,7 @@ def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: fl
     c.use_adaptive_sampling = cycles.adaptive_threshold > 0
     if cycles.adaptive_threshold > 0:
         c.adaptive_threshold = cycles.adaptive_threshold
+        c.adaptive_min_samples = cycles.adaptive_min_samples
     c.max_bounces = cycles.max_bounces
     c.diffuse_bounces = cycles.diffuse_bounces
     c.glossy_bounces = cycles.glossy_bounces
