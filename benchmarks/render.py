@@ -10,16 +10,18 @@ For each preset, interleaved per object (a shared machine's load hits all alike)
 - ours: one persistent worker (started and warmed on another object first, as in a build,
   where it renders object after object), one render per view, each view traced, denoised
   and written only inside the object's projected bounding box (``cycles.crop_to_object``),
-  no light tree (``cycles.light_tree``: with one or two lamps it only costs time);
+  no light tree (``cycles.light_tree``: with one or two lamps it only costs time), adaptive
+  sampling as the presets set it (threshold 0.01, at least 4 of the 25 samples);
 - baseline, the original's process model: a fresh Python + bpy process per object, the whole
-  frame, and every view rendered twice (image passes, then normals through an emission
-  material); the same samples, bounces, resolution and denoiser quality and prefilter as ours,
+  frame, no adaptive sampling (2.79 had none), and every view rendered twice (image passes,
+  then normals through an emission material); the same samples, bounces, resolution and denoiser quality and prefilter as ours,
   once at each preset's own denoiser settings and once at Blender's default (HIGH quality,
   ACCURATE prefilter).
 Both as wall seconds and as CPU seconds (all threads; steadier on a loaded machine), and the
 share of our wall time outside Cycles' ``render.render`` calls. Then the quality check: PSNR
 of the RGB on the object's pixels against a reference of 256 samples (denoiser HIGH), for
-today's images (the same scene without the crop) and ours; ours must stay within 1 dB.
+today's images (the same scene over the whole frame, without adaptive sampling) and ours;
+ours must stay within 1 dB.
 """
 
 from __future__ import annotations
@@ -127,10 +129,14 @@ def baseline_child(plan_file: str, out_file: str) -> None:
                                           "child_s": time.perf_counter() - t0}))
 
 
+#: The original's sampling (Blender 2.79 had no adaptive sampling) over the whole frame: the
+#: baseline's, and the "today" images' that ours must stay within 1 dB of.
+ORIGINAL_SAMPLING = {"cycles.crop_to_object": False, "cycles.adaptive_threshold": 0.0}
+
+
 def run_baseline(job, scene, cam, poses, sizes) -> dict:
     """The original's process model for one object; wall and CPU seconds (the child's)."""
-    plan = plan_object(job, replace(scene, **{"cycles.crop_to_object": False}), cam, poses,
-                       sizes)
+    plan = plan_object(job, replace(scene, **ORIGINAL_SAMPLING), cam, poses, sizes)
     with tempfile.TemporaryDirectory() as tmp:
         pf, of = Path(tmp) / "plan.pkl", Path(tmp) / "out.json"
         pf.write_bytes(pickle.dumps(plan))
@@ -169,8 +175,8 @@ def quality(job, scene, cam, views: int, ref_samples: int, photos) -> list[dict]
     settings = [("reference", {"cycles.samples": ref_samples, "cycles.denoiser_quality": "HIGH",
                                "cycles.denoise_prefilter": "ACCURATE",
                                "cycles.crop_to_object": False}),
-                ("today (whole frame)", {"cycles.crop_to_object": False}),
-                ("ours (cropped)", {"cycles.crop_to_object": True})]
+                ("today (whole frame)", ORIGINAL_SAMPLING),
+                ("ours (preset)", {})]
     ref, rows = None, []
     for name, ch in settings:
         with RenderWorker(replace(scene, **ch), cam, poses, device="cpu",
