@@ -153,3 +153,33 @@ def test_bounded_signed_equals_unbounded_within_the_bound(watertight_mug):
     assert np.isposinf(bounded[np.abs(full) > 0.0501]).all()
     inside = md.inside(pts)
     np.testing.assert_array_equal(inside[np.abs(full) > 1e-6], (full < 0)[np.abs(full) > 1e-6])
+
+
+def test_fast_bvh_build_and_kept_sampler_give_the_same_answers(watertight_mug):
+    """The "fast" BVH (few queries) answers approx_unsigned as the default one does; a
+    MeshDistance's kept
+    surface sampler draws exactly what sample_surface draws."""
+    from shapegen_data.geometry.surface import SurfaceSampler, sample_surface
+    v, f = watertight_mug
+    rng = np.random.default_rng(1)
+    pts = np.concatenate([rng.uniform(-0.6, 0.6, (4000, 3)),
+                          v[rng.integers(0, len(v), 4000)] + rng.normal(scale=0.01,
+                                                                        size=(4000, 3))])
+    sah, fast = D.MeshDistance(v, f), D.MeshDistance(v, f, build="fast")
+    np.testing.assert_array_equal(fast.approx_unsigned(pts), sah.approx_unsigned(pts))
+    # exact distances: the same but where two faces tie in float32 and the BVHs pick
+    # different ones (their float64 distances then differ by ~1e-9); the stage asks "fast"
+    # BVHs for approx_unsigned only
+    np.testing.assert_allclose(fast.signed(pts), sah.signed(pts), rtol=0, atol=1e-7)
+    with pytest.raises(ValueError, match="unknown BVH build"):
+        D.MeshDistance(v, f, build="octree")
+    a = sample_surface(v, f, 5000, np.random.default_rng(7))
+    kept = sah.sample_surface(1, np.random.default_rng(0))  # the sampler is made here
+    assert kept[0].shape == (1, 3)
+    b = sah.sample_surface(5000, np.random.default_rng(7))
+    c = SurfaceSampler(v, f).sample(5000, np.random.default_rng(7))
+    for x, y, z in zip(a, b, c):
+        np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(x, z)
+    # and the draws are on the surface: their distance to the mesh is ~0
+    assert sah.unsigned(b[0]).max() < 1e-6

@@ -26,7 +26,6 @@ from .distance import MeshDistance
 from .normalize import file_sha256, load_normalized
 from .sampling import SDFNET_POINTS, sample_iou_points, sample_sdf
 from .simplify import simplify_to_budget
-from .surface import sample_surface
 from .validate import InvalidMesh, validate_closed_manifold
 from .watertight import (WatertightError, alpha_wrap, effective_offset, grid_spacing,
                          merge_by_position, offset_surface)
@@ -90,9 +89,12 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
                    "watertight_offset": offset, "grid_resolution": int(cfg.grid_resolution),
                    "grid_spacing": grid_spacing(cfg.grid_resolution)}
     stats: dict = {}
+    src_distance = None
     try:
         if cfg.watertight == "udf":
-            wv, wf = offset_surface(src_v, src_f, offset, cfg.grid_resolution, stats=stats)
+            src_distance = MeshDistance(src_v, src_f)  # asked again for the fidelity below
+            wv, wf = offset_surface(src_v, src_f, offset, cfg.grid_resolution, stats=stats,
+                                    distance=src_distance)
         elif cfg.watertight == "alpha_wrap":
             wv, wf = alpha_wrap(src_v, src_f, offset, cfg.grid_resolution)
         else:
@@ -113,6 +115,7 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     wv, wf, info = simplify_to_budget(wv, wf, cfg.face_budget, tolerance=h,
                                       rng=rng_for(seed, uid, STAGE, "simplify"))
     rep = info.pop("report", None)
+    sdf = info.pop("distance", None)  # the simplified mesh's BVH, on exactly what is stored
     attrs.update(info)
     lap("simplify")
     if rep is None:
@@ -129,10 +132,13 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
 
     v64 = mesh_vertices.astype(np.float64)
     f64 = mesh_faces.astype(np.int64)
-    sdf = MeshDistance(v64, f64)
+    if sdf is None:
+        sdf = MeshDistance(v64, f64)
+    # (sdf.vertices, sdf.faces) are v64, f64: the samplers below draw from sdf's own sampler
     n_sdf = cfg.sdf_points if cfg.sdf_layout == "paper" else SDFNET_POINTS
     try:
-        sdf_points, sdf_values, sinfo = sample_sdf(cfg.sdf_layout, sdf, v64, f64, n_sdf,
+        sdf_points, sdf_values, sinfo = sample_sdf(cfg.sdf_layout, sdf, sdf.vertices,
+                                                   sdf.faces, n_sdf,
                                                    rng_for(seed, uid, STAGE, "sdf"))
     except RuntimeError as e:
         raise MeshError(f"{path}: SDF sampling failed ({e})") from e
@@ -140,17 +146,19 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     attrs.update(sinfo)
     lap("sdf")
 
-    sp, sn = sample_surface(v64, f64, cfg.surface_points, rng_for(seed, uid, STAGE, "surface"))
+    sp, sn = sdf.sample_surface(cfg.surface_points, rng_for(seed, uid, STAGE, "surface"))
     lap("surface")
 
-    iou_points, iou_occupancy = sample_iou_points(cfg.sdf_layout, sdf, v64, f64,
+    iou_points, iou_occupancy = sample_iou_points(cfg.sdf_layout, sdf, sdf.vertices, sdf.faces,
                                                   cfg.iou_points,
                                                   rng_for(seed, uid, STAGE, "iou"))
     lap("iou")
 
     # Fidelity: how far the watertight surface strays from the source soup.
-    fp, _ = sample_surface(v64, f64, FIDELITY_SAMPLES, rng_for(seed, uid, STAGE, "fidelity"))
-    fd = MeshDistance(src_v, src_f).approx_unsigned(fp)  # float32 BVH: ample at 0.01
+    fp, _ = sdf.sample_surface(FIDELITY_SAMPLES, rng_for(seed, uid, STAGE, "fidelity"))
+    if src_distance is None:
+        src_distance = MeshDistance(src_v, src_f, build="fast")  # 10K queries only
+    fd = src_distance.approx_unsigned(fp)  # float32 BVH: ample at 0.01
     attrs.update(fidelity_within_0_01=float(np.mean(fd <= FIDELITY_DISTANCE)),
                  fidelity_mean=float(fd.mean()), fidelity_p99=float(np.percentile(fd, 99)))
     lap("fidelity")

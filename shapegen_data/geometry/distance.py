@@ -10,7 +10,8 @@ no winding-number or ray query. Negative inside (CONTRACT.md).
 Threads: every query is cut into fixed chunks of CHUNK points (the cut never depends on the
 thread count) run on a thread pool of ``threads`` workers (default: SHAPEGEN_GEOMETRY_THREADS,
 else every core). Each point's answer depends on that point alone, so the outputs are
-bit-identical whatever the thread count (tests/test_geometry_threads.py). fcpw's queries hold
+bit-identical whatever the thread count (tests/test_geometry_threads.py). fcpw's batched
+queries run on fcpw's own threads (about 2 CPU seconds per wall second on 2 cores) but hold
 the GIL, so the chunks' float64 closest-point and sign work (numpy, which releases it) is what
 runs beside them; libigl's calls are threaded inside libigl.
 """
@@ -24,10 +25,15 @@ from concurrent.futures import ThreadPoolExecutor
 import igl
 import numpy as np
 
+from .surface import SurfaceSampler
+
 try:  # optional accelerator; the fallback gives the same values, more slowly
     import fcpw as _fcpw
 except ImportError:  # pragma: no cover - exercised only where fcpw is not installed
     _fcpw = None
+
+#: fcpw aggregate of each MeshDistance ``build``.
+BUILDS = {"sah": "bvh_surface_area", "fast": "bvh_longest_axis_center"}
 
 #: Points per chunk of a threaded query (fixed, so results never depend on the thread count).
 CHUNK = 16_384
@@ -144,23 +150,36 @@ class MeshDistance:
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, backend: str = "auto",
-                 threads: int | None = None):
+                 threads: int | None = None, build: str = "sah"):
+        """build (fcpw): "sah", a surface-area-heuristic BVH, for many queries; "fast", split
+        at the longest axis's centre, half the build time for queries a few percent slower:
+        for a mesh asked a few thousand times. The answers are the same."""
         self.threads = default_threads() if threads is None else max(1, int(threads))
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
         if backend == "auto":
             backend = "fcpw" if _fcpw is not None else "igl"
+        if build not in BUILDS:
+            raise ValueError(f"unknown BVH build {build!r} (one of {sorted(BUILDS)})")
         self.backend = backend
         self._pseudo = None
+        self._sampler: SurfaceSampler | None = None
         if backend == "fcpw":
             scene = _fcpw.scene_3D()
             scene.set_object_count(1)
             scene.set_object_vertices(np.asfortranarray(self.vertices, dtype=np.float32), 0)
             scene.set_object_triangles(np.asfortranarray(self.faces, dtype=np.int32), 0)
-            scene.build(_fcpw.aggregate_type.bvh_surface_area, True)
+            scene.build(getattr(_fcpw.aggregate_type, BUILDS[build]), True)
             self._scene = scene
         elif backend != "igl":
             raise ValueError(f"unknown distance backend {backend!r}")
+
+    def sample_surface(self, n: int, rng: np.random.Generator
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`.surface.sample_surface` of this mesh (its sampler kept for the next draw)."""
+        if self._sampler is None:
+            self._sampler = SurfaceSampler(self.vertices, self.faces)
+        return self._sampler.sample(n, rng)
 
     # -- nearest triangle ----------------------------------------------------------------
     def _query(self, points: np.ndarray, max_distance, what: str) -> np.ndarray:

@@ -44,6 +44,15 @@ def split_counts(n: int, fractions) -> list[int]:
     return [int(c) for c in counts]
 
 
+def _draw_surface(sdf: MeshDistance, vertices: np.ndarray, faces: np.ndarray, k: int,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """sample_surface(vertices, faces, k, rng), from sdf's kept sampler when they are sdf's
+    own mesh (the same draws)."""
+    if vertices is sdf.vertices and faces is sdf.faces:
+        return sdf.sample_surface(k, rng)
+    return sample_surface(vertices, faces, k, rng)
+
+
 def _f32_signed(sdf: MeshDistance, points: np.ndarray, max_distance: float = np.inf
                 ) -> tuple[np.ndarray, np.ndarray]:
     """(points rounded to float32, their exact signed distances float64; +inf beyond
@@ -67,7 +76,7 @@ def sample_band(sdf: MeshDistance, vertices: np.ndarray, faces: np.ndarray, n: i
         if have >= n:
             break
         k = max(batch, 256)
-        base, normal = sample_surface(vertices, faces, k, rng)
+        base, normal = _draw_surface(sdf, vertices, faces, k, rng)
         r = (lo + (hi - lo) * rng.random(k)) * np.where(rng.random(k) < 0.5, -1.0, 1.0)
         # only |sdf| < hi is kept: the BVH may stop looking a little beyond hi (the margin
         # covers its float32 radius); the values kept are those of an unbounded query
@@ -193,28 +202,30 @@ def sample_iou_points(layout: str, sdf: MeshDistance, vertices: np.ndarray, face
     -> (points (n, 3) float32, occupancy (n,) bool: inside the watertight mesh)."""
     n_uni = n // 2
     # uniform points need only their sign: the winding number (sdf.inside), not a distance
-    pu, inside_u = _uniform_inside(sdf, n_uni, rng)
+    pu = _uniform_cube(n_uni, rng)
     if layout == "paper":  # sample_sdf_paper's draws, its uniform part by sign alone
         n_near, n_mid, n_u2 = split_counts(n - n_uni, PAPER_FRACTIONS)
         bands = [sample_band(sdf, vertices, faces, n_near, 0.0, NEAR_BAND, rng),
                  sample_band(sdf, vertices, faces, n_mid, NEAR_BAND, FAR_BAND, rng)]
-        pu2, inside_u2 = _uniform_inside(sdf, n_u2, rng)
+        pu2 = _uniform_cube(n_u2, rng)
+        # one winding-number call for both uniform sets: its set-up (about 0.15 s on 100K
+        # faces) costs more than the queries; each point's answer is its own
+        inside_both = sdf.inside(np.concatenate([pu, pu2]).astype(np.float64))
+        inside_u, inside_u2 = inside_both[:n_uni], inside_both[n_uni:]
         pn = np.concatenate([x[0] for x in bands] + [pu2])
         inside_n = np.concatenate([x[1].astype(np.float32) < 0 for x in bands] + [inside_u2])
         order = rng.permutation(len(pn))
         pn, inside_n = pn[order], inside_n[order]
     else:
+        inside_u = sdf.inside(pu.astype(np.float64))
         pn, vn, _ = sample_sdf(layout, sdf, vertices, faces, n - n_uni, rng)
         inside_n = vn < 0
     return np.concatenate([pu, pn]), np.concatenate([inside_u, inside_n])
 
 
-def _uniform_inside(sdf: MeshDistance, n: int, rng: np.random.Generator
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """n points uniform in the cube (as sample_uniform draws them) and whether each is
-    inside -> (points (n, 3) f32, inside (n,) bool)."""
-    p32 = np.asarray(rng.uniform(-CUBE_HALF, CUBE_HALF, size=(n, 3)), dtype=np.float32)
-    return p32, sdf.inside(p32.astype(np.float64))
+def _uniform_cube(n: int, rng: np.random.Generator) -> np.ndarray:
+    """n points uniform in the cube, as sample_uniform draws them -> (n, 3) float32."""
+    return np.asarray(rng.uniform(-CUBE_HALF, CUBE_HALF, size=(n, 3)), dtype=np.float32)
 
 
 __all__ = ["CUBE_HALF", "NEAR_BAND", "FAR_BAND", "PAPER_FRACTIONS", "SDFNET_BINS",

@@ -16,12 +16,16 @@ from .surface import sample_surface
 from .validate import InvalidMesh, validate_closed_manifold
 
 
-def two_sided_distance(v1, f1, v2, f2, n: int, rng: np.random.Generator) -> tuple[float, float]:
-    """(max, mean) over n area-uniform samples of each mesh of the distance to the other."""
+def two_sided_distance(v1, f1, v2, f2, n: int, rng: np.random.Generator, *,
+                       d1: MeshDistance | None = None, d2: MeshDistance | None = None
+                       ) -> tuple[float, float]:
+    """(max, mean) over n area-uniform samples of each mesh of the distance to the other.
+    d1, d2: the meshes' MeshDistance when already built (the values are the same)."""
     p1, _ = sample_surface(v1, f1, n, rng)
     p2, _ = sample_surface(v2, f2, n, rng)
-    d = np.concatenate([MeshDistance(v2, f2).approx_unsigned(p1),
-                        MeshDistance(v1, f1).approx_unsigned(p2)])
+    d2 = MeshDistance(v2, f2, build="fast") if d2 is None else d2
+    d1 = MeshDistance(v1, f1, build="fast") if d1 is None else d1
+    d = np.concatenate([d2.approx_unsigned(p1), d1.approx_unsigned(p2)])
     return float(d.max()), float(d.mean())
 
 
@@ -32,13 +36,15 @@ def simplify_to_budget(vertices: np.ndarray, faces: np.ndarray, budget: int, tol
     holds: a closed 2-manifold whose sampled two-sided distance to the input is at most
     ``tolerance`` (max) and ``tolerance / 10`` (mean). Otherwise the budget doubles; the input
     comes back unchanged when no smaller budget holds. info: simplified (bool), faces_before,
-    simplify_max_error, simplify_mean_error (of the accepted result), and report (the
-    manifold_report of the accepted result)."""
+    simplify_max_error, simplify_mean_error (of the accepted result), report (the
+    manifold_report of the accepted result) and distance (its MeshDistance, a "sah" BVH on
+    exactly the returned arrays, for the caller to query on)."""
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     info = {"simplified": False, "faces_before": int(len(f))}
     target = int(budget)
+    d_input = None  # the input's BVH: built once, only asked a few thousand times
     while target < len(f):
         sv, sf = fast_simplification.simplify(v.astype(np.float32), f.astype(np.int32),
                                               target_count=target)
@@ -47,12 +53,16 @@ def simplify_to_budget(vertices: np.ndarray, faces: np.ndarray, budget: int, tol
         try:
             sv, sf, report = validate_closed_manifold(sv, sf)
             sv = sv.astype(np.float64)
-            err_max, err_mean = two_sided_distance(v, f, sv, sf, samples, rng)
+            if d_input is None:
+                d_input = MeshDistance(v, f, build="fast")
+            d_result = MeshDistance(sv, sf)  # kept for the caller's SDF queries
+            err_max, err_mean = two_sided_distance(v, f, sv, sf, samples, rng, d1=d_input,
+                                                   d2=d_result)
         except InvalidMesh:
             err_max = err_mean = np.inf
         if err_max <= tolerance and err_mean <= tolerance / 10:
             info.update(simplified=True, simplify_max_error=err_max,
-                        simplify_mean_error=err_mean, report=report)
+                        simplify_mean_error=err_mean, report=report, distance=d_result)
             return sv, sf, info
         target *= 2
     return v, f, info

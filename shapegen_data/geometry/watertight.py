@@ -90,12 +90,14 @@ def _dilate_box(mask: np.ndarray, m: int) -> np.ndarray:
 
 
 def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resolution: int,
-                   *, stats: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   *, stats: dict | None = None, distance: MeshDistance | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """The outer ``offset`` level set of the unsigned distance to a soup, by marching cubes.
 
     ``offset`` is used as given (callers pass effective_offset(...)). vertices (V, 3) float, faces (F, 3) int in the normalized frame (inside the unit cube) ->
     (vertices (V', 3) float64, faces (F', 3) int64), outward-oriented (positive volume), not
-    yet validated. ``stats`` (optional dict) receives band and grid sizes. Raises
+    yet validated. ``stats`` (optional dict) receives band and grid sizes; ``distance``: the
+    soup's MeshDistance when the caller has one (else one is built here). Raises
     WatertightError when no grid node lies within the offset.
     """
 
@@ -127,7 +129,7 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
     cand = _dilate_box(seed, m)
     del seed
 
-    dist = MeshDistance(v, f)
+    dist = MeshDistance(v, f) if distance is None else distance
 
     def evaluate(mask, radius):
         # The BVH's distance (float32 with fcpw, error ~1e-5) is ample for the level set.
