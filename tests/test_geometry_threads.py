@@ -183,3 +183,27 @@ def test_fast_bvh_build_and_kept_sampler_give_the_same_answers(watertight_mug):
         np.testing.assert_array_equal(x, z)
     # and the draws are on the surface: their distance to the mesh is ~0
     assert sah.unsigned(b[0]).max() < 1e-6
+
+
+def test_queries_in_space_order_answer_as_in_the_callers_order(watertight_mug):
+    """The BVH queries run in Morton order and put the answers back: a shuffled batch gets
+    the same answers, point by point, as the unsorted chunked computation."""
+    v, f = watertight_mug
+    rng = np.random.default_rng(2)
+    n = D.SORT_MIN * 3 + 7
+    pts = np.concatenate([rng.uniform(-0.6, 0.6, (n // 2, 3)),
+                          v[rng.integers(0, len(v), n - n // 2)]
+                          + rng.normal(scale=0.01, size=(n - n // 2, 3))])
+    md = D.MeshDistance(v, f)
+    bound = np.full(n, 0.05)
+    unsorted = md._closest_sorted(pts, bound)  # the caller's order, no sort
+    for got, ref in zip(md.closest(pts, 0.05), unsorted):
+        np.testing.assert_array_equal(got, ref)
+    perm = rng.permutation(n)
+    s = md.signed(pts)
+    np.testing.assert_array_equal(md.signed(pts[perm]), s[perm])
+    np.testing.assert_array_equal(md.approx_unsigned(pts[perm], 0.05),
+                                  md.approx_unsigned(pts, 0.05)[perm])
+    np.testing.assert_array_equal(md.nearest_face(pts[perm]), md.nearest_face(pts)[perm])
+    # and a small batch (below SORT_MIN, not sorted) agrees with the big one
+    np.testing.assert_array_equal(md.signed(pts[:100]), s[:100])

@@ -36,6 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..geometry.morton import morton_order
+
 try:  # optional: faster exact queries on every core (OpenMP)
     from pykdtree.kdtree import KDTree as _FastKDTree
 except ImportError:  # pragma: no cover - scipy alone is enough
@@ -100,38 +102,6 @@ def _unit(normals: np.ndarray) -> np.ndarray:
     np.divide(1.0, length, out=inv, where=length > 0)
     n *= inv[:, None]  # a broadcast product: 5x faster than a broadcast divide with where=
     return n
-
-
-MORTON_BITS = 10  # cells per axis 2**10: far finer than any tree leaf at 100K+ points
-
-
-def _spread_bits(x: np.ndarray) -> np.ndarray:
-    """Interleave two zero bits after each of the low 10 bits of x (uint32)."""
-    x = (x | (x << np.uint32(16))) & np.uint32(0x030000FF)
-    x = (x | (x << np.uint32(8))) & np.uint32(0x0300F00F)
-    x = (x | (x << np.uint32(4))) & np.uint32(0x030C30C3)
-    x = (x | (x << np.uint32(2))) & np.uint32(0x09249249)
-    return x
-
-
-_SPREAD = _spread_bits(np.arange(1 << MORTON_BITS, dtype=np.uint32))  # one gather per axis
-
-
-def morton_order(points: np.ndarray) -> np.ndarray:
-    """(N,) int64 permutation that visits the (N, 3) points along a Z-order curve over their
-    bounding box (the order among points of one cell is unspecified)."""
-    p = np.asarray(points).reshape(-1, 3)
-    if len(p) < 2:
-        return np.arange(len(p), dtype=np.int64)
-    cols = [p[:, k] for k in range(3)]
-    lo = [float(c.min()) for c in cols]  # per column: a strided axis-0 reduce is 10x slower
-    side = max(float(c.max()) - m for c, m in zip(cols, lo))
-    scale = ((1 << MORTON_BITS) - 1) / side if side > 0 else 0.0
-    code = np.zeros(len(p), dtype=np.uint32)
-    for k in range(3):
-        cell = ((cols[k] - lo[k]) * scale).astype(np.intp)
-        code |= np.take(_SPREAD, cell) << np.uint32(k)  # take: 3x faster than a[idx]
-    return np.argsort(code)
 
 
 class _Cloud:

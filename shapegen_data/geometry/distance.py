@@ -13,7 +13,9 @@ else every core). Each point's answer depends on that point alone, so the output
 bit-identical whatever the thread count (tests/test_geometry_threads.py). fcpw's batched
 queries run on fcpw's own threads (about 2 CPU seconds per wall second on 2 cores) but hold
 the GIL, so the chunks' float64 closest-point and sign work (numpy, which releases it) is what
-runs beside them; libigl's calls are threaded inside libigl.
+runs beside them; libigl's calls are threaded inside libigl. Batches of SORT_MIN points or
+more are queried in Morton order (geometry.morton), about 1.4x faster in fcpw, and answered in
+the caller's order.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from concurrent.futures import ThreadPoolExecutor
 import igl
 import numpy as np
 
+from .morton import morton_order
 from .surface import SurfaceSampler
 
 try:  # optional accelerator; the fallback gives the same values, more slowly
@@ -76,6 +79,28 @@ def _pool(threads: int) -> ThreadPoolExecutor:
             pool = _POOLS[threads] = ThreadPoolExecutor(threads,
                                                         thread_name_prefix="shapegen-geom")
         return pool
+
+
+#: Fewer points than this are queried in the caller's order (sorting would cost more).
+SORT_MIN = 2_048
+
+
+def in_space_order(fn, points: np.ndarray, *per_point: np.ndarray):
+    """fn(points', *per_point') with the points (and each (N, ...) per-point array) in Morton
+    order, its (N, ...) outputs (an array or a tuple of arrays) put back in the caller's
+    order: BVH queries walk the tree about 1.4x faster when neighbouring queries come one
+    after another, and each answer is its own, so the values are those of fn in any order."""
+    if len(points) < SORT_MIN:
+        return fn(points, *per_point)
+    order = morton_order(points)
+    out = fn(points[order], *(x[order] for x in per_point))
+
+    def back(x):
+        y = np.empty_like(x)
+        y[order] = x
+        return y
+
+    return tuple(back(x) for x in out) if isinstance(out, tuple) else back(out)
 
 
 def map_chunks(fn, n: int, threads: int) -> list:
@@ -213,17 +238,22 @@ class MeshDistance:
         d = np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64), 0.0))
         return np.where(d <= max_distance, d, np.inf)
 
+    def _sorted_query(self, points, max_distance, what: str) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        md = np.broadcast_to(np.asarray(max_distance, dtype=np.float64), (len(p),))
+        return in_space_order(lambda q, r: self._query(q, r, what), p, md)
+
     def nearest_face(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
                      ) -> np.ndarray:
         """(N,) int64 index of a nearest face to each (N, 3) point; -1 where none lies within
         max_distance (only the fcpw backend prunes; igl answers every query)."""
-        return self._query(points, max_distance, "face")
+        return self._sorted_query(points, max_distance, "face")
 
     def approx_unsigned(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
                         ) -> np.ndarray:
         """(N,) float64 distance to the nearest triangle as the BVH computes it (float32 with
         fcpw: error up to about 1e-4 on slivers; exact with igl); inf beyond max_distance."""
-        return self._query(points, max_distance, "distance")
+        return self._sorted_query(points, max_distance, "distance")
 
     def closest(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -234,6 +264,9 @@ class MeshDistance:
         """
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         md = np.broadcast_to(np.asarray(max_distance, dtype=np.float64), (len(p),))
+        return in_space_order(self._closest_sorted, p, md)
+
+    def _closest_sorted(self, p, md):
         dist = np.full(len(p), np.inf)
         face = np.full(len(p), -1, dtype=np.int64)
         q = np.full((len(p), 3), np.nan)
@@ -246,7 +279,7 @@ class MeshDistance:
         return dist, face, q, region
 
     def _closest_chunk(self, p, max_distance):
-        face = self.nearest_face(p, max_distance)
+        face = self._query(p, max_distance, "face")
         hit = face >= 0
         dist = np.full(len(p), np.inf)
         q = np.full((len(p), 3), np.nan)
@@ -315,14 +348,18 @@ class MeshDistance:
         (see the module docstring)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         pseudo = self._pseudonormals()  # once, before the threads
-        out = np.empty(len(p))
         bound = np.full(min(len(p), CHUNK), float(max_distance))
 
-        def run(a, b):
-            out[a:b] = self._signed_chunk(p[a:b], bound[:b - a], pseudo)
+        def run_all(q):
+            out = np.empty(len(q))
 
-        map_chunks(run, len(p), self.threads)
-        return out
+            def run(a, b):
+                out[a:b] = self._signed_chunk(q[a:b], bound[:b - a], pseudo)
+
+            map_chunks(run, len(q), self.threads)
+            return out
+
+        return in_space_order(run_all, p)
 
     def _signed_chunk(self, p, max_distance, pseudo):
         dist, face, q, region = self._closest_chunk(p, max_distance)
