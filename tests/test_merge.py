@@ -80,7 +80,7 @@ def _run(out: Path, recs: list[Record], ex: FakeExecutor, retry_failed: bool = F
         for r in recs:
             state.objects.setdefault(r.uid, {"source_sha256": f"sha-{r.uid}", "renders": {}})
         return run_stage(state, make_stage_geometry(CFG), recs, CFG, str(out), ex,
-                         lambda s: None, retry_failed)
+                         retry_failed)
 
 
 def test_killed_run_resumes_into_the_same_shards(tmp_path):
@@ -163,7 +163,7 @@ def test_attempts_start_again_when_the_input_changes(tmp_path):
         st.save()
     with DatasetState(out) as st:
         rep = run_stage(st, make_stage_geometry(CFG), recs, CFG, str(out),
-                        FakeExecutor({"a": "transient"}), lambda s: None)
+                        FakeExecutor({"a": "transient"}))
     assert rep.failed == 1
     lines = [json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()]
     assert [(f["uid"], f["attempts"]) for f in lines] == [("a", 1)]

@@ -181,6 +181,33 @@ def test_report_of_a_synthetic_dataset_without_sources(tmp_path):
     assert "scene basic" in page and "not recorded" in page
 
 
+def test_a_report_written_again_removes_what_the_dataset_no_longer_has(tmp_path):
+    """A report into the folder of an earlier one: pages of objects that are gone, old
+    listings and failure pages past the count are removed; the rest and foreign files stay."""
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    ds = SyntheticDataset(3, views=2, resolution=16).write(tmp_path / "ds")
+    site = tmp_path / "site"
+    args = ["report", str(ds), "--out", str(site), "--workers", "1"]
+    assert CliRunner().invoke(main, args).exit_code == 0
+    before = sorted(p.relative_to(site).as_posix() for p in site.rglob("*"))
+    stale = [site / "objects" / "gone.html", site / "shards" / "old-shard-1.html",
+             site / "failures-7.html"]
+    for p in stale:
+        p.write_text("stale")
+    (site / "objects" / "gone").mkdir()
+    (site / "objects" / "gone" / "thumb.jpg").write_text("stale")
+    (site / "notes.txt").write_text("mine")
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    for p in stale + [site / "objects" / "gone"]:
+        assert not p.exists(), p
+    assert (site / "notes.txt").read_text() == "mine"
+    after = sorted(p.relative_to(site).as_posix() for p in site.rglob("*")
+                   if p.name != "notes.txt")
+    assert after == before  # everything the report writes is still there
+    assert (site / "objects" / "box000.html").is_file() and (site / "failures-1.html").is_file()
+
+
 def test_per_view_light_records_are_found_whatever_their_form():
     """The plan's `lights` attribute, another light attribute and a per-view array are shown;
     image arrays and whole-object arrays are not."""

@@ -104,8 +104,7 @@ def _progress(total: int, desc: str) -> tqdm:
 
 # --------------------------------------------------------------------------- running
 def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: BuildConfig,
-              root: str, executor, echo: Callable[[str], None],
-              retry_failed: bool = False) -> StageReport:
+              root: str, executor, retry_failed: bool = False) -> StageReport:
     report = StageReport(stage.name if stage.kind == "render" else "geometry",
                          reasons=Counter())
     t0 = time.perf_counter()
@@ -305,8 +304,7 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
         with make_executor(executor, cfg, ray_address=ray_address,
                            **(executor_options or {})) as ex:
             for st in stage_list:
-                reports.append(run_stage(state, st, chosen, cfg, root_s, ex, echo,
-                                         retry_failed))
+                reports.append(run_stage(state, st, chosen, cfg, root_s, ex, retry_failed))
         return _summarize(reports, state, time.perf_counter() - t0, echo)
 
 
@@ -368,7 +366,7 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
         state.save()
         with make_executor(executor, cfg, ray_address=ray_address,
                            **(executor_options or {})) as ex:
-            rep = run_stage(state, st, recs, cfg, str(root), ex, echo, retry_failed)
+            rep = run_stage(state, st, recs, cfg, str(root), ex, retry_failed)
         rep.failed += problems
         if problems:
             rep.reasons["source missing or changed"] += problems

@@ -355,11 +355,14 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
                            "listing": listing_of.get(uid), "no_page": True}
     fails = _failures(out, ds.index)
     _write_listings(dest, listings, by_uid)
-    _write_failures(dest, fails, by_uid, opts)
+    n_failure_pages = _write_failures(dest, fails, by_uid, opts)
     _write_overview(dest, out, ds, by_uid, listings, fails, time.perf_counter() - t0)
     for uid in by_uid:
         if by_uid[uid].get("no_page"):
             _write_stub(dest, by_uid[uid], ds.index.get("failures", {}).get(uid, {}))
+    _prune(dest, {r["file"] for r in by_uid.values()},
+           {_listing_name(s, k + 1) for s, pages_ in listings.items()
+            for k in range(len(pages_))}, n_failure_pages)
     broken = [r for r in by_uid.values() if r.get("report_errors")]
     for r in broken[:10]:
         echo(f"report: {r['uid']}: {'; '.join(r['report_errors'])}")
@@ -367,6 +370,25 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
          f"{sum(len(p) for p in listings.values())} listing pages in "
          f"{time.perf_counter() - t0:.1f} s -> {dest / 'index.html'}")
     return 1 if broken else 0
+
+
+def _prune(dest: Path, files: set[str], listings: set[str], failure_pages: int) -> None:
+    """Remove what an earlier report into ``dest`` left that this one did not write: pages
+    and folders of objects no longer in the dataset, shard listings and failure pages past
+    the current count. Only the report's own places are looked at (objects/, shards/,
+    failures-N.html); other files in ``dest`` are left alone."""
+    objects = dest / "objects"
+    for path in objects.iterdir():
+        stem = path.name.removesuffix(".html") if path.is_file() else path.name
+        if stem not in files:
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    for path in (dest / "shards").iterdir():
+        if f"shards/{path.name}" not in listings:
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    for path in dest.glob("failures-*.html"):
+        n = path.name.removeprefix("failures-").removesuffix(".html")
+        if not (n.isdigit() and 1 <= int(n) <= failure_pages):
+            path.unlink()
 
 
 def _write_stub(dest: Path, row: dict, fails: dict) -> None:
@@ -389,7 +411,8 @@ def _write_listings(dest: Path, listings: dict, by_uid: dict) -> None:
             (dest / name).write_text(page(f"shard {shard}", body, depth=1))
 
 
-def _write_failures(dest: Path, fails: list[dict], by_uid: dict, opts: ReportOptions) -> None:
+def _write_failures(dest: Path, fails: list[dict], by_uid: dict, opts: ReportOptions) -> int:
+    """The failure pages failures-1.html ...; -> how many were written."""
     per = max(opts.page_size * 2, 1)
     chunks = [fails[i:i + per] for i in range(0, len(fails), per)] or [[]]
     for k, recs in enumerate(chunks):
@@ -406,6 +429,7 @@ def _write_failures(dest: Path, fails: list[dict], by_uid: dict, opts: ReportOpt
                    if rows else "<p>none</p>")
                 + pager("failures-", k + 1, len(chunks)))
         (dest / f"failures-{k + 1}.html").write_text(page("failures", body))
+    return len(chunks)
 
 
 def _size(n: float) -> str:
