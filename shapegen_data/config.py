@@ -211,6 +211,14 @@ class CyclesConfig:
                                         "bounding box (plus a margin) of each view; the film "
                                         "is transparent, so nothing else shows")
 
+    def unused_fields(self) -> set[str]:
+        """adaptive_min_samples without adaptive sampling, or at 0 (Cycles' own choice, what
+        renders made before the field existed used): left out of the hash, so those scenes
+        keep theirs."""
+        if self.adaptive_threshold == 0 or self.adaptive_min_samples == 0:
+            return {"adaptive_min_samples"}
+        return set()
+
 
 @dataclass(frozen=True)
 class SceneConfig:

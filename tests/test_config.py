@@ -97,6 +97,16 @@ def test_values_a_scene_never_uses_leave_its_hash_alone():
     assert c.stable_hash(c.replace(lrbg, **{"lights.point_strength_range": (1.0, 2.0)})) != h
     assert c.stable_hash(c.replace(lrbg, **{"material.color": (0.1, 0.1, 0.1)})) == h
     assert c.stable_hash(c.replace(lrbg, **{"background.color": (0.0, 0.0, 0.0)})) == h
+    # adaptive sampling: its minimum counts only where adaptive sampling is on and the
+    # minimum is set (0 is Cycles' own choice, as before the field existed)
+    assert lrbg.cycles.adaptive_threshold > 0 and lrbg.cycles.adaptive_min_samples > 0
+    assert c.stable_hash(c.replace(lrbg, **{"cycles.adaptive_min_samples": 8})) != h
+    off = c.replace(lrbg, **{"cycles.adaptive_threshold": 0.0})
+    assert off.cycles.unused_fields() == {"adaptive_min_samples"}
+    assert c.stable_hash(c.replace(off, **{"cycles.adaptive_min_samples": 8})) == \
+        c.stable_hash(off)
+    auto = c.replace(lrbg, **{"cycles.adaptive_min_samples": 0})
+    assert "adaptive_min_samples" not in c._hash_view(auto)["cycles"]
 
 
 def test_replace_checked_validates_values_and_nested_configs():

@@ -207,3 +207,10 @@ def test_queries_in_space_order_answer_as_in_the_callers_order(watertight_mug):
     np.testing.assert_array_equal(md.nearest_face(pts[perm]), md.nearest_face(pts)[perm])
     # and a small batch (below SORT_MIN, not sorted) agrees with the big one
     np.testing.assert_array_equal(md.signed(pts[:100]), s[:100])
+
+
+def test_offset_surface_refuses_the_distance_of_another_mesh(watertight_mug):
+    v, f = watertight_mug
+    other = D.MeshDistance(v[:-1], f[:10])
+    with pytest.raises(ValueError, match="another mesh"):
+        offset_surface(v, f, 0.01, 32, distance=other)

@@ -135,3 +135,16 @@ def test_order_free_matching_gives_the_same_scores_as_the_callers_order(clouds):
     np.testing.assert_array_equal(a.pred_to_gt, d_ref)
     np.testing.assert_allclose(np.linalg.norm(p.astype(np.float64) - g[a.pred_nearest], axis=1),
                                d_ref, rtol=1e-6)
+
+
+def test_zero_and_non_finite_normals_count_as_zero_not_nan(clouds):
+    p, pn, g, gn = clouds
+    pn = pn.copy()
+    pn[:3] = [[np.nan, 0, 1], [0, 0, 0], [np.inf, 0, 0]]
+    s = M.score_point_clouds(p, g, pn, gn)
+    assert np.isfinite(s["nc"])
+    m = M.match_point_clouds(p, g, pn, gn)
+    assert m.pred_normal_dot[:3].tolist() == [0.0, 0.0, 0.0]
+    rest = m.pred_normal_dot[3:]  # the rest: real |n . n_nn| of unit normals
+    assert np.all(np.isfinite(rest)) and np.all((rest >= 0) & (rest <= 1 + 1e-12))
+    assert rest.mean() > 0.5

@@ -197,15 +197,27 @@ def test_a_report_written_again_removes_what_the_dataset_no_longer_has(tmp_path)
     (site / "objects" / "gone").mkdir()
     (site / "objects" / "gone" / "thumb.jpg").write_text("stale")
     (site / "notes.txt").write_text("mine")
+    (site / "objects" / "notes.txt").write_text("mine too")
+    (site / "objects" / "drafts").mkdir()
+    (site / "objects" / "drafts" / "plan.md").write_text("a folder with other things")
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     for p in stale + [site / "objects" / "gone"]:
         assert not p.exists(), p
     assert (site / "notes.txt").read_text() == "mine"
+    assert (site / "objects" / "notes.txt").read_text() == "mine too"
+    assert (site / "objects" / "drafts" / "plan.md").is_file()
     after = sorted(p.relative_to(site).as_posix() for p in site.rglob("*")
-                   if p.name != "notes.txt")
+                   if p.name not in ("notes.txt", "drafts", "plan.md"))
     assert after == before  # everything the report writes is still there
     assert (site / "objects" / "box000.html").is_file() and (site / "failures-1.html").is_file()
+    # a folder that holds no report is never pruned: a first report into it keeps all
+    other = tmp_path / "other"
+    (other / "objects").mkdir(parents=True)
+    (other / "objects" / "keep.html").write_text("not a report page")
+    r = CliRunner().invoke(main, ["report", str(ds), "--out", str(other), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert (other / "objects" / "keep.html").read_text() == "not a report page"
 
 
 def test_per_view_light_records_are_found_whatever_their_form():

@@ -17,9 +17,11 @@ prediction gt -> pred) and one query per direction, with every core (pykdtree wh
 else scipy's cKDTree); the queries are made in Morton (Z-curve) order, so neighbouring queries
 walk the same branches of the tree (about 2x faster on 300K surface samples, which arrive in
 random order), and each tree is built on its cloud in that order (3x faster than on random
-order). Each query's answer depends on that query alone, so the values are exactly those of
-unordered float64 queries. Scores, which are means and counts, are taken in that order; only
-:func:`match_point_clouds` and :func:`nearest` put the answers back in the caller's order.
+order). Each query's answer depends on that query alone, so the distances and indices are
+exactly those of unordered float64 queries. Scores, which are means and counts, are taken in
+that order (counts exact; a mean can differ from one summed in the caller's order by float64
+rounding, about 1e-16); only :func:`match_point_clouds` and :func:`nearest` put the answers
+back in the caller's order.
 The larger cloud is ordered and its tree built on a second thread while the smaller one and
 both clouds' normals are prepared. All thresholds are counted on the same distances (nothing
 is computed twice).
@@ -95,12 +97,18 @@ def _check_convention(convention: str) -> None:
 
 
 def _unit(normals: np.ndarray) -> np.ndarray:
-    """Unit float64 normals; zero normals stay zero (they count as |n . n| = 0, never NaN)."""
+    """Unit float64 normals; zero and non-finite normals become zero (they count as
+    |n . n| = 0, never NaN). n * (1 / |n|): 5x faster than a broadcast divide with where=,
+    and within 1 ulp of n / |n|."""
     n = np.array(normals, dtype=np.float64)  # a copy: scaled in place
     length = np.sqrt(np.einsum("ij,ij->i", n, n))
+    ok = np.isfinite(length) & (length > 0)
     inv = np.zeros_like(length)
-    np.divide(1.0, length, out=inv, where=length > 0)
-    n *= inv[:, None]  # a broadcast product: 5x faster than a broadcast divide with where=
+    np.divide(1.0, length, out=inv, where=ok)
+    with np.errstate(invalid="ignore"):  # a non-finite normal, zeroed below
+        n *= inv[:, None]
+    if not ok.all():
+        n[~ok] = 0.0  # NaN * 0 is NaN: set, not scaled
     return n
 
 
@@ -236,7 +244,8 @@ def match_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
     or None (any length: they are normalized here; a zero normal scores 0). N, M >= 1.
 
     Exact float64 throughout. ``caller_order=False`` skips putting the answers back in the
-    callers' orders (see :class:`Matching`); the scores are the same.
+    callers' orders (see :class:`Matching`); the scores are the same up to the rounding of
+    sums taken in another order (about 1e-16).
     """
     p = np.asarray(pred_points).reshape(-1, 3)  # ordered and typed in _Cloud
     g = np.asarray(gt_points).reshape(-1, 3)

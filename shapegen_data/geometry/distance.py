@@ -178,7 +178,9 @@ class MeshDistance:
                  threads: int | None = None, build: str = "sah"):
         """build (fcpw): "sah", a surface-area-heuristic BVH, for many queries; "fast", split
         at the longest axis's centre, half the build time for queries a few percent slower:
-        for a mesh asked a few thousand times. The answers are the same."""
+        for a mesh asked a few thousand times. approx_unsigned answers the same with either;
+        where two faces tie in float32 the BVHs may pick different ones, so nearest_face,
+        closest and signed can differ there (signed by about 1e-9)."""
         self.threads = default_threads() if threads is None else max(1, int(threads))
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)

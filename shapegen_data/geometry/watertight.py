@@ -129,6 +129,9 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
     cand = _dilate_box(seed, m)
     del seed
 
+    if distance is not None and (distance.vertices.shape != v.shape
+                                 or distance.faces.shape != f.shape):
+        raise ValueError("offset_surface: the MeshDistance given is of another mesh")
     dist = MeshDistance(v, f) if distance is None else distance
 
     def evaluate(mask, radius):

@@ -314,6 +314,7 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
         raise InputError(f"{out}: not a shapegen dataset (no index.json)")
     t0 = time.perf_counter()
     ds = open_dataset(out)
+    earlier = _is_report(dest)  # only then is what this run does not write pruned
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "assets").mkdir(exist_ok=True)
     (dest / "shards").mkdir(exist_ok=True)
@@ -360,9 +361,10 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
     for uid in by_uid:
         if by_uid[uid].get("no_page"):
             _write_stub(dest, by_uid[uid], ds.index.get("failures", {}).get(uid, {}))
-    _prune(dest, {r["file"] for r in by_uid.values()},
-           {_listing_name(s, k + 1) for s, pages_ in listings.items()
-            for k in range(len(pages_))}, n_failure_pages)
+    if earlier:
+        _prune(dest, {r["file"] for r in by_uid.values()},
+               {_listing_name(s, k + 1) for s, pages_ in listings.items()
+                for k in range(len(pages_))}, n_failure_pages)
     broken = [r for r in by_uid.values() if r.get("report_errors")]
     for r in broken[:10]:
         echo(f"report: {r['uid']}: {'; '.join(r['report_errors'])}")
@@ -372,22 +374,44 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
     return 1 if broken else 0
 
 
+_REPORT_TITLE = "shapegen report: "  # the overview's title: how an earlier report is known
+
+
+def _is_report(dest: Path) -> bool:
+    """Whether ``dest`` holds a report written here before (its overview names itself)."""
+    index = dest / "index.html"
+    try:
+        return index.is_file() and _REPORT_TITLE in index.read_text(errors="replace")
+    except OSError:
+        return False
+
+
 def _prune(dest: Path, files: set[str], listings: set[str], failure_pages: int) -> None:
-    """Remove what an earlier report into ``dest`` left that this one did not write: pages
-    and folders of objects no longer in the dataset, shard listings and failure pages past
-    the current count. Only the report's own places are looked at (objects/, shards/,
-    failures-N.html); other files in ``dest`` are left alone."""
-    objects = dest / "objects"
-    for path in objects.iterdir():
-        stem = path.name.removesuffix(".html") if path.is_file() else path.name
-        if stem not in files:
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-    for path in (dest / "shards").iterdir():
-        if f"shards/{path.name}" not in listings:
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    """Remove what an earlier report into ``dest`` left that this one did not write: the
+    pages (objects/<name>.html) and folders (objects/<name>/ holding only .jpg and mesh.js
+    files) of objects no longer in the dataset, shard listings (shards/*-N.html) and failure
+    pages (failures-N.html) past the current count. Nothing else is touched: other files,
+    folders with anything else in them, links."""
+    def ours(folder: Path) -> bool:
+        return all(p.is_file() and not p.is_symlink()
+                   and (p.suffix == ".jpg" or p.name == "mesh.js") for p in folder.iterdir())
+
+    for path in (dest / "objects").iterdir():
+        if path.is_symlink():
+            continue
+        if path.is_file() and path.suffix == ".html" and path.stem not in files:
+            path.unlink()
+        elif path.is_dir() and path.name not in files and ours(path):
+            shutil.rmtree(path)
+    for path in (dest / "shards").glob("*-*.html"):
+        if (path.is_file() and not path.is_symlink()
+                and path.stem.rsplit("-", 1)[-1].isdigit()
+                and f"shards/{path.name}" not in listings):
+            path.unlink()
     for path in dest.glob("failures-*.html"):
         n = path.name.removeprefix("failures-").removesuffix(".html")
-        if not (n.isdigit() and 1 <= int(n) <= failure_pages):
+        if path.is_file() and not path.is_symlink() and n.isdigit() and \
+                not 1 <= int(n) <= failure_pages:
             path.unlink()
 
 
@@ -524,7 +548,7 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
                                     num_cols=(1, 2))
         + "<h2>build configuration</h2><pre>"
         + esc(json.dumps(cfg, indent=1, sort_keys=True, default=str)[:20000]) + "</pre>")
-    (dest / "index.html").write_text(page(f"shapegen report: {out}", body))
+    (dest / "index.html").write_text(page(f"{_REPORT_TITLE}{out}", body))
 
 
 __all__ = ["write_report", "ReportOptions", "object_page", "safe_name"]
