@@ -9,10 +9,10 @@ direction (a pykdtree KDTree on the target cloud, as its libkdtree is, threaded 
 both normals normalized inside each call; |n . n_nn|), ``calculate_fscore`` once per
 threshold (0.5, 1, 2, 5, 10, 20 %), CD = accuracy + completeness, NC their normals' mean.
 "Ours" is shapegen_data.eval (one Morton-ordered cloud and tree per cloud for both
-directions, the two built side by side, exact float64, every threshold from the same
-distances). "Simple" (timed once) is an independent float64 computation with scipy's
-cKDTree on one thread; ours must equal it to 1e-9 and the original to its float32 precision
-(checked). Times are the best of --repeats interleaved rounds (other processes on a shared
+directions, built on two threads, exact float64 distances, every threshold from the same
+distances, scores taken in Morton order). "Simple" (timed once) is an independent float64
+computation with scipy's cKDTree on one thread; ours must equal it to 1e-9 (NC to 1e-6: float32 normals are made unit
+in float32) and the original to its float32 precision (checked). Times are the best of --repeats interleaved rounds (other processes on a shared
 machine slow every variant alike); CPU seconds (all threads) are given beside wall seconds.
 The last line ("BENCH ...") is the figure beside its baseline, for ``make bench``.
 """
@@ -199,8 +199,9 @@ def main(argv=None) -> int:
         "simple_single_thread": lambda: simple_scores(p, pn, g, gn)})
     t.update(t1), val.update(val1), cpu.update(cpu1)
     for k, ref in val["simple_single_thread"].items():
+        rtol = 1e-6 if k == "nc" else 1e-9  # float32 normals are made unit in float32
         for variant in ("ours", "ours_one_thread"):
-            if not np.isclose(val[variant][k], ref, rtol=1e-9, atol=1e-12):
+            if not np.isclose(val[variant][k], ref, rtol=rtol, atol=1e-12):
                 raise SystemExit(f"mismatch on {k}: {variant} {val[variant][k]} vs {ref}")
     if "original_eval_mesh" in val:  # float32 distances: 1e-6 relative; F-scores to a few
         for k, ref in val["original_eval_mesh"].items():  # points in 300K at a threshold

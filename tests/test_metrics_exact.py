@@ -1,6 +1,8 @@
 """The fast metrics (Morton-ordered clouds, one tree per cloud, threaded) give exactly the
 values of an independent computation: brute-force float64 nearest neighbours on real
-fixture surface samples, and the original's eval_mesh definitions to its float32 precision."""
+fixture surface samples (normal consistency to 1e-6 where the normals are float32, as they
+are made unit in float32), and the original's eval_mesh definitions to its float32
+precision."""
 
 from __future__ import annotations
 
@@ -73,8 +75,13 @@ def test_scores_equal_brute_force_on_real_samples(clouds):
         for k, v in ref.items():
             if k.startswith(("fs@", "precision@", "recall@")):
                 assert got[k] == pytest.approx(v, abs=1e-15), (workers, k)  # exact counts
+            elif k.startswith(("nc", "normals_")):  # float32 normals made unit in float32
+                assert got[k] == pytest.approx(v, rel=1e-6), (workers, k)
             else:
                 assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-15), (workers, k)
+    # float64 normals are made unit in float64: NC exact too
+    got = M.score_point_clouds(p, g, pn.astype(np.float64), gn.astype(np.float64))
+    assert got["nc"] == pytest.approx(ref["nc"], rel=1e-12)
     # and the counts are not trivial: the thresholds split the distances
     assert 0.05 < ref["fs@0.5"] < 0.95 and ref["fs@20"] == 1.0
 
@@ -146,5 +153,17 @@ def test_zero_and_non_finite_normals_count_as_zero_not_nan(clouds):
     m = M.match_point_clouds(p, g, pn, gn)
     assert m.pred_normal_dot[:3].tolist() == [0.0, 0.0, 0.0]
     rest = m.pred_normal_dot[3:]  # the rest: real |n . n_nn| of unit normals
-    assert np.all(np.isfinite(rest)) and np.all((rest >= 0) & (rest <= 1 + 1e-12))
+    assert np.all(np.isfinite(rest)) and np.all((rest >= 0) & (rest <= 1 + 1e-6))
     assert rest.mean() > 0.5
+
+
+def test_finite_check_catches_nan_and_inf_and_survives_overflow():
+    big = np.full((4, 3), 3e38, dtype=np.float32)  # finite, but its sum overflows
+    assert M._all_finite(big)
+    for bad in (np.nan, np.inf, -np.inf):
+        x = np.zeros((5, 3), dtype=np.float32)
+        x[2, 1] = bad
+        assert not M._all_finite(x)
+    with pytest.warns(M.EmptyPredictionWarning):
+        s = M.score_point_clouds(np.array([[0.0, 0.0, np.nan]]), np.zeros((2, 3)))
+    assert s["cd"] == 2 * M.MAX_DISTANCE

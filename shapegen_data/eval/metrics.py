@@ -97,10 +97,13 @@ def _check_convention(convention: str) -> None:
 
 
 def _unit(normals: np.ndarray) -> np.ndarray:
-    """Unit float64 normals; zero and non-finite normals become zero (they count as
-    |n . n| = 0, never NaN). n * (1 / |n|): 5x faster than a broadcast divide with where=,
-    and within 1 ulp of n / |n|."""
-    n = np.array(normals, dtype=np.float64)  # a copy: scaled in place
+    """Unit normals, float32 for float32 normals (as stored surface samples are: |n . n_nn|
+    then moves by about 1e-7, NC by less; half the memory traffic of the gathers) and float64
+    otherwise; zero and non-finite normals become zero (they count as |n . n| = 0, never
+    NaN). n * (1 / |n|): 5x faster than a broadcast divide with where=, and within 1 ulp of
+    n / |n|."""
+    src = np.asarray(normals)
+    n = np.array(src, dtype=np.float32 if src.dtype == np.float32 else np.float64)  # a copy
     length = np.sqrt(np.einsum("ij,ij->i", n, n))
     ok = np.isfinite(length) & (length > 0)
     inv = np.zeros_like(length)
@@ -116,22 +119,33 @@ class _Cloud:
     """A cloud in Morton order with its KD-tree (and unit normals, in the same order): built
     once, used for both directions."""
 
-    def __init__(self, points: np.ndarray, workers: int, unit_normals: np.ndarray | None = None):
+    def __init__(self, points: np.ndarray, workers: int, unit_normals: np.ndarray | None = None,
+                 tree: bool = True):
         pts = np.asarray(points).reshape(-1, 3)
         self.order = morton_order(pts)  # on the caller's dtype: it only orders
         self.sorted = np.take(pts, self.order, axis=0).astype(np.float64, copy=False)
         self.normals: np.ndarray | None = None
         self.set_normals(unit_normals)
+        self.workers = workers
         self.squared = workers == -1 and _FastKDTree is not None
+        self._query = None
+        self._pending = None  # a Future of build_tree, when built on another thread
+        self.leafsize = 16  # pykdtree's default; _clouds gives the larger cloud 32
+        if tree:
+            self.build_tree()
+
+    def build_tree(self) -> "_Cloud":
+        """The KD-tree of the sorted points (3x faster to build than on random order)."""
         if self.squared:  # squared distances: the root taken once, in numpy, below
-            tree = _FastKDTree(self.sorted)
+            tree = _FastKDTree(self.sorted, leafsize=self.leafsize)
             self._query = lambda q: tree.query(q, k=1, sqr_dists=True)
         else:
             tree = cKDTree(self.sorted)
-            self._query = lambda q: tree.query(q, k=1, workers=workers)
+            self._query = lambda q: tree.query(q, k=1, workers=self.workers)
+        return self
 
     def set_normals(self, unit_normals: np.ndarray | None) -> None:
-        """Take (N, 3) float64 unit normals in the caller's order (see _unit), or None."""
+        """Take (N, 3) unit normals in the caller's order (see _unit), or None."""
         if unit_normals is not None:
             self.normals = np.take(unit_normals, self.order, axis=0)
 
@@ -140,6 +154,9 @@ class _Cloud:
         """For each point of ``queries``, in ``queries``' sorted order: the float64 distance to
         and index (into this cloud's sorted order) of its nearest point here, and |n . n_nn|
         (float64) when both have normals, else None."""
+        if self._pending is not None:  # the tree is still being built: wait for it
+            self._pending.result()
+            self._pending = None
         d, i = self._query(queries.sorted)
         i = np.asarray(i, dtype=np.intp)
         d = np.sqrt(d) if self.squared else np.asarray(d, dtype=np.float64)
@@ -147,7 +164,8 @@ class _Cloud:
         if self.normals is not None and queries.normals is not None:
             # in the sorted order: the gathered normals lie close together in memory
             dot = np.abs(np.einsum("ij,ij->i", queries.normals,
-                                   np.take(self.normals, i, axis=0)))
+                                   np.take(self.normals, i, axis=0))).astype(np.float64,
+                                                                             copy=False)
         return d, i, dot
 
     def nearest_of(self, queries: "_Cloud") -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -180,9 +198,10 @@ if hasattr(os, "register_at_fork"):
 
 def _clouds(a: np.ndarray, b: np.ndarray, workers: int, a_normals=None, b_normals=None
             ) -> tuple[_Cloud, _Cloud]:
-    """Both clouds ordered, their normals made unit and their trees built side by side: the
-    larger cloud's order and tree on a second thread, the smaller's and both clouds' normals
-    here (numpy, the sort and the tree builds release the GIL)."""
+    """Both clouds ordered, their normals made unit and their trees built, on two threads:
+    the smaller cloud whole and then the larger's tree on a second thread, the larger's order
+    and normals here (numpy, the sort and the tree builds release the GIL). The larger
+    cloud's tree may still be building when this returns (its first query waits for it)."""
     global _BUILD_POOL
     units = lambda n: None if n is None else _unit(np.asarray(n).reshape(-1, 3))  # noqa: E731
     if workers == 1:
@@ -192,11 +211,14 @@ def _clouds(a: np.ndarray, b: np.ndarray, workers: int, a_normals=None, b_normal
     a_first = len(np.asarray(a).reshape(-1, 3)) >= len(np.asarray(b).reshape(-1, 3))
     big, small, big_n, small_n = (a, b, a_normals, b_normals) if a_first else (
         b, a, b_normals, a_normals)
-    fut = _BUILD_POOL.submit(_Cloud, big, workers)
-    c_small = _Cloud(small, workers, units(small_n))
-    big_unit = units(big_n)
-    c_big = fut.result()
-    c_big.set_normals(big_unit)
+    f_small = _BUILD_POOL.submit(lambda: _Cloud(small, workers, units(small_n)))
+    c_big = _Cloud(big, workers, tree=False)
+    c_big.leafsize = 32  # a quarter faster to build, its (fewer) queries as fast (measured)
+    # the larger cloud's tree: after the small cloud, on that thread; the first query (into
+    # the small cloud's tree) need not wait for it
+    c_big._pending = _BUILD_POOL.submit(c_big.build_tree)
+    c_big.set_normals(units(big_n))
+    c_small = f_small.result()
     return (c_big, c_small) if a_first else (c_small, c_big)
 
 
@@ -253,12 +275,16 @@ def match_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
         raise ValueError("match_point_clouds needs at least one point on each side")
     with_normals = pred_normals is not None and gt_normals is not None
     cp, cg = _clouds(p, g, workers, *((pred_normals, gt_normals) if with_normals else ()))
-    if caller_order:
-        d_pg, i_pg, dot_p = cg.nearest_of(cp)  # one tree per cloud, for both directions
-        d_gp, i_gp, dot_g = cp.nearest_of(cg)
+    ask = (lambda tree, q: tree.nearest_of(q)) if caller_order else (  # noqa: E731
+        lambda tree, q: tree.nearest_sorted(q))
+    # one tree per cloud, for both directions; first the query into the tree that is ready
+    # (the smaller cloud's: the larger one's may still be building, see _clouds)
+    if cp._pending is not None:
+        d_pg, i_pg, dot_p = ask(cg, cp)
+        d_gp, i_gp, dot_g = ask(cp, cg)
     else:
-        d_pg, i_pg, dot_p = cg.nearest_sorted(cp)
-        d_gp, i_gp, dot_g = cp.nearest_sorted(cg)
+        d_gp, i_gp, dot_g = ask(cp, cg)
+        d_pg, i_pg, dot_p = ask(cg, cp)
     return Matching(d_pg, i_pg, d_gp, i_gp, dot_p, dot_g)
 
 
@@ -361,6 +387,15 @@ def scores_from_matching(m: Matching, thresholds=DEFAULT_THRESHOLDS,
     return out
 
 
+def _all_finite(x: np.ndarray) -> bool:
+    """Every value finite: a sum first (one pass, no mask; NaN or inf make it non-finite),
+    the full test only where the sum is not finite (it may also overflow)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        if np.isfinite(x.sum()):
+            return True
+    return bool(np.isfinite(x).all())
+
+
 def score_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
                        pred_normals: np.ndarray | None = None,
                        gt_normals: np.ndarray | None = None, *,
@@ -378,9 +413,9 @@ def score_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
     g = np.asarray(gt_points).reshape(-1, 3)
     if not (np.issubdtype(p.dtype, np.floating) and np.issubdtype(g.dtype, np.floating)):
         p, g = p.astype(np.float64), g.astype(np.float64)
-    if len(g) == 0 or not np.isfinite(g).all():
+    if len(g) == 0 or not _all_finite(g):
         raise ValueError("ground-truth points are empty or not finite")
-    if len(p) == 0 or not np.isfinite(p).all():
+    if len(p) == 0 or not _all_finite(p):
         warn_empty("prediction point cloud is empty or not finite")
         return empty_scores(thresholds, convention)
     m = match_point_clouds(p, g, pred_normals, gt_normals, workers, caller_order=False)

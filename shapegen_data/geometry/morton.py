@@ -30,8 +30,8 @@ def morton_order(points: np.ndarray) -> np.ndarray:
     p = np.asarray(points).reshape(-1, 3)
     if len(p) < 2:
         return np.arange(len(p), dtype=np.int64)
-    cols = [p[:, k] for k in range(3)]
-    lo = [float(c.min()) for c in cols]  # per column: a strided axis-0 reduce is 10x slower
+    cols = np.ascontiguousarray(p.T)  # one transpose: every pass below on contiguous rows
+    lo = [float(c.min()) for c in cols]  # per row: a strided axis-0 reduce is 10x slower
     side = max(float(c.max()) - m for c, m in zip(cols, lo))
     scale = ((1 << MORTON_BITS) - 1) / side if side > 0 else 0.0
     code = np.zeros(len(p), dtype=np.uint32)
