@@ -242,7 +242,8 @@ class Matching:
     pred_to_gt (N,) float64: distance of each predicted point to the nearest GT point
     (the original's 'accuracy' terms); pred_nearest (N,) int64: that GT point's index.
     gt_to_pred (M,) float64, gt_nearest (M,) int64: the same from GT to prediction
-    ('completeness'). pred_normal_dot (N,), gt_normal_dot (M,) float64: |n . n_nn| in [0, 1],
+    ('completeness'). pred_normal_dot (N,), gt_normal_dot (M,) float64: |n . n_nn| in [0, 1]
+    (to float32 rounding for float32 normals),
     or None when normals were not given. With ``caller_order=False`` (see
     :func:`match_point_clouds`) each cloud's arrays are in an order of its own and the indices
     point into the other cloud's: fit only for order-free statistics (means, counts).
@@ -265,7 +266,8 @@ def match_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
     pred_points (N, 3), gt_points (M, 3) float; pred_normals (N, 3), gt_normals (M, 3) float
     or None (any length: they are normalized here; a zero normal scores 0). N, M >= 1.
 
-    Exact float64 throughout. ``caller_order=False`` skips putting the answers back in the
+    Distances exact in float64; |n . n_nn| from normals made unit in their own precision
+    (float32 normals in float32: NC within about 1e-7). ``caller_order=False`` skips putting the answers back in the
     callers' orders (see :class:`Matching`); the scores are the same up to the rounding of
     sums taken in another order (about 1e-16).
     """
