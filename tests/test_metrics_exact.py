@@ -79,6 +79,12 @@ def test_scores_equal_brute_force_on_real_samples(clouds):
                 assert got[k] == pytest.approx(v, rel=1e-6), (workers, k)
             else:
                 assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-15), (workers, k)
+    # the prediction the smaller cloud (the other one's tree then builds on the thread)
+    ref_swapped = brute_scores(g, gn, p, pn, t)
+    got = M.score_point_clouds(g, p, gn, pn)
+    for k in ("cd", "accuracy", "completeness", "fs@0.5", "fs@1"):
+        assert got[k] == pytest.approx(ref_swapped[k], rel=1e-12, abs=1e-15), k
+    assert got["nc"] == pytest.approx(ref_swapped["nc"], rel=1e-6)
     # float64 normals are made unit in float64: NC exact too
     got = M.score_point_clouds(p, g, pn.astype(np.float64), gn.astype(np.float64))
     assert got["nc"] == pytest.approx(ref["nc"], rel=1e-12)

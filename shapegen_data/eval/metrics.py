@@ -129,7 +129,7 @@ class _Cloud:
         self.workers = workers
         self.squared = workers == -1 and _FastKDTree is not None
         self._query = None
-        self._pending = None  # a Future of build_tree, when built on another thread
+        self._pending = None  # a Future of the tree and normals, made on another thread
         self.leafsize = 16  # pykdtree's default; _clouds gives the larger cloud 32
         if tree:
             self.build_tree()
@@ -144,23 +144,30 @@ class _Cloud:
             self._query = lambda q: tree.query(q, k=1, workers=self.workers)
         return self
 
-    def set_normals(self, unit_normals: np.ndarray | None) -> None:
+    def set_normals(self, unit_normals: np.ndarray | None) -> "_Cloud":
         """Take (N, 3) unit normals in the caller's order (see _unit), or None."""
         if unit_normals is not None:
             self.normals = np.take(unit_normals, self.order, axis=0)
+        return self
+
+    def ready(self) -> "_Cloud":
+        """Wait for the tree and normals still being made on another thread (_clouds)."""
+        if self._pending is not None:
+            self._pending.result()
+            self._pending = None
+        return self
 
     def nearest_sorted(self, queries: "_Cloud"
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """For each point of ``queries``, in ``queries``' sorted order: the float64 distance to
         and index (into this cloud's sorted order) of its nearest point here, and |n . n_nn|
         (float64) when both have normals, else None."""
-        if self._pending is not None:  # the tree is still being built: wait for it
-            self._pending.result()
-            self._pending = None
-        d, i = self._query(queries.sorted)
+        self.ready()  # this tree
+        d, i = self._query(queries.sorted)  # the queries' sorted points are there already
         i = np.asarray(i, dtype=np.intp)
         d = np.sqrt(d) if self.squared else np.asarray(d, dtype=np.float64)
         dot = None
+        queries.ready()  # their normals (made beside this query)
         if self.normals is not None and queries.normals is not None:
             # in the sorted order: the gathered normals lie close together in memory
             dot = np.abs(np.einsum("ij,ij->i", queries.normals,
@@ -214,10 +221,9 @@ def _clouds(a: np.ndarray, b: np.ndarray, workers: int, a_normals=None, b_normal
     f_small = _BUILD_POOL.submit(lambda: _Cloud(small, workers, units(small_n)))
     c_big = _Cloud(big, workers, tree=False)
     c_big.leafsize = 32  # a quarter faster to build, its (fewer) queries as fast (measured)
-    # the larger cloud's tree: after the small cloud, on that thread; the first query (into
-    # the small cloud's tree) need not wait for it
-    c_big._pending = _BUILD_POOL.submit(c_big.build_tree)
-    c_big.set_normals(units(big_n))
+    # the larger cloud's tree and normals: after the small cloud, on that thread; the first
+    # query (into the small cloud's tree) need not wait for them
+    c_big._pending = _BUILD_POOL.submit(lambda: c_big.build_tree().set_normals(units(big_n)))
     c_small = f_small.result()
     return (c_big, c_small) if a_first else (c_small, c_big)
 
