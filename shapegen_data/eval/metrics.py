@@ -21,10 +21,9 @@ order). Each query's answer depends on that query alone, so the distances and in
 exactly those of unordered float64 queries. Scores, which are means and counts, are taken in
 that order (counts exact; a mean can differ from one summed in the caller's order by float64
 rounding, about 1e-16); only :func:`match_point_clouds` and :func:`nearest` put the answers
-back in the caller's order.
-The larger cloud is ordered and its tree built on a second thread while the smaller one and
-both clouds' normals are prepared. All thresholds are counted on the same distances (nothing
-is computed twice).
+back in the caller's order. The smaller cloud, then the larger one's tree and normals, are made
+on a second thread while this one orders the larger cloud and asks the first query. All
+thresholds are counted on the same distances (nothing is computed twice).
 """
 
 from __future__ import annotations
@@ -120,7 +119,7 @@ class _Cloud:
     once, used for both directions."""
 
     def __init__(self, points: np.ndarray, workers: int, unit_normals: np.ndarray | None = None,
-                 tree: bool = True):
+                 tree: bool = True, leafsize: int = 16):
         pts = np.asarray(points).reshape(-1, 3)
         self.order = morton_order(pts)  # on the caller's dtype: it only orders
         self.sorted = np.take(pts, self.order, axis=0).astype(np.float64, copy=False)
@@ -130,7 +129,7 @@ class _Cloud:
         self.squared = workers == -1 and _FastKDTree is not None
         self._query = None
         self._pending = None  # a Future of the tree and normals, made on another thread
-        self.leafsize = 16  # pykdtree's default; _clouds gives the larger cloud 32
+        self.leafsize = leafsize  # pykdtree's default 16; _clouds gives the larger cloud 32
         if tree:
             self.build_tree()
 
@@ -219,8 +218,8 @@ def _clouds(a: np.ndarray, b: np.ndarray, workers: int, a_normals=None, b_normal
     big, small, big_n, small_n = (a, b, a_normals, b_normals) if a_first else (
         b, a, b_normals, a_normals)
     f_small = _BUILD_POOL.submit(lambda: _Cloud(small, workers, units(small_n)))
-    c_big = _Cloud(big, workers, tree=False)
-    c_big.leafsize = 32  # a quarter faster to build, its (fewer) queries as fast (measured)
+    # leaf size 32: a quarter faster to build, its (fewer) queries as fast (measured)
+    c_big = _Cloud(big, workers, tree=False, leafsize=32)
     # the larger cloud's tree and normals: after the small cloud, on that thread; the first
     # query (into the small cloud's tree) need not wait for them
     c_big._pending = _BUILD_POOL.submit(lambda: c_big.build_tree().set_normals(units(big_n)))
@@ -237,8 +236,8 @@ def nearest(source: np.ndarray, target: np.ndarray, workers: int = -1
     installed (about 1.5x scipy's), else scipy's cKDTree; other values use cKDTree with that
     many threads. Queries run in Morton order (module docstring); the answers are the same.
     """
-    src, tgt = _clouds(source, target, workers)
-    return tgt.nearest_of(src)[:2]
+    src = _Cloud(source, workers, tree=False)  # only the target's tree is asked
+    return _Cloud(target, workers).nearest_of(src)[:2]
 
 
 @dataclass(frozen=True)
@@ -273,9 +272,9 @@ def match_point_clouds(pred_points: np.ndarray, gt_points: np.ndarray,
     or None (any length: they are normalized here; a zero normal scores 0). N, M >= 1.
 
     Distances exact in float64; |n . n_nn| from normals made unit in their own precision
-    (float32 normals in float32: NC within about 1e-7). ``caller_order=False`` skips putting the answers back in the
-    callers' orders (see :class:`Matching`); the scores are the same up to the rounding of
-    sums taken in another order (about 1e-16).
+    (float32 normals in float32: NC within about 1e-7). ``caller_order=False`` skips putting
+    the answers back in the callers' orders (see :class:`Matching`); the scores are the same
+    up to the rounding of sums taken in another order (about 1e-16).
     """
     p = np.asarray(pred_points).reshape(-1, 3)  # ordered and typed in _Cloud
     g = np.asarray(gt_points).reshape(-1, 3)

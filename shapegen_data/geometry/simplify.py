@@ -12,7 +12,6 @@ import fast_simplification
 import numpy as np
 
 from .distance import MeshDistance
-from .surface import sample_surface
 from .validate import InvalidMesh, validate_closed_manifold
 
 
@@ -20,11 +19,14 @@ def two_sided_distance(v1, f1, v2, f2, n: int, rng: np.random.Generator, *,
                        d1: MeshDistance | None = None, d2: MeshDistance | None = None
                        ) -> tuple[float, float]:
     """(max, mean) over n area-uniform samples of each mesh of the distance to the other.
-    d1, d2: the meshes' MeshDistance when already built (the values are the same)."""
-    p1, _ = sample_surface(v1, f1, n, rng)
-    p2, _ = sample_surface(v2, f2, n, rng)
-    d2 = MeshDistance(v2, f2, build="fast") if d2 is None else d2
+    d1, d2: the meshes' MeshDistance when already built, on the same arrays (the values are
+    the same)."""
     d1 = MeshDistance(v1, f1, build="fast") if d1 is None else d1
+    d2 = MeshDistance(v2, f2, build="fast") if d2 is None else d2
+    # drawn from the meshes' kept samplers (the draws of sample_surface): a caller that
+    # keeps d1 or d2 draws from that mesh again without making its sampler twice
+    p1, _ = d1.sample_surface(n, rng)
+    p2, _ = d2.sample_surface(n, rng)
     d = np.concatenate([d2.approx_unsigned(p1), d1.approx_unsigned(p2)])
     return float(d.max()), float(d.mean())
 
