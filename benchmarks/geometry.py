@@ -54,6 +54,7 @@ from shapegen_data.config import GeometryConfig  # noqa: E402
 from shapegen_data.geometry import compute_geometry  # noqa: E402
 from shapegen_data.geometry.normalize import load_normalized  # noqa: E402
 from shapegen_data.geometry.watertight import effective_offset, offset_surface  # noqa: E402
+from shapegen_data.pipeline.units import geometry_object  # noqa: E402
 
 CAR = "shapenet/ShapeNetCore.v2/02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
 SHIP = "shapenet/ShapeNetCore.v2/04530566/5ab59d297f4534876dad87cc54a5dfee/models/model_normalized.obj"
@@ -143,21 +144,86 @@ def run_original(exe: Path, path: Path, res: int = 256) -> dict:
         shutil.rmtree(work, ignore_errors=True)
 
 
-def bench_against_original(meshes, exe: Path, repeat: int) -> dict:
-    """Our whole stage and the original's 256^3 grid, alternating mesh by mesh."""
+class StagePool:
+    """The geometry stage as ``shapegen build`` runs it on this machine: the local executor's
+    own pool (one spawned process per core, each with its share of the geometry threads),
+    every object through ``geometry_object``. Seconds per mesh = wall time of a batch of
+    copies of the mesh / their number (the pool is started and warmed first, as a build
+    starts it once)."""
+
+    def __init__(self):
+        from shapegen_data.config import BuildConfig  # noqa: PLC0415
+        from shapegen_data.pipeline.executors import LocalExecutor  # noqa: PLC0415
+
+        self.cfg = BuildConfig()
+        self.executor = LocalExecutor(self.cfg)
+        self.pool = self.executor._geometry_pool()
+        self.workers = self.executor.workers
+
+    def _specs(self, path: Path, n: int) -> list:
+        from shapegen_data.pipeline.units import ObjectSpec  # noqa: PLC0415
+
+        return [ObjectSpec(uid=f"bench{i}", dataset="bench", category="bench", path=str(path),
+                           rel_path=path.name, source_sha256="", key="") for i in range(n)]
+
+    def _cpu(self) -> float:
+        """CPU seconds (all threads) the pool's processes have used so far."""
+        tick = os.sysconf("SC_CLK_TCK")
+        total = 0.0
+        for pid in list(self.pool._processes):
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+            except OSError:
+                pass
+        return total
+
+    def per_mesh(self, path: Path, copies: int) -> dict:
+        specs = self._specs(path, copies)
+        c0, t0 = self._cpu(), time.perf_counter()
+        results = list(self.pool.map(geometry_object, specs, [self.cfg] * len(specs)))
+        wall, cpu = time.perf_counter() - t0, self._cpu() - c0
+        bad = [r[2] for r in results if r[1] is None]
+        if bad:
+            raise RuntimeError(f"geometry failed on {path}: {bad[0]}")
+        return {"wall": wall / copies, "cpu": cpu / copies, "copies": copies,
+                "workers": self.workers}
+
+    def warm(self, path: Path) -> None:
+        self.per_mesh(path, self.workers)
+
+    def close(self) -> None:
+        self.executor.close()
+
+
+def bench_against_original(meshes, exe: Path, repeat: int, copies: int) -> dict:
+    """Our whole stage (one mesh alone, and the stage's process pool over ``copies`` copies
+    of it) and the original's 256^3 grid, alternating mesh by mesh."""
     cfg = GeometryConfig()
+    pool = StagePool()
     out = {}
-    for name, path in meshes:
-        ours, orig = None, None
-        for _ in range(max(1, repeat)):
-            (_, _), wall, cpu = _timed(lambda: compute_geometry(path, cfg, seed=0, uid="bench"))
-            if ours is None or wall < ours["wall"]:
-                ours = {"wall": wall, "cpu": cpu}
-            if orig is None:  # ~40 s a call: once per mesh
-                orig = run_original(exe, path)
-        out[name] = {"ours_stage": ours, "original_grid_256": orig,
-                     "ratio_wall": orig["wall"] / ours["wall"],
-                     "ratio_cpu": orig["cpu"] / max(ours["cpu"], 1e-9)}
+    try:
+        pool.warm(meshes[0][1])
+        for name, path in meshes:
+            ours, orig, staged = None, None, None
+            for _ in range(max(1, repeat)):
+                (_, _), wall, cpu = _timed(lambda: compute_geometry(path, cfg, seed=0,
+                                                                    uid="bench"))
+                if ours is None or wall < ours["wall"]:
+                    ours = {"wall": wall, "cpu": cpu}
+                row = pool.per_mesh(path, copies)
+                if staged is None or row["wall"] < staged["wall"]:
+                    staged = row
+                if orig is None:  # ~30 s a call: once per mesh
+                    orig = run_original(exe, path)
+            out[name] = {"ours_stage": ours, "ours_stage_pool": staged,
+                         "original_grid_256": orig,
+                         "ratio_wall": orig["wall"] / ours["wall"],
+                         "ratio_pool": orig["wall"] / staged["wall"],
+                         "ratio_cpu": orig["cpu"] / max(ours["cpu"], 1e-9)}
+    finally:
+        pool.close()
     return out
 
 
@@ -205,6 +271,8 @@ def main(argv=None):
                                        "default $SHAPEGEN_ORIGINAL_SDF")
     ap.add_argument("--sections", default="stage,original,resolution,faces")
     ap.add_argument("--threads", type=int, help="geometry threads (SHAPEGEN_GEOMETRY_THREADS)")
+    ap.add_argument("--copies", type=int, default=6,
+                    help="copies of each mesh through the stage's pool per timing")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     if args.threads:
@@ -227,18 +295,25 @@ def main(argv=None):
     if "original" in sections:
         exe = original_binary(args.original)
         if exe is not None:
-            ro = bench_against_original(meshes, exe, max(1, args.repeat - 1))
+            ro = bench_against_original(meshes, exe, max(1, args.repeat - 1), args.copies)
             report["original"] = ro
             for name, row in ro.items():
-                o, s = row["original_grid_256"], row["ours_stage"]
+                o, s, p = row["original_grid_256"], row["ours_stage"], row["ours_stage_pool"]
                 print(f"{name}: original 256^3 computeDistanceField {o['wall']:.2f} s wall "
-                      f"({o['cpu']:.2f} s cpu); ours, whole stage {s['wall']:.2f} s wall "
-                      f"({s['cpu']:.2f} s cpu): {row['ratio_wall']:.1f}x wall, "
-                      f"{row['ratio_cpu']:.1f}x cpu")
+                      f"({o['cpu']:.2f} s cpu); ours, whole stage: {p['wall']:.2f} s/mesh in "
+                      f"the stage's pool ({p['workers']} processes, {p['copies']} copies, "
+                      f"{p['cpu']:.2f} cpu s/mesh) = {row['ratio_pool']:.1f}x; one mesh "
+                      f"alone {s['wall']:.2f} s wall ({s['cpu']:.2f} s cpu) = "
+                      f"{row['ratio_wall']:.1f}x wall, {row['ratio_cpu']:.1f}x cpu")
+            pool_mean = np.mean([r["ours_stage_pool"]["wall"] for r in ro.values()])
             ours_mean = np.mean([r["ours_stage"]["wall"] for r in ro.values()])
             orig_mean = np.mean([r["original_grid_256"]["wall"] for r in ro.values()])
-            bench_line = (f"BENCH geometry: ours {ours_mean:.2f} s/mesh (whole stage) | original "
-                          f"256^3 grid alone {orig_mean:.2f} s/mesh | {orig_mean / ours_mean:.1f}x")
+            per = " ".join(f"{n} {r['ratio_pool']:.1f}x" for n, r in ro.items())
+            bench_line = (f"BENCH geometry: ours {pool_mean:.2f} s/mesh (whole stage, the "
+                          f"build's pool of {p['workers']}; one mesh alone {ours_mean:.2f} s) | "
+                          f"original 256^3 grid alone {orig_mean:.2f} s/mesh | "
+                          f"{orig_mean / pool_mean:.1f}x ({per}; alone "
+                          f"{orig_mean / ours_mean:.1f}x)")
     resolutions = [int(x) for x in args.resolutions.split(",")]
     if "resolution" in sections:
         for name, path in meshes:

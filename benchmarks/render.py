@@ -13,8 +13,9 @@ For each preset, interleaved per object (a shared machine's load hits all alike)
   no light tree (``cycles.light_tree``: with one or two lamps it only costs time), adaptive
   sampling as the presets set it (threshold 0.01, at least 4 of the 25 samples);
 - baseline, the original's process model: a fresh Python + bpy process per object, the whole
-  frame, no adaptive sampling (2.79 had none), and every view rendered twice (image passes,
-  then normals through an emission material); the same samples, bounces, resolution and denoiser quality and prefilter as ours,
+  frame, no adaptive sampling (2.79 had none), on LRBg every lamp hidden and shown again
+  before each view (the original's jitter_lights), and every view rendered twice (image
+  passes, then normals through an emission material); the same samples, bounces, resolution and denoiser quality and prefilter as ours,
   once at each preset's own denoiser settings and once at Blender's default (HIGH quality,
   ACCURATE prefilter).
 Both as wall seconds and as CPU seconds (all threads; steadier on a loaded machine), and the
@@ -98,7 +99,16 @@ def baseline_child(plan_file: str, out_file: str) -> None:
     vl.use_pass_normal = False
     vl.use_pass_object_index = True  # the original's segmentation
     cycles = 0.0
+    # The original's jitter_lights (LRBg: more than one light type) hid every lamp and showed
+    # it again before each view; Basic left its one lamp alone. Those writes are its own cost
+    # (each makes Blender rebuild the depsgraph's relations), so the process model keeps them;
+    # the lamp powers then are set_light's (the images are ours to the bit).
+    jitter = len(plan.scene.lights.types) > 1
+    lamps = [bpy.data.objects[n] for n in ("shapegen_area", "shapegen_point")]
     for view in plan.views:
+        for lamp in lamps if jitter else ():
+            lamp.hide_render = True
+            lamp.hide_render = False
         cycles += blender.render_view(plan, view, str(work / f"image_{view.index}.exr"))[0]
     # second pass: every material replaced by an emission of the camera-space normal
     mat = bpy.data.materials.new("normals")
@@ -174,7 +184,10 @@ def quality(job, scene, cam, views: int, ref_samples: int, photos) -> list[dict]
     poses = PoseConfig(dof=3, views=views)
     settings = [("reference", {"cycles.samples": ref_samples, "cycles.denoiser_quality": "HIGH",
                                "cycles.denoise_prefilter": "ACCURATE",
-                               "cycles.crop_to_object": False}),
+                               "cycles.crop_to_object": False,
+                               # every pixel its 256 samples: a reference that stops where
+                               # ours stops would share our early samples and flatter us
+                               "cycles.adaptive_threshold": 0.0}),
                 ("today (whole frame)", ORIGINAL_SAMPLING),
                 ("ours (preset)", {})]
     ref, rows = None, []

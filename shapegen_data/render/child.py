@@ -19,6 +19,7 @@ import tempfile
 import threading
 import time
 import traceback
+from concurrent.futures import ThreadPoolExecutor
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -80,13 +81,12 @@ def render_object(plan, photos, log, threads: int, cycles_device: str,
         mask = np.zeros((V, R, R), bool)
         albedo = np.zeros((V, R, R, 3), np.uint8) if plan.albedo else None
         t_cycles = 0.0
-        t_post = 0.0
+        t_post = [0.0]
         flat_bg = np.broadcast_to(srgb_decode(np.asarray(plan.background_color, np.float32)),
                                   (R, R, 3))
-        for v, view in enumerate(plan.views):
-            exr = os.path.join(work, f"view_{v:03d}.exr")
-            dt, box = blender.render_view(plan, view, exr)
-            t_cycles += dt
+
+        def post(v, view, exr, box):
+            """View v's passes into the arrays (its own rows of each: threads never meet)."""
             t = time.perf_counter()
             p = blender.read_passes(exr)
             os.unlink(exr)
@@ -108,7 +108,22 @@ def render_object(plan, photos, log, threads: int, cycles_device: str,
             if albedo is not None:
                 albedo[v][win] = np.where(mask[v][win][..., None],
                                           to_uint8(srgb_encode(p["Diffuse Color"])), 0)
-            t_post += time.perf_counter() - t
+            t_post[0] += time.perf_counter() - t
+
+        # Each view's read-back and post-processing (numpy, OpenEXR: the GIL released) run on
+        # a second thread while Cycles traces the next view; Blender's own steps between
+        # renders (sync, EXR writing) leave a core free for it.
+        with ThreadPoolExecutor(1, thread_name_prefix="shapegen-post") as pool:
+            pending = None
+            for v, view in enumerate(plan.views):
+                exr = os.path.join(work, f"view_{v:03d}.exr")
+                dt, box = blender.render_view(plan, view, exr)
+                t_cycles += dt
+                if pending is not None:
+                    pending.result()  # a failed view stops the object here
+                pending = pool.submit(post, v, view, exr, box)
+            if pending is not None:
+                pending.result()
         t = time.perf_counter()
         purged = blender.clear_object()
         t_clear = time.perf_counter() - t
@@ -118,7 +133,7 @@ def render_object(plan, photos, log, threads: int, cycles_device: str,
            "warnings": warnings,
            "timing": {"child_s": time.perf_counter() - t0, "load_s": t_load,
                       "cpu_s": time.process_time() - c0,
-                      "cycles_s": t_cycles, "post_s": t_post, "clear_s": t_clear},
+                      "cycles_s": t_cycles, "post_s": t_post[0], "clear_s": t_clear},
            "purged_ids": purged, "rss_mb": blender.rss_mb()}
     if albedo is not None:
         out["albedo"] = albedo
