@@ -3,7 +3,7 @@ beside the original's 256^3 computeDistanceField on the same meshes in the same 
 
     PYTHONPATH=. python benchmarks/geometry.py [--fixtures DIR] [--repeat 3] [--json OUT]
         [--original PATH/computeDistanceField] [--sections stage,original,resolution,faces]
-        [--threads N]
+        [--threads N] [--copies 6]
 
 The baseline: the original repository's binary (SDFNet/isosurface/computeDistanceField, with
 its libraries), called exactly as its gt_gen/create_sdf.py calls it (``<obj> 256 256 256 -s
@@ -21,7 +21,12 @@ part of this repository; to run it (Debian 12):
 Without it (no --original, no SHAPEGEN_ORIGINAL_SDF, or not runnable) that row is skipped.
 The original's 256^3 grid alone is timed (not its marching cubes, sampling or h5 writing);
 ours is the whole stage. Both are wall seconds per mesh on the same machine, our stage and
-the binary alternating mesh by mesh; CPU seconds (all threads) beside them.
+the binary alternating mesh by mesh; CPU seconds (all threads) beside them. Ours is timed
+twice: as ``shapegen build`` runs the stage (the local executor's own pool, one process per
+core, --copies copies of the mesh at a time: seconds per mesh = batch wall time / copies),
+the BENCH figure, and one mesh alone in this process (every core on its distance queries).
+The original binary already keeps every core busy on one mesh (its CPU seconds are about
+twice its wall seconds on 2 cores), so one call per mesh is its own throughput.
 
 Reports, for the car (02958343, 29K faces) and ship (04530566, 50K faces) fixtures:
 - the whole stage and each step at the default config (resolution 256, 100K points each),
