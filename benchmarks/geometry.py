@@ -3,7 +3,7 @@ beside the original's 256^3 computeDistanceField on the same meshes in the same 
 
     PYTHONPATH=. python benchmarks/geometry.py [--fixtures DIR] [--repeat 3] [--json OUT]
         [--original PATH/computeDistanceField] [--sections stage,original,resolution,faces]
-        [--threads N] [--copies 6]
+        [--threads N] [--copies K]
 
 The baseline: the original repository's binary (SDFNet/isosurface/computeDistanceField, with
 its libraries), called exactly as its gt_gen/create_sdf.py calls it (``<obj> 256 256 256 -s
@@ -23,7 +23,8 @@ The original's 256^3 grid alone is timed (not its marching cubes, sampling or h5
 ours is the whole stage. Both are wall seconds per mesh on the same machine, our stage and
 the binary alternating mesh by mesh; CPU seconds (all threads) beside them. Ours is timed
 twice: as ``shapegen build`` runs the stage (the local executor's own pool, one process per
-core, --copies copies of the mesh at a time: seconds per mesh = batch wall time / copies),
+core, --copies copies of the mesh at a time, by default 3 per process: seconds per mesh =
+batch wall time / copies),
 the BENCH figure, and one mesh alone in this process (every core on its distance queries).
 The original binary already keeps every core busy on one mesh (its CPU seconds are about
 twice its wall seconds on 2 cores), so one call per mesh is its own throughput.
@@ -151,7 +152,8 @@ def run_original(exe: Path, path: Path, res: int = 256) -> dict:
 
 class StagePool:
     """The geometry stage as ``shapegen build`` runs it on this machine: the local executor's
-    own pool (one spawned process per core, each with its share of the geometry threads),
+    own pool (one spawned process per core, each with its share of the cores' geometry
+    threads, or --threads / SHAPEGEN_GEOMETRY_THREADS where set),
     every object through ``geometry_object``. Seconds per mesh = wall time of a batch of
     copies of the mesh / their number (the pool is started and warmed first, as a build
     starts it once)."""
@@ -207,6 +209,10 @@ def bench_against_original(meshes, exe: Path, repeat: int, copies: int) -> dict:
     of it) and the original's 256^3 grid, alternating mesh by mesh."""
     cfg = GeometryConfig()
     pool = StagePool()
+    copies = 3 * pool.workers if copies is None else copies
+    if copies < 1:
+        pool.close()
+        raise SystemExit(f"--copies {copies}: at least 1")
     out = {}
     try:
         pool.warm(meshes[0][1])
@@ -276,8 +282,9 @@ def main(argv=None):
                                        "default $SHAPEGEN_ORIGINAL_SDF")
     ap.add_argument("--sections", default="stage,original,resolution,faces")
     ap.add_argument("--threads", type=int, help="geometry threads (SHAPEGEN_GEOMETRY_THREADS)")
-    ap.add_argument("--copies", type=int, default=6,
-                    help="copies of each mesh through the stage's pool per timing")
+    ap.add_argument("--copies", type=int, default=None,
+                    help="copies of each mesh through the stage's pool per timing (default: "
+                         "3 per pool process, so every process is busy to the end)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     if args.threads:

@@ -11,7 +11,8 @@ For each preset, interleaved per object (a shared machine's load hits all alike)
   where it renders object after object), one render per view, each view traced, denoised
   and written only inside the object's projected bounding box (``cycles.crop_to_object``),
   no light tree (``cycles.light_tree``: with one or two lamps it only costs time), adaptive
-  sampling as the presets set it (threshold 0.01, at least 4 of the 25 samples);
+  sampling as the presets set it (threshold 0.01 on LRBg, 0.05 on Basic, at least 4 of
+  the 25 samples);
 - baseline, the original's process model: a fresh Python + bpy process per object, the whole
   frame, no adaptive sampling (2.79 had none), on LRBg every lamp hidden and shown again
   before each view (the original's jitter_lights), and every view rendered twice (image

@@ -63,9 +63,12 @@ def main(mesh: str, root: str, out: str) -> None:
         hidden = render(view, lamps=False)
         for o in off:
             o.hide_render = False
+        power = {n: bpy.data.objects[n].data.energy for n in LAMPS}
         for n in LAMPS:
             bpy.data.objects[n].data.energy = 0.0
         dark = render(view, lamps=False)
+        for n in LAMPS:  # as set_light left them: the next view finds this one's lamp lit
+            bpy.data.objects[n].data.energy = power[n]
         rows.append({"lamps": sorted(on),
                      "max_diff": {k: float(np.abs(ours[k] - hidden[k]).max()) for k in ours},
                      "lit_mean": float(ours["Combined"][..., :3].mean()),

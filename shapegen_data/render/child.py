@@ -110,9 +110,10 @@ def render_object(plan, photos, log, threads: int, cycles_device: str,
                                           to_uint8(srgb_encode(p["Diffuse Color"])), 0)
             t_post[0] += time.perf_counter() - t
 
-        # Each view's read-back and post-processing (numpy, OpenEXR: the GIL released) run on
-        # a second thread while Cycles traces the next view; Blender's own steps between
-        # renders (sync, EXR writing) leave a core free for it.
+        # Each view's read-back and post-processing run on a second thread while Cycles
+        # renders the next view (bpy releases the GIL while it renders); Blender's own steps
+        # between renders (sync, EXR writing) leave a core free for it. post_s therefore
+        # overlaps cycles_s: the two no longer add up to the object's time.
         with ThreadPoolExecutor(1, thread_name_prefix="shapegen-post") as pool:
             pending = None
             for v, view in enumerate(plan.views):
