@@ -22,10 +22,10 @@ Without it (no --original, no SHAPEGEN_ORIGINAL_SDF, or not runnable) that row i
 The original's 256^3 grid alone is timed (not its marching cubes, sampling or h5 writing);
 ours is the whole stage. Both are wall seconds per mesh on the same machine, our stage and
 the binary alternating mesh by mesh; CPU seconds (all threads) beside them. Ours is timed
-twice: as ``shapegen build`` runs the stage (the local executor's own pool, one process per
-core, --copies copies of the mesh at a time, by default 3 per process: seconds per mesh =
-batch wall time / copies),
-the BENCH figure, and one mesh alone in this process (every core on its distance queries).
+twice: as ``shapegen build`` runs the stage (the BENCH figure: the local executor's own pool,
+one process per core, --copies copies of the mesh at a time, by default 3 per process;
+seconds per mesh = batch wall time / copies), and one mesh alone in this process (every
+core on its distance queries).
 The original binary already keeps every core busy on one mesh (its CPU seconds are about
 twice its wall seconds on 2 cores), so one call per mesh is its own throughput.
 
@@ -56,11 +56,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shapegen_data.config import GeometryConfig  # noqa: E402
+from shapegen_data.config import BuildConfig, GeometryConfig  # noqa: E402
 from shapegen_data.geometry import compute_geometry  # noqa: E402
 from shapegen_data.geometry.normalize import load_normalized  # noqa: E402
 from shapegen_data.geometry.watertight import effective_offset, offset_surface  # noqa: E402
-from shapegen_data.pipeline.units import geometry_object  # noqa: E402
+from shapegen_data.pipeline.executors import LocalExecutor  # noqa: E402
+from shapegen_data.pipeline.units import ObjectSpec, geometry_object  # noqa: E402
 
 CAR = "shapenet/ShapeNetCore.v2/02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
 SHIP = "shapenet/ShapeNetCore.v2/04530566/5ab59d297f4534876dad87cc54a5dfee/models/model_normalized.obj"
@@ -159,17 +160,12 @@ class StagePool:
     starts it once)."""
 
     def __init__(self):
-        from shapegen_data.config import BuildConfig  # noqa: PLC0415
-        from shapegen_data.pipeline.executors import LocalExecutor  # noqa: PLC0415
-
         self.cfg = BuildConfig()
         self.executor = LocalExecutor(self.cfg)
         self.pool = self.executor._geometry_pool()
         self.workers = self.executor.workers
 
     def _specs(self, path: Path, n: int) -> list:
-        from shapegen_data.pipeline.units import ObjectSpec  # noqa: PLC0415
-
         return [ObjectSpec(uid=f"bench{i}", dataset="bench", category="bench", path=str(path),
                            rel_path=path.name, source_sha256="", key="") for i in range(n)]
 
@@ -209,10 +205,7 @@ def bench_against_original(meshes, exe: Path, repeat: int, copies: int) -> dict:
     of it) and the original's 256^3 grid, alternating mesh by mesh."""
     cfg = GeometryConfig()
     pool = StagePool()
-    copies = 3 * pool.workers if copies is None else copies
-    if copies < 1:
-        pool.close()
-        raise SystemExit(f"--copies {copies}: at least 1")
+    copies = copies or 3 * pool.workers
     out = {}
     try:
         pool.warm(meshes[0][1])
@@ -287,6 +280,8 @@ def main(argv=None):
                          "3 per pool process, so every process is busy to the end)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    if args.copies is not None and args.copies < 1:
+        ap.error("--copies must be at least 1")
     if args.threads:
         os.environ["SHAPEGEN_GEOMETRY_THREADS"] = str(args.threads)
     sections = set(args.sections.split(","))

@@ -16,9 +16,9 @@ For each preset, interleaved per object (a shared machine's load hits all alike)
 - baseline, the original's process model: a fresh Python + bpy process per object, the whole
   frame, no adaptive sampling (2.79 had none), on LRBg every lamp hidden and shown again
   before each view (the original's jitter_lights), and every view rendered twice (image
-  passes, then normals through an emission material); the same samples, bounces, resolution and denoiser quality and prefilter as ours,
-  once at each preset's own denoiser settings and once at Blender's default (HIGH quality,
-  ACCURATE prefilter).
+  passes, then normals through an emission material); the same samples, bounces,
+  resolution, denoiser quality and prefilter as ours, once at each preset's own denoiser
+  settings and once at Blender's default (HIGH quality, ACCURATE prefilter).
 Both as wall seconds and as CPU seconds (all threads; steadier on a loaded machine), and the
 share of our wall time outside Cycles' ``render.render`` calls. Then the quality check: PSNR
 of the RGB on the object's pixels against a reference of 256 samples (denoiser HIGH), for

@@ -183,15 +183,15 @@ def set_camera(plan: ObjectPlan, view: ViewPlan) -> None:
 def set_light(view: ViewPlan) -> None:
     """Turn on the view's lamps (at most one of each type) and put the others out.
 
-    A lamp not in the view keeps shining nothing (power 0) rather than being hidden: any
-    write to ``hide_render``, even of the value it has, makes Blender rebuild the depsgraph's
-    relations and Cycles sync the whole scene again (about 20 ms a view, the mesh's BVH
-    included), while Cycles leaves a lamp of power 0 out of its light list, so the images are
-    the same to the bit (tests/test_render_lights.py)."""
+    A lamp not in the view stays in the scene at power 0 rather than being hidden: any write
+    to ``hide_render``, even of the value it has, makes Blender rebuild the depsgraph's
+    relations and Cycles sync the whole scene again (15-25 ms a view here, more on larger
+    meshes), while a lamp of power 0 gives images the same to the bit as a hidden one, light
+    tree on or off (tests/test_render_lights.py)."""
     by_type = {lp.type: lp for lp in view.lights}
     for name, kind in (("shapegen_area", "AREA"), ("shapegen_point", "POINT")):
         obj = bpy.data.objects[name]
-        if obj.hide_render:  # lamps made by setup_scene are visible; an older file's may not be
+        if obj.hide_render:  # setup_scene makes them visible; only a caller hides one
             obj.hide_render = False
         lp = by_type.get(kind)
         light = obj.data
