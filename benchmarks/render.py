@@ -5,6 +5,8 @@ process model, at equal Cycles and denoiser settings, in one run.
     python benchmarks/render.py --quick           # 1 object, 10 views, PSNR on 3 views
     python benchmarks/render.py --denoisers preset  # only the presets' own denoiser settings
     python benchmarks/render.py --scenes lrbg --objects 3 --json
+    python benchmarks/render.py --scenes lrbg --denoisers preset \
+        --set cycles.adaptive_threshold=1.0   # ours changed (the baseline keeps its settings)
 
 For each preset, interleaved per object (a shared machine's load hits all alike):
 - ours: one persistent worker (started and warmed on another object first, as in a build,
@@ -44,7 +46,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from shapegen_data.config import CameraConfig, PoseConfig, load_scene, replace  # noqa: E402
+from shapegen_data.config import (CameraConfig, PoseConfig, load_scene, replace,  # noqa: E402
+                                 replace_checked)
+from shapegen_data.errors import ConfigError  # noqa: E402
 from shapegen_data.geometry.normalize import load_normalized  # noqa: E402
 from shapegen_data.render import RenderJob, RenderWorker  # noqa: E402
 from shapegen_data.render.backgrounds import bundled_backgrounds, list_photos  # noqa: E402
@@ -179,9 +183,11 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
 
 
-def quality(job, scene, cam, views: int, ref_samples: int, photos) -> list[dict]:
+def quality(job, scene, cam, views: int, ref_samples: int, photos, ours=None,
+            label: str = "ours (preset)") -> list[dict]:
     """PSNR on the object's pixels against a many-sample reference: today's images (no crop)
-    and ours."""
+    and ours (``scene``, or ``ours`` when given: the reference and today's images keep
+    ``scene``)."""
     poses = PoseConfig(dof=3, views=views)
     settings = [("reference", {"cycles.samples": ref_samples, "cycles.denoiser_quality": "HIGH",
                                "cycles.denoise_prefilter": "ACCURATE",
@@ -190,10 +196,11 @@ def quality(job, scene, cam, views: int, ref_samples: int, photos) -> list[dict]
                                # ours stops would share our early samples and flatter us
                                "cycles.adaptive_threshold": 0.0}),
                 ("today (whole frame)", ORIGINAL_SAMPLING),
-                ("ours (preset)", {})]
+                (label, None)]
     ref, rows = None, []
     for name, ch in settings:
-        with RenderWorker(replace(scene, **ch), cam, poses, device="cpu",
+        with RenderWorker(replace(scene, **ch) if ch is not None else (ours or scene), cam,
+                          poses, device="cpu",
                           backgrounds=photos) as w:
             r = w.render(job)
         if ref is None:
@@ -208,18 +215,21 @@ def quality(job, scene, cam, views: int, ref_samples: int, photos) -> list[dict]
 
 def bench_scene(name: str, a, js, photos, denoiser: str) -> dict:
     """One preset at its own denoiser settings ("preset") or at Blender's default, HIGH
-    quality with the ACCURATE prefilter ("HIGH"), the same for ours and the baseline."""
+    quality with the ACCURATE prefilter ("HIGH"), the same for ours and the baseline.
+    ``a.set`` changes ours alone: the baseline, the reference and today's images keep the
+    preset."""
     scene = replace(load_scene(name), **{"cycles.samples": a.samples})
     if denoiser == "HIGH":
         scene = replace(scene, **{"cycles.denoiser_quality": "HIGH",
                                   "cycles.denoise_prefilter": "ACCURATE"})
+    mine = replace_checked(scene, "--set", **a.set)
     cam = CameraConfig(resolution=a.resolution)
     poses = PoseConfig(dof=3, views=a.views)
     sizes = photo_sizes(photos) if scene.background.mode == "photos" else None
     rep: dict = {"scene": name, "denoiser": scene.cycles.denoiser_quality,
                  "prefilter": scene.cycles.denoise_prefilter, "ours": [], "baseline": []}
     t_made = time.perf_counter()
-    with RenderWorker(scene, cam, poses, device="cpu", backgrounds=photos) as w:
+    with RenderWorker(mine, cam, poses, device="cpu", backgrounds=photos) as w:
         # a persistent worker starts once per build: time it apart from the objects
         warm = jobs(len(OBJECTS))[-1]
         rep["worker_start_and_first_object_s"] = timed_render(w, warm, t_made)["wall_s"]
@@ -245,11 +255,24 @@ def bench_scene(name: str, a, js, photos, denoiser: str) -> dict:
     else:
         del rep["baseline"]
     if not a.skip_psnr and denoiser == "preset":
-        rep["psnr"] = quality(js[0], scene, cam, a.psnr_views, a.reference_samples, photos)
+        rep["psnr"] = quality(js[0], scene, cam, a.psnr_views, a.reference_samples, photos,
+                              mine, "ours (--set)" if a.set else "ours (preset)")
         today, new = rep["psnr"]
         s["psnr_object_change_db"] = new["psnr_object"] - today["psnr_object"]
     rep["summary"] = s
     return rep
+
+
+def parse_setting(text: str) -> tuple[str, object]:
+    """'cycles.adaptive_threshold=1.0' -> ('cycles.adaptive_threshold', 1.0): the value as
+    JSON (numbers, true/false), else the text itself ('HIGH')."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        sys.exit(f"--set {text!r}: expected KEY=VALUE, e.g. cycles.adaptive_threshold=1.0")
+    try:
+        return key.strip(), json.loads(value)
+    except json.JSONDecodeError:
+        return key.strip(), value.strip()
 
 
 def main() -> None:
@@ -267,6 +290,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="1 object, 10 views, PSNR on 3 views")
     ap.add_argument("--skip-baseline", action="store_true")
     ap.add_argument("--skip-psnr", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="change ours' scene alone, e.g. cycles.adaptive_threshold=1.0 (every "
+                         "pixel stops at Cycles' first convergence check, sample 16); the "
+                         "baseline, the PSNR reference and today's images keep the preset; "
+                         "repeatable")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--baseline-child", nargs=2, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -275,10 +303,17 @@ def main() -> None:
         return
     if a.quick:
         a.objects, a.views, a.psnr_views = 1, 10, 3
+    a.set = dict(parse_setting(s) for s in a.set)
+    for name in a.scenes.split(","):  # a wrong key or value stops here, before any render
+        try:
+            replace_checked(load_scene(name), "--set", **a.set)
+        except ConfigError as e:
+            sys.exit(str(e))
     js = jobs(a.objects)
     photos = list_photos(bundled_backgrounds())
     report = {"settings": {"objects": len(js), "views": a.views, "resolution": a.resolution,
-                           "samples": a.samples, "cpu_count": os.cpu_count(),
+                           "samples": a.samples, "ours_changed": a.set,
+                           "cpu_count": os.cpu_count(),
                            "load_average": os.getloadavg()[0]},
               "scenes": [bench_scene(n, a, js, photos, d) for d in a.denoisers.split(",")
                          for n in a.scenes.split(",")]}
@@ -289,6 +324,8 @@ def main() -> None:
     print(f"{st['objects']} objects x {st['views']} views, {st['resolution']} px, "
           f"{st['samples']} samples, {st['cpu_count']} CPUs, load {st['load_average']:.1f} "
           f"at the start (shared: noisy; the CPU-second ratio is the steadier one)")
+    if a.set:
+        print(f"ours changed: {a.set} (the baseline and today's images keep their settings)")
     for rep in report["scenes"]:
         s = rep["summary"]
         print(f"{rep['scene']} (denoiser {rep['denoiser']}, prefilter {rep['prefilter']}, "
