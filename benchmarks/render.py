@@ -7,6 +7,8 @@ process model, at equal Cycles and denoiser settings, in one run.
     python benchmarks/render.py --scenes lrbg --objects 3 --json
     python benchmarks/render.py --scenes lrbg --denoisers preset \
         --set cycles.adaptive_threshold=1.0   # ours changed (the baseline keeps its settings)
+    python benchmarks/render.py --scenes lrbg --variant cycles.denoise=false \
+        --variant cycles.adaptive_threshold=1.0,cycles.denoise_guides=RGB  # ours vs ours
 
 For each preset, interleaved per object (a shared machine's load hits all alike):
 - ours: one persistent worker (started and warmed on another object first, as in a build,
@@ -263,6 +265,37 @@ def bench_scene(name: str, a, js, photos, denoiser: str) -> dict:
     return rep
 
 
+def compare_variants(name: str, a, js, photos) -> dict:
+    """Ours under the preset (with ``--set``) and under each ``--variant``, one persistent
+    worker each (warmed first), the objects rendered by every worker in turn, the order of
+    the workers reversed every round: on a shared machine the steadiest comparison of
+    settings. Mean seconds per object of each, and the preset's mean over each variant's."""
+    base = replace_checked(replace(load_scene(name), **{"cycles.samples": a.samples}), "--set",
+                           **a.set)
+    cam = CameraConfig(resolution=a.resolution)
+    poses = PoseConfig(dof=3, views=a.views)
+    labels = ["preset"] + [json.dumps(v) for v in a.variant]
+    scenes = [base] + [replace_checked(base, "--variant", **v) for v in a.variant]
+    times: list[list[float]] = [[] for _ in scenes]
+    workers = [RenderWorker(sc, cam, poses, device="cpu", backgrounds=photos) for sc in scenes]
+    try:
+        warm = jobs(len(OBJECTS))[-1]
+        for w in workers:
+            w.render(warm)
+        for r in range(a.rounds):
+            order = list(range(len(workers)))
+            for job in js:
+                for i in (order if r % 2 == 0 else order[::-1]):
+                    times[i].append(timed_render(workers[i], job, None)["wall_s"])
+    finally:
+        for w in workers:
+            w.close()
+    means = [float(np.mean(t)) for t in times]
+    return {"scene": name, "rounds": a.rounds,
+            "variants": [{"variant": lab, "s_per_object": m, "preset_over_this": means[0] / m}
+                         for lab, m in zip(labels, means)]}
+
+
 def parse_setting(text: str) -> tuple[str, object]:
     """'cycles.adaptive_threshold=1.0' -> ('cycles.adaptive_threshold', 1.0): the value as
     JSON (numbers, true/false), else the text itself ('HIGH')."""
@@ -295,6 +328,10 @@ def main() -> None:
                          "pixel stops at Cycles' first convergence check, sample 16); the "
                          "baseline, the PSNR reference and today's images keep the preset; "
                          "repeatable")
+    ap.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE[,KEY=VALUE]",
+                    help="time ours under the preset and under this change of it, interleaved "
+                         "object by object (no baseline, no PSNR); repeatable")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of --variant timing")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--baseline-child", nargs=2, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -304,11 +341,29 @@ def main() -> None:
     if a.quick:
         a.objects, a.views, a.psnr_views = 1, 10, 3
     a.set = dict(parse_setting(s) for s in a.set)
+    a.variant = [dict(parse_setting(s) for s in v.split(",")) for v in a.variant]
     for name in a.scenes.split(","):  # a wrong key or value stops here, before any render
         try:
-            replace_checked(load_scene(name), "--set", **a.set)
+            for flag, v in [("--set", a.set)] + [("--variant", v) for v in a.variant]:
+                replace_checked(load_scene(name), flag, **v)
         except ConfigError as e:
             sys.exit(str(e))
+    if a.variant:
+        if a.rounds < 1:
+            sys.exit("--rounds must be at least 1")
+        js = jobs(a.objects)
+        photos = list_photos(bundled_backgrounds())
+        reports = [compare_variants(n, a, js, photos) for n in a.scenes.split(",")]
+        if a.json:
+            print(json.dumps({"variants": reports}))
+            return
+        for rep in reports:
+            print(f"{rep['scene']}: ours, {len(js)} objects x {a.views} views x {rep['rounds']} "
+                  f"rounds, interleaved{' (with ' + str(a.set) + ')' if a.set else ''}:")
+            for v in rep["variants"]:
+                print(f"  {v['variant']:60s} {v['s_per_object']:6.2f} s/object, preset / this "
+                      f"= {v['preset_over_this']:.3f}")
+        return
     js = jobs(a.objects)
     photos = list_photos(bundled_backgrounds())
     report = {"settings": {"objects": len(js), "views": a.views, "resolution": a.resolution,
