@@ -296,12 +296,12 @@ def compare_variants(name: str, a, js, photos) -> dict:
                          for lab, m in zip(labels, means)]}
 
 
-def parse_setting(text: str) -> tuple[str, object]:
+def parse_setting(text: str, flag: str = "--set") -> tuple[str, object]:
     """'cycles.adaptive_threshold=1.0' -> ('cycles.adaptive_threshold', 1.0): the value as
     JSON (numbers, true/false), else the text itself ('HIGH')."""
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
-        sys.exit(f"--set {text!r}: expected KEY=VALUE, e.g. cycles.adaptive_threshold=1.0")
+        sys.exit(f"{flag} {text!r}: expected KEY=VALUE, e.g. cycles.adaptive_threshold=1.0")
     try:
         return key.strip(), json.loads(value)
     except json.JSONDecodeError:
@@ -341,7 +341,7 @@ def main() -> None:
     if a.quick:
         a.objects, a.views, a.psnr_views = 1, 10, 3
     a.set = dict(parse_setting(s) for s in a.set)
-    a.variant = [dict(parse_setting(s) for s in v.split(",")) for v in a.variant]
+    a.variant = [dict(parse_setting(s, "--variant") for s in v.split(",")) for v in a.variant]
     for name in a.scenes.split(","):  # a wrong key or value stops here, before any render
         try:
             for flag, v in [("--set", a.set)] + [("--variant", v) for v in a.variant]:
