@@ -185,11 +185,10 @@ def psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10 * np.log10(255.0 ** 2 / mse)
 
 
-def quality(job, scene, cam, views: int, ref_samples: int, photos, ours=None,
-            label: str = "ours (preset)") -> list[dict]:
-    """PSNR on the object's pixels against a many-sample reference: today's images (no crop)
-    and ours (``scene``, or ``ours`` when given: the reference and today's images keep
-    ``scene``)."""
+def quality(job, scene, ours, cam, views: int, ref_samples: int, photos, label: str
+            ) -> list[dict]:
+    """PSNR on the object's pixels against a many-sample reference of ``scene``: today's
+    images (``scene`` without crop or adaptive sampling) and ours (the scene ``ours``)."""
     poses = PoseConfig(dof=3, views=views)
     settings = [("reference", {"cycles.samples": ref_samples, "cycles.denoiser_quality": "HIGH",
                                "cycles.denoise_prefilter": "ACCURATE",
@@ -201,9 +200,8 @@ def quality(job, scene, cam, views: int, ref_samples: int, photos, ours=None,
                 (label, None)]
     ref, rows = None, []
     for name, ch in settings:
-        with RenderWorker(replace(scene, **ch) if ch is not None else (ours or scene), cam,
-                          poses, device="cpu",
-                          backgrounds=photos) as w:
+        with RenderWorker(ours if ch is None else replace(scene, **ch), cam, poses,
+                          device="cpu", backgrounds=photos) as w:
             r = w.render(job)
         if ref is None:
             ref = r
@@ -257,8 +255,8 @@ def bench_scene(name: str, a, js, photos, denoiser: str) -> dict:
     else:
         del rep["baseline"]
     if not a.skip_psnr and denoiser == "preset":
-        rep["psnr"] = quality(js[0], scene, cam, a.psnr_views, a.reference_samples, photos,
-                              mine, "ours (--set)" if a.set else "ours (preset)")
+        rep["psnr"] = quality(js[0], scene, mine, cam, a.psnr_views, a.reference_samples,
+                              photos, "ours (--set)" if a.set else "ours (preset)")
         today, new = rep["psnr"]
         s["psnr_object_change_db"] = new["psnr_object"] - today["psnr_object"]
     rep["summary"] = s
@@ -348,11 +346,11 @@ def main() -> None:
                 replace_checked(load_scene(name), flag, **v)
         except ConfigError as e:
             sys.exit(str(e))
+    if a.variant and a.rounds < 1:
+        sys.exit("--rounds must be at least 1")
+    js = jobs(a.objects)
+    photos = list_photos(bundled_backgrounds())
     if a.variant:
-        if a.rounds < 1:
-            sys.exit("--rounds must be at least 1")
-        js = jobs(a.objects)
-        photos = list_photos(bundled_backgrounds())
         reports = [compare_variants(n, a, js, photos) for n in a.scenes.split(",")]
         if a.json:
             print(json.dumps({"variants": reports}))
@@ -364,8 +362,6 @@ def main() -> None:
                 print(f"  {v['variant']:60s} {v['s_per_object']:6.2f} s/object, preset / this "
                       f"= {v['preset_over_this']:.3f}")
         return
-    js = jobs(a.objects)
-    photos = list_photos(bundled_backgrounds())
     report = {"settings": {"objects": len(js), "views": a.views, "resolution": a.resolution,
                            "samples": a.samples, "ours_changed": a.set,
                            "cpu_count": os.cpu_count(),
