@@ -137,15 +137,19 @@ def _pop_executor_options(opts: dict) -> dict | None:
                    "repeatable. Default: basic and lrbg.")
 @click.option("--dof", type=click.Choice(["2", "3"]), default="3", show_default=True,
               help="2: azimuth/elevation views; 3: a random object rotation first.")
-@click.option("--pose-mode", type=click.Choice(["uniform", "original"]), default="uniform",
-              show_default=True,
-              help="3-DOF object rotation: uniform over all rotations, or the original's "
-                   "(azimuth [0, 360) about +y, then elevation [-90, 90] about +x).")
+@click.option("--pose-mode", type=click.Choice(["uniform", "original"]), default=None,
+              help="3-DOF object rotation: uniform over all rotations (the default), or the "
+                   "original's (azimuth [0, 360) about +y, then elevation [-90, 90] about +x; "
+                   "what --profile paper sets).")
 @click.option("--views", type=int, default=25, show_default=True, help="Views per object.")
 @click.option("--resolution", type=int, default=256, show_default=True, help="Image size (px).")
 @click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
 @click.option("--backgrounds", type=click.Path(path_type=Path), default=None,
               help="Folder of background photos (SUN397-style); default: the bundled ones.")
+@click.option("--profile", type=click.Choice(["paper"]), default=None,
+              help="paper: every choice of the original at once (original poses and light "
+                   "jitter, fixed samples, the nearest denoiser, SUN backgrounds required "
+                   "via --backgrounds); default: the presets with our corrections.")
 @click.option("--sdf-points", type=int, default=100_000, show_default=True)
 @click.option("--surface-points", type=int, default=100_000, show_default=True)
 @click.option("--iou-points", type=int, default=100_000, show_default=True)
@@ -198,6 +202,10 @@ def build(root, out, **opts):
               show_default=True)
 @click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
 @click.option("--backgrounds", type=click.Path(path_type=Path), default=None)
+@click.option("--profile", type=click.Choice(["paper"]), default=None,
+              help="paper: every choice of the original at once (original poses and light "
+                   "jitter, fixed samples, the nearest denoiser, SUN backgrounds required "
+                   "via --backgrounds); default: the presets with our corrections.")
 @click.option("--workers", type=int, default=0)
 @click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto")
 @click.option("--executor", type=click.Choice(["local", "ray", "slurm"]), default="local")

@@ -162,8 +162,9 @@ class LightConfig:
 
 @dataclass(frozen=True)
 class SceneCameraConfig:
-    """Camera values a scene may fix (the original's ABC renders: 35 mm, 224 px); 0 keeps the
-    build's (``--resolution`` and the 50 mm default)."""
+    """Camera values a scene may fix (the original's ABC renders: 224 px, and
+    empty_scene.blend's 50 mm lens); 0 keeps the build's (``--resolution`` and the 50 mm
+    default)."""
 
     focal_length_mm: float = _f(0.0, lo=0.0, hi=1000.0, doc="0: the build's lens")
     resolution: int = _f(0, lo=0, hi=8192, doc="0: the build's image size")
@@ -285,6 +286,71 @@ class BuildConfig:
     device: str = _f("auto", choices=("auto", "cpu", "gpu"), hash=False)
     render_worker: RenderWorkerConfig = field(default_factory=RenderWorkerConfig,
                                               metadata={"hash": False})
+
+
+# --------------------------------------------------------------------------- profiles
+#: ``--profile paper``: every choice of the original project at once, over whatever the scene
+#: presets and flags say (they keep our corrections). The values a scene gets:
+#: - light_jitter "original": one type drawn per view and applied to both lamps, both on, the
+#:   point strength range for both (Rendering/ShapeNet/generate.py, render_utils.py);
+#: - adaptive sampling off, so every pixel takes the scene's samples (25 on ShapeNet, 20 on
+#:   ABC: both JSONs' render_samples, which the presets already hold);
+#: - the denoiser as near as Cycles 5 has the original's: 2.79's feature-guided NLM denoiser
+#:   (use_denoising, radius 5) is gone; OIDN guided by the same features (albedo and normal),
+#:   at its full quality (HIGH) with the accurate prefilter (Blender's own defaults) is the
+#:   nearest, where our presets choose FAST for speed; the radius has no counterpart;
+#: - 2 bounces of every kind and no light tree (2.79 had none), smooth shading with 30-degree
+#:   sharp edges, as the presets;
+#: and the build gets the original's 3-DOF object rotation (``--pose-mode original``). Photo
+#: backgrounds must be the SUN397 scenes (``--backgrounds``), checked by the build.
+PROFILES = ("paper",)
+PAPER_SCENE = {
+    "light_jitter": "original",
+    "cycles.adaptive_threshold": 0.0,
+    "cycles.adaptive_min_samples": 0,
+    "cycles.denoise": True,
+    "cycles.denoiser_quality": "HIGH",
+    "cycles.denoise_prefilter": "ACCURATE",
+    "cycles.denoise_guides": "RGB_ALBEDO_NORMAL",
+    "cycles.max_bounces": 2,
+    "cycles.diffuse_bounces": 2,
+    "cycles.glossy_bounces": 2,
+    "cycles.transmission_bounces": 2,
+    "cycles.transparent_max_bounces": 2,
+    "cycles.light_tree": False,
+    "shading": "smooth",
+    "smooth_angle": 30.0,
+}
+PAPER_BUILD = {"poses.rotation": "original"}
+
+
+def _check_profile(profile: str | None) -> None:
+    if profile is not None and profile not in PROFILES:
+        raise ConfigError(f"--profile {profile!r}: expected one of {', '.join(PROFILES)}")
+
+
+def profile_scene(scene: SceneConfig, profile: str | None) -> SceneConfig:
+    """The scene under ``profile`` (None: unchanged). ``paper`` sets every value in
+    ``PAPER_SCENE`` whatever the preset or TOML said; the lights, materials, backgrounds,
+    samples and camera stay the scene's (the presets hold the original JSONs' values)."""
+    _check_profile(profile)
+    if profile is None:
+        return scene
+    return replace_checked(scene, f"--profile {profile}", **PAPER_SCENE)
+
+
+def profile_pose_mode(profile: str | None, pose_mode: str | None) -> str:
+    """The 3-DOF rotation (``--pose-mode``) under ``profile``: the profile's when the flag is
+    not given (None), the flag's when it agrees; a flag that contradicts the profile is a
+    ConfigError naming both (a profile that silently lost a choice would not reproduce)."""
+    _check_profile(profile)
+    if profile is None:
+        return pose_mode or "uniform"
+    want = PAPER_BUILD["poses.rotation"]
+    if pose_mode not in (None, want):
+        raise ConfigError(f"--pose-mode {pose_mode} contradicts --profile {profile} (which "
+                          f"sets --pose-mode {want}); drop one of them")
+    return want
 
 
 # --------------------------------------------------------------------------- hashing
@@ -564,6 +630,7 @@ __all__ = [
     "to_dict", "from_dict", "replace", "replace_checked",
     "load_scene", "scene_to_toml", "scenes_dir", "preset_names", "SplitPreset",
     "SubsetFractions", "SubsetCounts", "load_split_preset", "splits_dir",
-    "split_preset_names",
+    "split_preset_names", "PROFILES", "PAPER_SCENE", "PAPER_BUILD", "profile_scene",
+    "profile_pose_mode",
 ]
 

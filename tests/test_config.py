@@ -119,3 +119,66 @@ def test_replace_checked_validates_values_and_nested_configs():
         replace_checked(BuildConfig(), "cli", render_worker=RenderWorkerConfig(threads=-1))
     with pytest.raises(ConfigError, match="unknown key 'camera.colour'"):
         replace_checked(BuildConfig(), "cli", **{"camera.colour": 1})
+
+
+# --------------------------------------------------------------------------- --profile paper
+REFERENCE = Path("/work/shared/reference")
+
+
+@pytest.mark.parametrize("name,json_name", [
+    ("basic", "shapenet_rendering_parameters.json"),
+    ("lrbg", "shapenet_rendering_parameters.json"),
+    ("abc-basic", "abc_rendering_parameters.json"),
+    ("abc-lrbg", "abc_rendering_parameters.json")])
+def test_paper_profile_resolves_to_the_originals_choices(name, json_name):
+    """Every value the paper profile owns equals the original's: written out here from the
+    original's JSON and scripts, not from the profile's table."""
+    import json
+    if not (REFERENCE / json_name).is_file():
+        pytest.skip("reference JSONs not found")
+    rp = json.loads((REFERENCE / json_name).read_text())["render_parameters"]
+    preset = c.load_scene(name)
+    got = c.profile_scene(preset, "paper")
+    bounces = rp["max_bounces"]
+    want = c.replace(preset, light_jitter="original", shading="smooth", smooth_angle=30.0,
+                     cycles=c.CyclesConfig(
+                         samples=rp["render_samples"],            # fixed: no adaptive stop
+                         adaptive_threshold=0.0,
+                         max_bounces=bounces, diffuse_bounces=bounces,
+                         glossy_bounces=rp["glossy_bounces"],
+                         transmission_bounces=rp["transmission_bounces"],
+                         transparent_max_bounces=rp["transparent_max_bounces"],
+                         denoise=rp["use_denoising"],
+                         # 2.79's feature-guided denoiser -> OIDN on the same features at
+                         # full quality
+                         denoiser_quality="HIGH", denoise_prefilter="ACCURATE",
+                         denoise_guides="RGB_ALBEDO_NORMAL", light_tree=False,
+                         crop_to_object=preset.cycles.crop_to_object))
+    assert got == want
+    assert c.stable_hash(got) == c.stable_hash(want)
+    assert got.cycles.samples == (25 if json_name.startswith("shapenet") else 20)
+    # the presets alone keep our corrections: the profile is what changes them
+    assert c.stable_hash(preset) != c.stable_hash(got)
+    assert preset.light_jitter == "corrected" and preset.cycles.adaptive_threshold > 0
+    build = c.replace(c.BuildConfig(), **{"poses.rotation": c.profile_pose_mode("paper", None)})
+    assert build.poses.rotation == "original"
+    assert c.render_key(build, got) != c.render_key(c.BuildConfig(), got)
+
+
+def test_paper_profile_and_explicit_flags():
+    """--pose-mode beside --profile paper: the same value is fine, the other one an error
+    naming both; without the profile the flag (or uniform) stands. The scene's lights,
+    materials and camera are not the profile's: a user's TOML keeps them."""
+    assert c.profile_pose_mode(None, None) == "uniform"
+    assert c.profile_pose_mode(None, "original") == "original"
+    assert c.profile_pose_mode("paper", None) == "original"
+    assert c.profile_pose_mode("paper", "original") == "original"
+    with pytest.raises(ConfigError, match="--pose-mode uniform.*--profile paper"):
+        c.profile_pose_mode("paper", "uniform")
+    with pytest.raises(ConfigError, match="--profile 'dusk'"):
+        c.profile_scene(c.load_scene("basic"), "dusk")
+    mine = c.replace(c.load_scene("lrbg"), **{"lights.area_strength_range": (10.0, 20.0),
+                                               "cycles.samples": 64})
+    got = c.profile_scene(mine, "paper")
+    assert got.lights == mine.lights and got.cycles.samples == 64
+    assert c.profile_scene(mine, None) is mine

@@ -210,11 +210,14 @@ def test_presets_for_both_datasets_follow_their_json():
         assert [list(p) for p in lrbg.lights.point_locations] == lp["point_light_locations"]
         assert lrbg.lights.temperature_range == tuple(lp["light_temperature_range"])
         if names[0] == "abc-basic":
+            # the ABC script never applies the JSON's camera block (35 mm): empty_scene.blend's
+            # 50 mm on a 32 mm sensor stood; the JSON's render settings did apply
+            assert cam["focal_length_mm"] == 35
             for s in (basic, lrbg):
-                assert s.camera.focal_length_mm == cam["focal_length_mm"] == 35
+                assert s.camera.focal_length_mm == 50.0
                 assert s.camera.resolution == rp["resolution"] == 224
             cc = lrbg.render_camera(CameraConfig())
-            assert (cc.focal_length_mm, cc.resolution) == (35.0, 224)
+            assert (cc.focal_length_mm, cc.sensor_mm, cc.resolution) == (50.0, 32.0, 224)
         else:
             assert basic.render_camera(CameraConfig()) == CameraConfig()
 

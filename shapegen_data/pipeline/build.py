@@ -24,12 +24,12 @@ from tqdm import tqdm
 
 from .. import __version__
 from ..config import (BuildConfig, CameraConfig, PoseConfig, RenderWorkerConfig, SceneConfig,
-                      from_dict, geometry_key, load_scene, render_key, replace,
-                      replace_checked, stable_hash, to_dict)
+                      from_dict, geometry_key, load_scene, profile_pose_mode, profile_scene,
+                      render_key, replace, replace_checked, stable_hash, to_dict)
 from ..errors import InputError
 from ..fileio import file_sha256
 from ..geometry.distance import default_threads as geometry_threads
-from ..render.backgrounds import resolve_backgrounds
+from ..render.backgrounds import bundled_backgrounds, resolve_backgrounds
 from ..shards.index import DatasetState
 from ..shards.schema import GEOMETRY_DIR, RENDERS_DIR
 from ..sources import Record, discover, safe_name
@@ -83,6 +83,36 @@ def make_stage_render(cfg: BuildConfig, scene: SceneConfig, name: str,
         bgs = resolve_backgrounds(scene.background.directory or backgrounds_dir)
         key = stable_hash(key, _backgrounds_fingerprint(bgs))
     return Stage("render", name, f"{RENDERS_DIR}/{name}", key, scene, bgs)
+
+
+#: Above this many objects a photo render set on the bundled photos is worth a warning: the
+#: paper composites random SUN397 scenes, and five pictures behind every object of a real
+#: build is a different dataset (a demo or a test is fine).
+BUNDLED_BACKGROUNDS_WARN_OBJECTS = 100
+SUN397_LAYOUT = ("the SUN397 images (SUN397/<letter>/<category>/*.jpg, e.g. "
+                 "SUN397/a/abbey/sun_aaalbzqrimafwbiv.jpg; any folder tree of photos is read)")
+
+
+def check_backgrounds(scene: SceneConfig, name: str, backgrounds: str | Path | None,
+                      n_objects: int, profile: str | None) -> tuple[bool, str | None]:
+    """Where render set ``name`` takes its photos from, checked before any work:
+    -> (whether it falls back to the bundled photos, a warning line for the summary or None).
+
+    A colour background, the scene's own ``directory`` or ``--backgrounds`` is no fallback.
+    Under ``--profile paper`` a fallback is an InputError naming the flag and the SUN397
+    layout; otherwise it warns when more than BUNDLED_BACKGROUNDS_WARN_OBJECTS objects would
+    sit on the bundled photos."""
+    if scene.background.mode != "photos" or scene.background.directory or backgrounds:
+        return False, None
+    if profile == "paper":
+        raise InputError(f"--profile paper: scene '{name}' composites photo backgrounds, "
+                         f"so it needs --backgrounds DIR with {SUN397_LAYOUT}; the bundled "
+                         f"photos in {bundled_backgrounds()} are not the paper's")
+    if n_objects > BUNDLED_BACKGROUNDS_WARN_OBJECTS:
+        return True, (f"warning: render set '{name}': {n_objects} objects on the bundled "
+                      f"background photos ({bundled_backgrounds()}); the paper composites "
+                      f"random SUN397 scenes: pass --backgrounds DIR with {SUN397_LAYOUT}")
+    return True, None
 
 
 def _source_sha(state: DatasetState, rec: Record) -> str:
@@ -184,7 +214,7 @@ def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[s
 
 
 def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
-               echo: Callable[[str], None]) -> int:
+               echo: Callable[[str], None], warnings: list[str] = ()) -> int:
     total_bytes = sum(s["bytes"] for s in state.index["shards"])
     failed_any = False
     for r in reports:
@@ -198,17 +228,23 @@ def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
     echo(f"dataset: {len(state.objects)} objects, {len(state.index['shards'])} shards, "
          f"{total_bytes / 1e6:.1f} MB, {seconds:.1f} s; failures in "
          f"{state.out / 'failures.jsonl'}")
+    for w in warnings:
+        echo(w)
     return 1 if failed_any else 0
 
 
-def _render_entry(cfg: BuildConfig, scene: SceneConfig, stage: Stage) -> dict:
-    """index.json's record of a render set: its scene, and the poses it was rendered with."""
+def _render_entry(cfg: BuildConfig, scene: SceneConfig, stage: Stage,
+                  profile: str | None = None, bundled: bool = False) -> dict:
+    """index.json's record of a render set: its scene, and the poses it was rendered with;
+    ``profile``: the --profile it was made under (None: none); ``bundled_backgrounds``: its
+    photos are the bundled ones (a fallback; never under --profile paper)."""
     # "camera" is the build's (what `shapegen render` starts from); "render_camera" the one
-    # the images were made with, after the values the scene fixes (the abc presets' 35 mm).
+    # the images were made with, after the values the scene fixes (the abc presets' 224 px).
     return {"scene": to_dict(scene), "scene_hash": stable_hash(scene), "key": stage.key,
             "render_camera": to_dict(scene.render_camera(cfg.camera)),
             "seed": cfg.seed, "camera": to_dict(cfg.camera), "poses": to_dict(cfg.poses),
-            "backgrounds": len(stage.backgrounds)}
+            "backgrounds": len(stage.backgrounds), "profile": profile,
+            "bundled_backgrounds": bundled}
 
 
 def _with_samples(scene: SceneConfig, samples: int | None) -> SceneConfig:
@@ -228,7 +264,7 @@ def _parse_stages(stages: str) -> set[str]:
 
 
 def build_dataset(root, out, *, source="shapenet", split=None, subset="all", scenes=(),
-                  dof="3", pose_mode="uniform", views=25, resolution=256, samples=None,
+                  dof="3", pose_mode=None, views=25, resolution=256, samples=None,
                   backgrounds=None,
                   sdf_points=100_000, surface_points=100_000, iou_points=100_000,
                   grid_resolution=256, shard_size=128, workers=0, executor="local",
@@ -236,9 +272,12 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                   ray_address=None, merge_only=False, retry_failed=False,
                   echo: Callable[[str], None] | None = None,
                   geometry_overrides: dict | None = None, executor_options: dict | None = None,
-                  render_worker: RenderWorkerConfig | None = None) -> int:
+                  render_worker: RenderWorkerConfig | None = None,
+                  profile: str | None = None) -> int:
     """Build (or resume) the dataset at ``out`` from the tree at ``root``; -> exit status.
-    ``render_worker``: how the render workers run (recycling, memory, timeout, threads)."""
+    ``render_worker``: how the render workers run (recycling, memory, timeout, threads).
+    ``profile``: "paper" for every original choice (config.PAPER_SCENE, PAPER_BUILD; photo
+    scenes need ``backgrounds``); ``pose_mode`` None: the profile's, else "uniform"."""
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
     todo = _parse_stages(stages)
@@ -254,15 +293,21 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                           "geometry.iou_points": iou_points,
                           "geometry.grid_resolution": grid_resolution,
                           "camera.resolution": resolution, "poses.dof": int(dof),
-                          "poses.views": views, "poses.rotation": pose_mode},
+                          "poses.views": views,
+                          "poses.rotation": profile_pose_mode(profile, pose_mode)},
         **{f"geometry.{k}": v for k, v in (geometry_overrides or {}).items()},
         **({"render_worker": render_worker} if render_worker is not None else {}))
-    scene_cfgs = [_with_samples(load_scene(s), samples) for s in (scenes or ("basic", "lrbg"))]
+    # the profile first, so --samples (a size, like --views) still wins over the scene's count
+    scene_cfgs = [_with_samples(profile_scene(load_scene(s), profile), samples)
+                  for s in (scenes or ("basic", "lrbg"))]
     if limit is not None and limit < 1:
         raise InputError(f"--limit {limit}: expected a positive number of objects")
     names = [safe_name(s.name) for s in scene_cfgs]
     if len(set(names)) != len(names):
         raise InputError(f"--scene: two scenes share the name {names}")
+    if "render" in todo:  # a paper build without SUN backgrounds stops before any work
+        for scene, name in zip(scene_cfgs, names):
+            check_backgrounds(scene, name, backgrounds, 0, profile)
     records = discover(root, source)
     subsets = resolve_split(records, source, split)
     chosen = select(records, subsets, subset)
@@ -289,13 +334,17 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
         chosen = _prepare_objects(state, chosen, subsets)
         unreadable -= len(chosen)
         stage_list: list[Stage] = []
+        warnings: list[str] = []
         if "geometry" in todo:
             stage_list.append(make_stage_geometry(cfg))
         if "render" in todo:
             for scene, name in zip(scene_cfgs, names):
                 st = make_stage_render(cfg, scene, name, backgrounds)
                 stage_list.append(st)
-                state.index["renders"][name] = _render_entry(cfg, scene, st)
+                bundled, warn = check_backgrounds(scene, name, backgrounds, len(chosen),
+                                                  profile)
+                warnings += [warn] if warn else []
+                state.index["renders"][name] = _render_entry(cfg, scene, st, profile, bundled)
         state.save()
         reports = []
         if unreadable:
@@ -305,20 +354,24 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                            **(executor_options or {})) as ex:
             for st in stage_list:
                 reports.append(run_stage(state, st, chosen, cfg, root_s, ex, retry_failed))
-        return _summarize(reports, state, time.perf_counter() - t0, echo)
+        return _summarize(reports, state, time.perf_counter() - t0, echo, warnings)
 
 
 def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgrounds=None,
                    workers=0, device="auto", executor="local", ray_address=None,
                    retry_failed=False, echo: Callable[[str], None] | None = None,
                    executor_options: dict | None = None,
-                   render_worker: RenderWorkerConfig | None = None) -> int:
+                   render_worker: RenderWorkerConfig | None = None,
+                   profile: str | None = None) -> int:
     """Render the objects of an existing dataset with ``scene`` into ``renders/<name>``,
-    with the poses of its existing render sets (paired data); geometry is untouched."""
+    with the poses of its existing render sets (paired data); geometry is untouched.
+    ``profile``: as for `build_dataset`; "paper" also needs the dataset's poses to be the
+    original's (2-DOF, or 3-DOF built with the original rotation)."""
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
-    scene_cfg = _with_samples(load_scene(scene), samples)
+    scene_cfg = _with_samples(profile_scene(load_scene(scene), profile), samples)
     name = safe_name(name or scene_cfg.name)
+    check_backgrounds(scene_cfg, name, backgrounds, 0, profile)
     with DatasetState(out, create=False) as state:
         state.remove_stale_temporaries()
         index = state.index
@@ -333,6 +386,11 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
             cfg = replace(cfg, seed=int(e.get("seed", cfg.seed)),
                           camera=from_dict(CameraConfig, e["camera"], where),
                           poses=from_dict(PoseConfig, e["poses"], where))
+        if profile is not None and cfg.poses.dof == 3 \
+                and cfg.poses.rotation != profile_pose_mode(profile, None):
+            raise InputError(f"--profile {profile}: {out} was posed with --pose-mode "
+                             f"{cfg.poses.rotation}; rebuild it with --profile {profile} for "
+                             f"the original's poses")
         root = Path(index["root"])
         uids = sorted(u for u, o in state.objects.items()
                       if (subset == "all" or o.get("split") == subset)
@@ -362,7 +420,8 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
             raise InputError(f"{out}: none of the {len(uids)} source meshes is readable under "
                              f"{root} (moved? the dataset was built from there)")
         st = make_stage_render(cfg, scene_cfg, name, backgrounds)
-        index["renders"][name] = _render_entry(cfg, scene_cfg, st)
+        bundled, warn = check_backgrounds(scene_cfg, name, backgrounds, len(recs), profile)
+        index["renders"][name] = _render_entry(cfg, scene_cfg, st, profile, bundled)
         state.save()
         with make_executor(executor, cfg, ray_address=ray_address,
                            **(executor_options or {})) as ex:
@@ -370,4 +429,5 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
         rep.failed += problems
         if problems:
             rep.reasons["source missing or changed"] += problems
-        return _summarize([rep], state, time.perf_counter() - t0, echo)
+        return _summarize([rep], state, time.perf_counter() - t0, echo,
+                          [warn] if warn else [])
