@@ -260,7 +260,16 @@ def _shade(mesh, shading: str, smooth_angle: float) -> None:
     shading ("smooth"), edges sharper than ``smooth_angle`` kept sharp in files that store
     normals (the 2.79 OBJ importer turned auto smooth on for them, at its default 30 degrees,
     and clearing the normals left it on). The Normal pass follows these normals;
-    Cycles turns each hit's normal toward the viewer."""
+    Cycles turns each hit's normal toward the viewer.
+
+    Edges that are not contiguous (used by one face or by more than two, as ShapeNet's
+    doubled faces leave them, or between faces wound opposite ways, which
+    ``recalc_face_normals`` cannot avoid on such meshes) are marked sharp too. Blender's own
+    corner normals already treat them as sharp, but Cycles 5.0 splits a mesh for its corner
+    normals only along the *marked* sharp edges and then keeps one normal per vertex, so a
+    vertex on an unmarked one took the normal of any face around it, and whole flat
+    triangles were shaded toward the normals of other faces (a ShapeNet airplane: 40 % of
+    the pixels inside flat regions more than 25 degrees from their face; 0 once marked)."""
     custom = mesh.attributes.get("custom_normal")
     if custom is not None:  # the importer makes them from vn lines only
         mesh.attributes.remove(custom)
@@ -270,6 +279,9 @@ def _shade(mesh, shading: str, smooth_angle: float) -> None:
     bm = bmesh.new()
     bm.from_mesh(mesh)
     bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
+    # bm.to_mesh writes the edges in this order: the indices hold for the mesh after it
+    bm.edges.index_update()
+    seams = [e.index for e in bm.edges if not e.is_contiguous]
     bm.to_mesh(mesh)
     bm.free()
     mesh.shade_smooth()
@@ -277,6 +289,19 @@ def _shade(mesh, shading: str, smooth_angle: float) -> None:
     # without (ABC's) were smooth everywhere
     if custom is not None and smooth_angle < 180.0:
         mesh.set_sharp_from_angle(angle=float(np.radians(smooth_angle)))
+    if seams:  # after set_sharp_from_angle, which resets the attribute
+        _mark_sharp(mesh, np.asarray(seams, dtype=np.int64))
+
+
+def _mark_sharp(mesh, edges: np.ndarray) -> None:
+    """Add ``edges`` (indices into mesh.edges) to the mesh's sharp edges."""
+    attr = mesh.attributes.get("sharp_edge")
+    if attr is None:
+        attr = mesh.attributes.new("sharp_edge", "BOOLEAN", "EDGE")
+    sharp = np.zeros(len(mesh.edges), dtype=bool)
+    attr.data.foreach_get("value", sharp)
+    sharp[edges] = True
+    attr.data.foreach_set("value", sharp)
 
 
 def _assign_lambertian(meshes, color) -> None:
