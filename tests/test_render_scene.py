@@ -186,6 +186,86 @@ def test_smooth_shading_follows_the_true_surface_flat_the_faces(spheres):
     assert np.abs(renders["smooth"]["rgb"].astype(int) - renders["flat"]["rgb"]).max() > 20
 
 
+def write_faceted(path: Path, fin: bool) -> None:
+    """A box (1 x 0.6 x 0.8, 8 shared vertices) with ``vn`` lines, every corner given its
+    face's normal, as ShapeNet files store them. ``fin``: a diagonal wall inside it from one
+    long edge to the opposite one, so those two edges have three faces (non-manifold, as
+    ShapeNet's doubled and internal faces leave many edges)."""
+    v = [(x, y, z) for x in (-0.5, 0.5) for y in (-0.3, 0.3) for z in (-0.4, 0.4)]
+    idx = {p: i + 1 for i, p in enumerate(v)}
+    faces, normals = [], []
+    for ax in range(3):
+        for s in (-1.0, 1.0):
+            n = np.zeros(3)
+            n[ax] = s
+            quad = [p for p in v if np.sign(p[ax]) == s]
+            o = [a for a in range(3) if a != ax]
+            quad.sort(key=lambda p: np.arctan2(p[o[1]], p[o[0]]))
+            a, b, c = (np.array(quad[i]) for i in range(3))
+            if np.dot(np.cross(b - a, c - a), n) < 0:
+                quad = quad[::-1]
+            normals.append(n)
+            q = [idx[p] for p in quad]
+            faces += [(q[0], q[1], q[2], len(normals)), (q[0], q[2], q[3], len(normals))]
+    if fin:  # corners (-.5,-.3,z) -> (.5,.3,z): vertices 1, 2 and 7, 8
+        n = np.array([0.6, -1.0, 0.0]) / np.linalg.norm([0.6, -1.0])
+        normals.append(n)
+        faces += [(1, 7, 8, len(normals)), (1, 8, 2, len(normals))]
+    with open(path, "w") as fh:
+        fh.writelines(f"v {x} {y} {z}\n" for x, y, z in v)
+        fh.writelines(f"vn {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in normals)
+        fh.writelines(f"f {a}//{k} {b}//{k} {c}//{k}\n" for a, b, c, k in faces)
+
+
+@pytest.fixture(scope="module")
+def faceted(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("faceted")
+    root = tmp / "root"
+    scene = replace(load_scene("basic"), **{"cycles.samples": 4})
+    out = {}
+    with RenderWorker(scene, CameraConfig(resolution=64), PoseConfig(dof=3, views=3),
+                      device="cpu", log_path=tmp / "blender.log") as w:
+        for name, fin in (("box", False), ("fin", True)):
+            path = root / "00000000" / name / "models" / "model_normalized.obj"
+            path.parent.mkdir(parents=True)
+            write_faceted(path, fin)
+            job, mesh = job_for(path, name, root)
+            out[name] = w.render(job), mesh
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["box", "fin"])
+def test_normal_pass_is_the_face_normal_on_flat_faces(faceted, name):
+    """Files with vn keep 30-degree sharp edges, so on a box every pixel inside a face
+    shows that face's normal. With the fin the two edges it meets are non-manifold; Cycles
+    split the mesh for its corner normals only along marked sharp edges, so the 4 corners on
+    them took one arbitrary face's normal, and 9 % of one view's pixels inside faces were
+    shaded up to 89 degrees off; the pass must follow the faces on both."""
+    r, mesh = faceted[name]
+    K = r["K"].astype(float)
+    checked = 0
+    for v in range(3):
+        w2c = r["world_to_camera"][v].astype(float)
+        m = r["mask"][v]
+        pts = C.back_project(r["depth"][v], K, w2c)
+        _, tri, _ = igl.point_mesh_squared_distance(pts, np.asarray(mesh.vertices, float),
+                                                    np.asarray(mesh.faces, np.int64))
+        face = np.zeros(m.shape + (3,))
+        face[m] = mesh.face_normals[tri] @ w2c[:3, :3].T
+        # inside a face: the pixel and its 8 neighbours all on (coplanar) faces of one normal
+        inside = m.copy()
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                near = np.roll(face, (dy, dx), axis=(0, 1))
+                inside &= np.abs(np.sum(near * face, axis=-1)) > 0.9999
+        cos = np.abs(np.sum(r["normal"][v].astype(float) * face, axis=-1))[inside]
+        checked += cos.size
+        # here within 1.4 degrees (float16 storage, the pixel filter at a face's border)
+        assert cos.min() > np.cos(np.radians(5)), (v, np.degrees(np.arccos(cos.min())))
+    assert checked > 500, checked
+
+
 # --------------------------------------------------------------------------- presets and CLI
 def test_presets_for_both_datasets_follow_their_json():
     ref = Path("/work/shared/reference")
