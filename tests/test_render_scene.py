@@ -303,6 +303,28 @@ def test_presets_for_both_datasets_follow_their_json():
 
 
 @pytest.mark.slow
+def test_abc_renders_carry_the_50_mm_lens_in_their_K(tmp_path):
+    """An ABC build with abc-basic: 224 px whatever --resolution says, and K's focal length
+    that of empty_scene.blend's camera, f = 50 / 32 * 224 = 350 px (the JSON's unused 35 mm
+    gave 245), principal point at the image centre."""
+    from shapegen_data.pipeline import build_dataset
+    from shapegen_data.shards import open_dataset
+    from conftest import ABC
+    out = tmp_path / "abc"
+    code = build_dataset(ABC, out, source="abc", scenes=("abc-basic",), limit=1, views=1,
+                         resolution=32, samples=1, sdf_points=500, surface_points=500,
+                         iou_points=500, grid_resolution=32, workers=1, dof="2",
+                         echo=lambda s: None)
+    assert code == 0, (out / "failures.jsonl").read_text()
+    ds = open_dataset(out)
+    view = ds.view(ds.uids[0], "abc-basic", 0)
+    assert view["rgb"].shape == (224, 224, 3)
+    K = view["K"].astype(float)
+    assert np.allclose(K, [[350.0, 0.0, 112.0], [0.0, 350.0, 112.0], [0.0, 0.0, 1.0]])
+    assert view["mask"].any()
+
+
+@pytest.mark.slow
 def test_build_flags_reach_the_config_and_the_stage_hash(tmp_path):
     from shapegen_data.cli import main
     from shapegen_data.config import BuildConfig, from_dict, geometry_key, render_key
