@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 from click.testing import CliRunner
 
-from conftest import BROKEN, REPO, TINY_BUILD, TINY_MODELS, make_tree
+from conftest import BACKGROUNDS, BROKEN, REPO, TINY_BUILD, TINY_MODELS, make_tree
 from shapegen_data.cli import main
 from shapegen_data.fileio import file_sha256
 from shapegen_data.pipeline import build_dataset
@@ -63,6 +63,10 @@ def test_index_lists_everything(tiny_dataset):
     assert idx["config"]["camera"]["distance"] == 2.75
     assert {"bpy", "numpy", "h5py", "shapegen"} <= set(idx["versions"])
     assert set(idx["renders"]) == {"basic", "lrbg"}
+    # lrbg fell back to the bundled photos (no --backgrounds): recorded per render set
+    assert idx["renders"]["lrbg"]["bundled_backgrounds"] is True
+    assert idx["renders"]["basic"]["bundled_backgrounds"] is False
+    assert idx["renders"]["lrbg"]["profile"] is None
     assert len(idx["objects"]) == len(TINY_MODELS)
     for s in idx["shards"]:
         p = tiny_dataset / s["path"]
@@ -264,6 +268,80 @@ def test_bad_inputs_exit_2(tmp_path):
     r = CliRunner().invoke(main, ["build", str(tmp_path), "--out", str(tmp_path / "o"),
                                   "--source", "folder", "--samples", "0"])
     assert r.exit_code == 2 and "cycles.samples" in r.output
+
+
+# --------------------------------------------------------------------------- --profile paper
+def test_paper_profile_without_sun_backgrounds_is_an_error(tmp_path):
+    """Before any work: the flag to pass and the layout it wants are named."""
+    tree = make_tree(tmp_path / "tree", models=TINY_MODELS[:1])
+    out = tmp_path / "o"
+    r = CliRunner().invoke(main, ["build", str(tree), "--out", str(out), "--profile", "paper",
+                                  "--scene", "basic", "--scene", "lrbg"])
+    assert r.exit_code == 2, r.output
+    assert "--backgrounds" in r.output and "SUN397" in r.output and "'lrbg'" in r.output
+    assert not out.exists()
+    # a flag that contradicts the profile is an error too, naming both
+    r = CliRunner().invoke(main, ["build", str(tree), "--out", str(out), "--profile", "paper",
+                                  "--scene", "basic", "--pose-mode", "uniform"])
+    assert r.exit_code == 2 and "--pose-mode uniform" in r.output \
+        and "--profile paper" in r.output, r.output
+
+
+def test_paper_profile_on_render_needs_sun_backgrounds_and_the_originals_poses(tiny_dataset,
+                                                                               tmp_path):
+    ds = _copy(tiny_dataset, tmp_path / "rp")
+    r = CliRunner().invoke(main, ["render", str(ds), "--scene", "lrbg", "--name", "p",
+                                  "--profile", "paper"])
+    assert r.exit_code == 2 and "--backgrounds" in r.output and "SUN397" in r.output, r.output
+    # the tiny dataset is 3-DOF with uniform rotations: not the paper's poses
+    r = CliRunner().invoke(main, ["render", str(ds), "--scene", "basic", "--name", "p",
+                                  "--profile", "paper"])
+    assert r.exit_code == 2 and "--pose-mode uniform" in r.output, r.output
+    assert "p" not in json.loads((ds / "index.json").read_text())["renders"]
+
+
+def test_bundled_photos_over_100_objects_warn_and_are_recorded():
+    """The check every photo render set of build and render goes through (the build's
+    summary prints the warning; the index keeps the flag, as the tiny dataset's shows)."""
+    from shapegen_data.config import load_scene
+    from shapegen_data.errors import InputError
+    from shapegen_data.pipeline.build import check_backgrounds
+    lrbg, basic = load_scene("lrbg"), load_scene("basic")
+    bundled, warn = check_backgrounds(lrbg, "lrbg", None, 101, None)
+    assert bundled and "101 objects" in warn and "--backgrounds" in warn and "SUN397" in warn
+    assert check_backgrounds(lrbg, "lrbg", None, 100, None) == (True, None)
+    assert check_backgrounds(lrbg, "lrbg", BACKGROUNDS, 10**6, None) == (False, None)
+    assert check_backgrounds(lrbg, "lrbg", BACKGROUNDS, 10**6, "paper") == (False, None)
+    assert check_backgrounds(basic, "basic", None, 10**6, "paper") == (False, None)
+    with pytest.raises(InputError, match="--backgrounds.*SUN397"):
+        check_backgrounds(lrbg, "lrbg", None, 1, "paper")
+
+
+def test_paper_profile_build_resolves_to_the_originals_settings(tmp_path):
+    """`build --profile paper` with SUN-style photos: the index records the profile, the
+    original's poses, and the lrbg scene with the original's jitter, fixed samples (here
+    --samples 1: a size, which wins over the scene's count) and the nearest denoiser."""
+    from shapegen_data.config import load_scene, profile_scene, replace, stable_hash
+    tree = make_tree(tmp_path / "tree", models=TINY_MODELS[:1])
+    out = tmp_path / "p"
+    r = CliRunner().invoke(main, ["build", str(tree), "--out", str(out), "--profile", "paper",
+                                  "--scene", "lrbg", "--backgrounds", str(BACKGROUNDS),
+                                  "--views", "2", "--resolution", "16", "--samples", "1",
+                                  "--sdf-points", "500", "--surface-points", "500",
+                                  "--iou-points", "500", "--grid-resolution", "32",
+                                  "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert "warning" not in r.output
+    idx = json.loads((out / "index.json").read_text())
+    assert idx["config"]["poses"]["rotation"] == "original"
+    entry = idx["renders"]["lrbg"]
+    assert entry["profile"] == "paper" and entry["bundled_backgrounds"] is False
+    scene = entry["scene"]
+    assert scene["light_jitter"] == "original"
+    assert scene["cycles"]["adaptive_threshold"] == 0 and scene["cycles"]["samples"] == 1
+    assert scene["cycles"]["denoiser_quality"] == "HIGH"
+    want = replace(profile_scene(load_scene("lrbg"), "paper"), **{"cycles.samples": 1})
+    assert entry["scene_hash"] == stable_hash(want)
 
 
 def _cli_build(tree: Path, out: Path) -> list[str]:
