@@ -214,7 +214,7 @@ def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[s
 
 
 def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
-               echo: Callable[[str], None], warnings: list[str] = ()) -> int:
+               echo: Callable[[str], None], warnings: tuple[str, ...] | list[str] = ()) -> int:
     total_bytes = sum(s["bytes"] for s in state.index["shards"])
     failed_any = False
     for r in reports:
