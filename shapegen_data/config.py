@@ -28,7 +28,9 @@ from .errors import ConfigError
 
 #: Bumped when a stage's code changes its output for the same configuration; part of the
 #: keys that make builds incremental (issue: "keyed by source sha256, config hash, code version").
-CODE_VERSIONS = {"geometry": 1, "render": 2}
+#: render 3: non-contiguous edges marked sharp, so Cycles shades (and the Normal pass holds)
+#: the corner normals Blender computes on non-manifold meshes (issue 23).
+CODE_VERSIONS = {"geometry": 1, "render": 3}
 
 
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
