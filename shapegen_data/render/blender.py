@@ -268,7 +268,7 @@ def _shade(mesh, shading: str, smooth_angle: float) -> None:
     corner normals already treat them as sharp, but Cycles 5.0 splits a mesh for its corner
     normals only along the *marked* sharp edges and then keeps one normal per vertex, so a
     vertex on an unmarked one took the normal of any face around it, and whole flat
-    triangles were shaded toward the normals of other faces (a ShapeNet airplane: 40 % of
+    triangles were shaded toward the normals of other faces (a ShapeNet airplane: 41-47 % of
     the pixels inside flat regions more than 25 degrees from their face; 0 once marked)."""
     custom = mesh.attributes.get("custom_normal")
     if custom is not None:  # the importer makes them from vn lines only
