@@ -332,8 +332,9 @@ _common_train = [
     click.option("--seed", type=int, default=0, show_default=True),
     click.option("--threads", type=int, default=0, show_default=True,
                  help="torch threads of the training process (0: torch's default)."),
-    click.option("--amp/--no-amp", default=True, show_default=True,
-                 help="Mixed precision (float16 autocast) on CUDA; no effect on the CPU."),
+    click.option("--amp/--no-amp", default=False, show_default=True,
+                 help="Mixed precision (float16 autocast, gradient scaler) on CUDA; the "
+                      "default is float32, as the original trained. No effect on the CPU."),
     click.option("--image-size", type=int, default=224, show_default=True,
                  help="Side the input image is resized to (px)."),
     click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate."),
@@ -379,6 +380,9 @@ def train_estimator(out, **opts):
               help="Run directory of a trained estimator (for --input est).")
 @click.option("--points", type=int, default=2048, show_default=True,
               help="SDF points per object per step.")
+@click.option("--depth-8bit/--depth-float", "depth_8bit", default=True, show_default=True,
+              help="For --input gt/est: normalized depth through 8 bits before resizing, as "
+                   "the original loader read its depth files; --depth-float keeps floats.")
 @_run
 def train_sdfnet(out, **opts):
     """Train SDFNet (or the OccNet VC baseline with --rep occ)."""
@@ -400,8 +404,13 @@ def train_sdfnet(out, **opts):
 @click.option("--resolution", type=int, default=64, show_default=True,
               help="Grid cells a side over the box of side 1.7 (the original's 64).")
 @click.option("--coarse", type=int, default=None,
-              help="Coarsest grid of the coarse-to-fine extraction (default 16, the "
-                   "original MISE's; 0: evaluate every grid point).")
+              help="Extraction. Default: SDF (networks and --oracle alike) on every grid "
+                   "node, as the original; occupancy by the original's MISE from 16 cells. "
+                   "0: every node. N: coarse to fine from N cells; for SDF it refines every "
+                   "cell with a corner within sqrt(3) x the cell's side of the surface "
+                   "level, which gives the dense mesh exactly for an exact distance (the "
+                   "oracle) and for any network whose values change no faster than that; "
+                   "for occupancy, where values straddle the level.")
 @click.option("--convention", type=click.Choice(["paper", "occnet"]), default="paper",
               show_default=True)
 @click.option("--limit", type=int, default=None)

@@ -1,18 +1,26 @@
-"""Surfaces from implicit functions: the evaluation grid, coarse-to-fine sampling, marching
-cubes (numpy only; the function is any callable on points, a network or an exact SDF).
+"""Surfaces from implicit functions: the evaluation grid, dense or coarse-to-fine sampling,
+marching cubes (numpy only; the function is any callable on points, a network or an exact SDF).
 
 The grid is the original's (SDFNet ``config.py`` ``box_size``, ``utils.generate_mesh_sdf``):
 ``resolution`` cells, ``resolution + 1`` points a side, over the axis-aligned cube of side
 BOX = 1.7 centred on the origin, large enough for a normalized object (corners up to 0.87
 from the centre) turned into a viewer-centred frame.
 
-Coarse to fine (after Occupancy Networks' MISE): the function is sampled on a grid of
-``resolution / 2^k`` cells (at least COARSE cells), then k times the grid is halved in spacing
-and the function is evaluated only at the new points of the cells next to the surface: cells
-whose corner values straddle the level, or, for an exact SDF (the oracle), lie within the
-cell's diagonal of it (an SDF is 1-Lipschitz, so no surface passes through a cell whose
-corners are all farther), dilated by one cell. Elsewhere values are linear interpolations of
-the coarser grid, which keep the sign of cells the surface does not cross, so marching cubes finds no surface there.
+Dense (the default for SDF, as the original's ``generate_mesh_sdf``): the function at every
+node. Coarse to fine (an option): the function is sampled on a grid of ``resolution / 2^k``
+cells (at least ``coarse`` cells), then k times the grid is halved in spacing and the
+function is evaluated only at the new points of the cells chosen by a refinement rule;
+elsewhere values are linear interpolations of the coarser grid. Two rules, chosen by what the
+values are, never by where they come from (a network and the oracle take the same path):
+
+- ``rule="lipschitz"`` (SDF): refine every cell some corner of which lies within
+  ``lipschitz * sqrt(3) * h`` of the level (h the cell's side). If the function is
+  ``lipschitz``-Lipschitz (an exact signed distance is 1-Lipschitz), a cell that the level set
+  crosses has every corner within that bound, so every crossed cell is refined, and the
+  mesh is the dense grid's exactly, however thin the part (see :func:`sample_grid`).
+- ``rule="straddle"`` (occupancy, the original's MISE): refine cells whose corner values
+  straddle the level, dilated by one cell; a part thinner than a coarse cell that no coarse
+  node sees is lost.
 """
 
 from __future__ import annotations
@@ -26,8 +34,10 @@ from skimage.measure import marching_cubes
 #: The original's evaluation box side and grid (64 cells, 65 points a side).
 BOX = 1.7
 RESOLUTION = 64
-#: The coarsest grid the refinement starts from (cells a side).
+#: The coarsest grid of the original's MISE (occupancy; cells a side).
 COARSE = 16
+#: Refinement rules of the coarse-to-fine sampling (see the module docstring).
+RULES = ("lipschitz", "straddle")
 
 
 def grid_axis(resolution: int, box: float = BOX) -> np.ndarray:
@@ -39,8 +49,12 @@ def grid_points(resolution: int, box: float = BOX) -> tuple[np.ndarray, np.ndarr
     """Axis samples (R + 1,) and the grid's points ((R + 1)^3, 3) float32, x slowest
     (volume[i, j, k] sits at (axis[i], axis[j], axis[k]))."""
     axis = grid_axis(resolution, box)
+    return axis, _points_of(axis)
+
+
+def _points_of(axis: np.ndarray) -> np.ndarray:
     x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
-    return axis, np.stack([x, y, z], -1).reshape(-1, 3)
+    return np.stack([x, y, z], -1).reshape(-1, 3)
 
 
 def _corners(vol: np.ndarray) -> list[np.ndarray]:
@@ -49,14 +63,22 @@ def _corners(vol: np.ndarray) -> list[np.ndarray]:
     return [vol[i:i + n, j:j + n, k:k + n] for i in (0, 1) for j in (0, 1) for k in (0, 1)]
 
 
-def active_cells(vol: np.ndarray, level: float, spacing: float, sdf: bool) -> np.ndarray:
-    """(n, n, n) bool: cells of a (n+1)^3 volume the surface may cross."""
+def active_cells(vol: np.ndarray, level: float, spacing: float, rule: str = "lipschitz",
+                 lipschitz: float = 1.0) -> np.ndarray:
+    """(n, n, n) bool: the cells of a (n+1)^3 volume (cells of side ``spacing``) to refine.
+
+    ``rule="straddle"``: corner values on both sides of ``level`` (MISE). ``"lipschitz"``:
+    that, or some corner within ``lipschitz * sqrt(3) * spacing`` of the level; a
+    ``lipschitz``-Lipschitz function's level set meets no other cell (every point of a cell
+    is within its diagonal, sqrt(3) * spacing, of every corner).
+    """
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, not {rule!r}")
     c = _corners(vol)
-    lo = np.minimum.reduce(c)
-    hi = np.maximum.reduce(c)
-    out = (lo <= level) & (hi >= level)
-    if sdf:
-        out |= np.minimum.reduce([np.abs(x - level) for x in c]) < spacing * np.sqrt(3.0)
+    out = (np.minimum.reduce(c) <= level) & (np.maximum.reduce(c) >= level)
+    if rule == "lipschitz":
+        bound = float(lipschitz) * float(spacing) * np.sqrt(3.0)
+        out |= np.minimum.reduce([np.abs(x - level) for x in c]) <= bound
     return out
 
 
@@ -102,30 +124,50 @@ def levels_of(resolution: int, coarse: int = COARSE) -> tuple[int, int]:
 
 
 def sample_grid(fn: Callable[[np.ndarray], np.ndarray], resolution: int = RESOLUTION,
-                box: float = BOX, *, level: float = 0.0, sdf: bool = True,
-                coarse: int | None = COARSE) -> tuple[np.ndarray, np.ndarray, int]:
-    """The function on the grid of ``resolution`` cells, evaluated coarse to fine.
+                box: float = BOX, *, level: float = 0.0, coarse: int | None = None,
+                rule: str = "lipschitz", lipschitz: float = 1.0, sdf: bool | None = None
+                ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The function on the grid of ``resolution`` cells over the cube of side ``box``.
 
-    fn: (N, 3) float32 points -> (N,) values (called a few times with the points still
-    needed). ``sdf``: values are exact signed distances (1-Lipschitz; enables the distance
-    test, e.g. the oracle), else any function whose surface is the ``level`` set (a network's
-    SDF or occupancy: the straddle test alone, as MISE). ``coarse`` None: every grid point is
-    evaluated (dense). Returns (axis (R+1,), volume (R+1)^3 float32, number of points
-    evaluated).
+    fn: (N, 3) float32 points -> (N,) values (called once per level with the points still
+    needed; it batches them to its device itself). ``coarse`` None or 0: every node
+    evaluated (dense, the original's SDF extraction). ``coarse`` N > 0: from a grid of at
+    least N cells (:func:`levels_of`), refined by ``rule`` (the module docstring);
+    ``lipschitz`` is the slope bound of the "lipschitz" rule. ``sdf`` (older callers): True
+    for the "lipschitz" rule, False for "straddle".
+
+    What is guaranteed: with ``rule="lipschitz"`` and a function that is
+    ``lipschitz``-Lipschitz (an exact signed distance, the oracle, with 1), every node of a
+    cell the level set crosses is evaluated and every other node has the sign of the dense
+    value, so marching cubes gives the dense grid's mesh exactly, thin parts included. A
+    network trained to a signed distance is close to 1-Lipschitz where it fits its data but
+    is not bound to it: a dip to the level steeper than ``lipschitz`` inside a cell whose
+    corners all lie beyond the bound is missed (the dense grid, the default, misses nothing
+    at its nodes). With ``"straddle"`` only parts seen by a coarse node survive.
+
+    Returns (axis (R+1,) float32, volume (R+1)^3 float32, number of points evaluated).
     """
-    if coarse is None:
-        start, k = int(resolution), 0
-    else:
-        start, k = levels_of(resolution, coarse)
-    axis, pts = grid_points(start, box)
-    vol = np.asarray(fn(pts), dtype=np.float32).reshape((start + 1,) * 3)
+    if sdf is not None:
+        rule = "lipschitz" if sdf else "straddle"
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, not {rule!r}")
+    resolution = int(resolution)
+    final = grid_axis(resolution, box)
+    if not coarse:
+        vol = np.asarray(fn(_points_of(final)), dtype=np.float32)
+        return final, vol.reshape((resolution + 1,) * 3), vol.size
+    start, k = levels_of(resolution, int(coarse))
+    # every level's nodes are nodes of the final grid, at the same float32 coordinates, so
+    # a value evaluated at any level is the dense grid's value there
+    axis = final[::2 ** k]
+    vol = np.asarray(fn(_points_of(axis)), dtype=np.float32).reshape((start + 1,) * 3)
     known = np.ones(vol.shape, dtype=bool)
     n_eval = vol.size
     cells = start
     for _ in range(k):
-        spacing = box / cells
-        act = active_cells(vol, level, spacing, sdf)
-        act = binary_dilation(act, structure=np.ones((3, 3, 3), bool))
+        act = active_cells(vol, level, box / cells, rule, lipschitz)
+        if rule == "straddle":  # MISE's one-cell margin
+            act = binary_dilation(act, structure=np.ones((3, 3, 3), bool))
         vol = _upsample(vol)
         was = known
         known = np.zeros(vol.shape, dtype=bool)
@@ -135,12 +177,12 @@ def sample_grid(fn: Callable[[np.ndarray], np.ndarray], resolution: int = RESOLU
         need = _cell_points(fine) & ~known
         idx = np.nonzero(need)
         if len(idx[0]):
-            axis = grid_axis(cells, box)
+            axis = final[::resolution // cells]
             p = np.stack([axis[idx[0]], axis[idx[1]], axis[idx[2]]], -1)
             vol[idx] = np.asarray(fn(p), dtype=np.float32).reshape(-1)
             known[idx] = True
             n_eval += len(idx[0])
-    return grid_axis(cells, box), vol, n_eval
+    return final, vol, n_eval
 
 
 def extract_mesh(volume: np.ndarray, axis: np.ndarray, level: float, inside_low: bool
@@ -161,5 +203,5 @@ def extract_mesh(volume: np.ndarray, axis: np.ndarray, level: float, inside_low:
     return verts.astype(np.float32), faces.astype(np.int32)
 
 
-__all__ = ["BOX", "RESOLUTION", "COARSE", "grid_axis", "grid_points", "active_cells",
+__all__ = ["BOX", "RESOLUTION", "COARSE", "RULES", "grid_axis", "grid_points", "active_cells",
            "levels_of", "sample_grid", "extract_mesh"]

@@ -68,8 +68,10 @@ def train_sdfnet_command(out, *, run_dir, echo: Callable = print, **opts) -> int
 def eval_command(out, *, checkpoint=None, oracle: bool = False, as_json: bool = False,
                  echo: Callable = print, report=None, **opts) -> int:
     """``shapegen eval OUT (--checkpoint RUN [--last] | --oracle) ...``: prints a table, or
-    with --json the object ``{"mean": {...}, "objects": {uid: {...}}}``; --report also
-    writes the means per category and seen/unseen class to a JSON file."""
+    with --json the object ``{"mean": {...}, "objects": {uid: {...}}, "averages": {...},
+    "groups": {...}}`` ("mean" the per-object means; "averages" per-object and
+    class-balanced means for all, seen and unseen objects); --report also writes the whole
+    result to a JSON file."""
     _torch()
     from .evaluate import evaluate, format_table
     if not (Path(out) / "index.json").is_file():
@@ -88,7 +90,8 @@ def eval_command(out, *, checkpoint=None, oracle: bool = False, as_json: bool = 
         Path(report).write_text(json.dumps(result, sort_keys=True, indent=1, default=float)
                                 + "\n")
     if as_json:
-        echo(json.dumps({"mean": result["mean"], "objects": result["objects"]},
+        echo(json.dumps({"mean": result["mean"], "objects": result["objects"],
+                         "averages": result["averages"], "groups": result["groups"]},
                         sort_keys=True, default=float))
     else:
         echo(format_table(result))

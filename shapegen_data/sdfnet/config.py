@@ -19,7 +19,11 @@ from ..errors import InputError
 
 #: Options that fix what a run computes; a resume must not change them.
 FIXED = ("task", "renders", "subset", "batch_size", "seed", "input_kind", "coords", "rep",
-         "image_size", "points", "lr")
+         "image_size", "points", "lr", "depth_8bit")
+
+#: What a checkpoint written before an option existed was trained with (its config lacks
+#: the key): float depth, as the trainer then did.
+LEGACY = {"depth_8bit": False}
 
 #: Validation batch size (the original's ``batch_size_eval``).
 VAL_BATCH = 16
@@ -52,7 +56,8 @@ class TrainConfig:
     workers: int = 0
     device: str = "auto"
     threads: int = 0                # torch threads of the training process (0: torch's default)
-    amp: bool = True                # mixed precision (float16 autocast) on CUDA; no effect on CPU
+    amp: bool = False               # float16 autocast on CUDA (original: float32); none on CPU
+    depth_8bit: bool = True         # gt/est depth through 8 bits before resizing, as the original
     log_every: int = 10
     val_every: int | None = None
     val_objects: int | None = None
@@ -81,6 +86,7 @@ def apply_preset(name: str | None, opts: dict) -> dict:
 def config_from_dict(d: dict) -> TrainConfig:
     """A TrainConfig from a checkpoint's stored dict (unknown keys of other versions dropped)."""
     fields = TrainConfig.__dataclass_fields__
+    d = {**LEGACY, **d}
     return TrainConfig(**{k: v for k, v in d.items() if k in fields})
 
 
@@ -102,5 +108,5 @@ def describe_device(device: torch.device) -> str:
     return f"cpu ({torch.get_num_threads()} torch threads)"
 
 
-__all__ = ["FIXED", "VAL_BATCH", "TrainConfig", "PRESETS", "apply_preset", "config_from_dict",
+__all__ = ["FIXED", "LEGACY", "VAL_BATCH", "TrainConfig", "PRESETS", "apply_preset", "config_from_dict",
            "resolve_device", "describe_device"]

@@ -136,7 +136,8 @@ class ViewDataset(Dataset):
     ``dataset[(i, draw)]`` -> dict of numpy arrays (collated to tensors by DataLoader):
     - ``inputs`` (C, S, S) float32: for input ``img`` and ``est`` the RGB image resized to
       S = ``image_size`` and ImageNet-normalized; for ``gt`` depth + normals
-      (:func:`~shapegen_data.sdfnet.inputs.sketch_input`).
+      (:func:`~shapegen_data.sdfnet.inputs.sketch_input`; ``depth_8bit``: the depth through
+      the original's 8 bits before resizing).
     - ``mask`` (1, S, S) float32: the silhouette (the ``est`` input keeps the estimate there).
     - sdfnet: ``points`` (T, 3) float32 and ``values`` (T,) float32 signed distances, T =
       ``n_points`` (0: all stored samples), in the frame of ``coords`` (see :mod:`~shapegen_data.sdfnet.frames`).
@@ -149,7 +150,8 @@ class ViewDataset(Dataset):
 
     def __init__(self, source: Any, uids: list[str], renders: str, *, task: str = "sdfnet",
                  input_kind: str = "gt", coords: str = "3dof", n_points: int = 2048,
-                 image_size: int = 224, seed: int = 0, stream: int = TRAIN_STREAM):
+                 image_size: int = 224, seed: int = 0, stream: int = TRAIN_STREAM,
+                 depth_8bit: bool = False):
         if task not in TASKS:
             raise ValueError(f"task must be one of {TASKS}, not {task!r}")
         input_channels(input_kind)  # validates
@@ -159,6 +161,7 @@ class ViewDataset(Dataset):
         self.uids, self.renders, self.task = list(uids), renders, task
         self.input_kind, self.coords, self.n_points = input_kind, coords, n_points
         self.image_size, self.seed, self.stream = image_size, seed, stream
+        self.depth_8bit = bool(depth_8bit)
         self._views: dict[str, int] = {}
 
     # the reader is opened on first use in each process (workers included)
@@ -208,7 +211,8 @@ class ViewDataset(Dataset):
         if self.task == "estimator" or self.input_kind in ("img", "est"):
             out["inputs"] = rgb_input(view["rgb"], s)
         else:
-            out["inputs"] = sketch_input(view["depth"], view["normal"], view["mask"], s)
+            out["inputs"] = sketch_input(view["depth"], view["normal"], view["mask"], s,
+                                         self.depth_8bit)
         if self.task == "estimator":
             out["target"] = target
             return out

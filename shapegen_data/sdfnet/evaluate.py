@@ -4,15 +4,27 @@ the watertight mesh in place of a network, the floor of the reconstruction path.
 
 For each object of the subset: one view drawn from (seed, uid); the function's values on
 the grid of :mod:`shapegen_data.eval.extract` (the original's: box of side 1.7, ``resolution``
-cells, default 64, coarse to fine) in the run's frame (``oc``: the object frame,
-``2dof``/``3dof``: turned by the view's rotation); marching cubes at the surface level (SDF 0
-on the stored values, which is the original's 0.003 level) or the probability 0.2
-(occupancy); the mesh scored with the metrics of :mod:`shapegen_data.eval` against the
-ground-truth surface points and normals taken into the same frame. IoU (paper convention) as
-the original: the network's inside test (SDF <= 0, probability >= 0.2) at the object's
-strata (:func:`shapegen_data.eval.volume.object_strata`, the "sdfnet-code" samples) against
-theirs, for every object; ``convention="occnet"`` takes OccNet's uniform IoU of the mesh.
-Per-object results, means overall, per category, and for seen/unseen classes.
+cells, default 64) in the run's frame (``oc``: the object frame, ``2dof``/``3dof``: turned by
+the view's rotation). SDF (a network or the oracle, by the same path: values at grid nodes
+only): every node of the grid, as the original's ``utils.generate_mesh_sdf``, batched to the
+device; ``coarse=N`` samples coarse to fine from N cells with the refinement rule that keeps
+thin parts (``extract.sample_grid``, rule "lipschitz"). Occupancy: the original's MISE (16
+cells refined twice to 64 where the values straddle the level). Marching cubes at the
+surface level (SDF 0 on the stored values, the original's 0.003 level; probability 0.2 for
+occupancy); the mesh scored with the metrics of :mod:`shapegen_data.eval` against the
+ground-truth surface points and normals taken into the same frame.
+
+IoU (paper convention) as the original reported it (``utils.eval_mesh``, column 0 of its
+``iou``, what ``read_eval_output.py`` prints): the extracted mesh's inside test at the
+object's strata (:func:`shapegen_data.eval.volume.object_strata`, the "sdfnet-code"
+samples, taken into the run's frame) against their sdf <= 0; an empty mesh scores 0.
+``iou_values`` is the original's column 1, the network's own inside test (SDF <= 0,
+probability >= 0.2) at the same points, the quantity validation picks ``best.pt`` by.
+``convention="occnet"`` takes OccNet's uniform IoU of the mesh as ``iou``.
+
+Averages both ways (the original's ``read_eval_output.py`` prints both): per-object means
+and class-balanced means (the mean over classes of the per-class means), overall and for
+the seen (the 13 training synsets) and unseen classes.
 """
 
 from __future__ import annotations
@@ -36,7 +48,7 @@ from ..errors import InputError
 from ..eval import EmptyPredictionWarning, score_against_object
 from ..eval.extract import BOX, COARSE, RESOLUTION, extract_mesh, grid_points, sample_grid
 from ..eval.score import pred_points_for
-from ..eval.volume import iou_from_values, object_strata
+from ..eval.volume import iou_from_values, object_strata, occupancy
 from ..geometry.distance import MeshDistance
 from ..seeding import rng_for
 from ..splits import SHAPENET_SEEN_13
@@ -47,9 +59,22 @@ from .frames import frame_rotation, to_frame
 from .losses import ISO, OCC_THRESHOLD, inside
 from .models import SDFNet, SketchEstimator, SketchFromEstimate, build_model
 
-#: Coarsest grid of the refinement for a network (straddle test only): the original's MISE
-#: (``utils.generate_mesh``: resolution0 16, two upsampling steps to 64).
-COARSE_NET = 16
+#: Coarsest grid of the occupancy model's MISE (``utils.generate_mesh``: resolution0 16, two
+#: upsampling steps to 64); SDF is dense unless ``coarse`` is given.
+COARSE_OCC = COARSE
+#: Kept for older callers: the occupancy model's coarsest grid.
+COARSE_NET = COARSE_OCC
+
+
+def extraction_plan(rep: str, coarse: int | None) -> tuple[int, str]:
+    """(coarsest grid, refinement rule) for ``rep`` ("sdf" or "occ") and the ``coarse``
+    option: None is dense (0) for SDF and 16 (MISE, rule "straddle") for occupancy; 0 is
+    dense; N > 0 starts from N cells, rule "lipschitz" for SDF."""
+    if coarse is not None and int(coarse) < 0:
+        raise InputError(f"--coarse must be 0 (dense) or a number of cells, not {coarse}")
+    if rep == "occ":
+        return (COARSE_OCC if coarse is None else int(coarse)), "straddle"
+    return (0 if coarse is None else int(coarse)), "lipschitz"
 
 
 @dataclass
@@ -87,7 +112,7 @@ def load_run(run: str | Path, device: str = "auto", last: bool = False) -> Loade
             raise InputError(f"{path}: input est but no estimator weights")
         est = SketchEstimator()
         est.load_state_dict(ckpt["estimator"])
-        adapter = SketchFromEstimate(est).to(dev)
+        adapter = SketchFromEstimate(est, cfg.depth_8bit).to(dev)
     return LoadedRun(model, adapter, cfg, dev, int(ckpt["step"]), path)
 
 
@@ -153,6 +178,35 @@ def group_of(category: str) -> str:
     return "seen" if category in SHAPENET_SEEN_13 else "unseen"
 
 
+def class_mean_of(rows: list[dict]) -> dict[str, float]:
+    """The class-balanced mean of each numeric metric: the mean over the rows' categories
+    (key ``category``) of the per-category means (NaN values left out)."""
+    by: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by[str(r.get("category", ""))].append(r)
+    per = [mean_of(rs) for _, rs in sorted(by.items())]
+    keys = sorted({k for m in per for k in m})
+    out = {}
+    for k in keys:
+        vals = [m[k] for m in per if k in m and not math.isnan(m[k])]
+        out[k] = float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
+def averages(objects: dict[str, dict]) -> dict[str, dict]:
+    """Per-object and class-balanced means for ``all``, ``seen`` and ``unseen`` objects:
+    ``{group: {"objects": n, "classes": c, "per_object": {metric: mean},
+    "per_class": {metric: mean of the per-class means}}}`` (groups with no object left out)."""
+    rows = list(objects.values())
+    out = {}
+    for name in ("all", "seen", "unseen"):
+        sel = [r for r in rows if name == "all" or group_of(r["category"]) == name]
+        if sel:
+            out[name] = {"objects": len(sel), "classes": len({r["category"] for r in sel}),
+                         "per_object": mean_of(sel), "per_class": class_mean_of(sel)}
+    return out
+
+
 def mean_of(rows: list[dict]) -> dict[str, float]:
     """Mean of each numeric metric over rows (NaN values left out)."""
     keys = sorted({k for r in rows for k, v in r.items()
@@ -186,16 +240,19 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
     ``run``: the run directory (best.pt, or checkpoint.pt with ``last``) or checkpoint; with
     ``oracle`` no run: the exact SDF of each watertight mesh in the frame of ``coords``
     (default ``oc``). ``coords`` with a run must be the run's. ``resolution``: grid cells a
-    side over the box of side ``box`` (1.7); ``coarse``: the coarsest grid of the refinement
-    (None: 16, the original MISE's, for a network and the oracle; 0: dense). Scoring is
+    side over the box of side ``box`` (1.7); ``coarse``: None, the original's extraction
+    (SDF: every node; occupancy: MISE from 16 cells), 0: every node, N: coarse to fine from
+    N cells (:func:`extraction_plan`). Scoring is
     :func:`shapegen_data.eval.score_against_object`: ``pred_points`` samples on the prediction
     (None: 300K paper, 100K occnet) against the stored surface points (all, or ``gt_points``)
-    in the run's frame; IoU as the module says.
+    in the run's frame; IoU as the module says (``iou`` the mesh's, ``iou_values`` the
+    function's values', paper convention).
 
-    Returns ``{"mean": {metric: value}, "objects": {uid: {metric: value, "category",
-    "view", "faces", "empty", "seconds", "evaluated"}}, "groups": {"category/<c>" | "seen" |
-    "unseen": {"n", metric: mean}}}``; ``seconds`` is the object's time from the input to its
-    scores, ``evaluated`` the number of points the function was evaluated at.
+    Returns ``{"mean": {metric: per-object mean}, "objects": {uid: {metric: value,
+    "category", "view", "faces", "empty", "seconds", "evaluated"}}, "averages": see
+    :func:`averages`, "groups": {"category/<c>" | "seen" | "unseen": {"n", metric: mean
+    over objects}}}``; ``seconds`` is the object's time from the input to its scores,
+    ``evaluated`` the number of points the function was evaluated at.
     """
     reader = open_reader(dataset)
     if oracle:
@@ -220,6 +277,7 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
         level = loaded.level
         renders = renders or cfg.renders
     frame_rotation(np.eye(4), coords)  # validates
+    coarse, rule = extraction_plan(rep, coarse)
     pred_points = pred_points_for(convention, pred_points)
     uids = select_uids(reader, subset, renders)
     if limit is not None:
@@ -227,14 +285,13 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
     if not uids:
         raise InputError(f"{dataset}: no objects in subset '{subset}'"
                          + (f" with render set '{renders}'" if renders else ""))
-    if coarse is None:
-        coarse = COARSE if loaded is None else COARSE_NET
     table = object_table(reader)
     root = _dataset_root(reader, dataset)
     ds = None
     if renders is not None:
         ds = ViewDataset(reader, uids, renders, input_kind=input_kind, coords=coords,
-                         image_size=image_size, seed=seed)
+                         image_size=image_size, seed=seed,
+                         depth_8bit=loaded is not None and loaded.config.depth_8bit)
     out_dir = Path(write_meshes) if write_meshes else None
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -255,8 +312,8 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
             fn = network_field(loaded, torch.from_numpy(item["inputs"])[None],
                                torch.from_numpy(item["mask"])[None],
                                torch.from_numpy(item["depth_range"])[None], chunk)
-        axis, volume, n_eval = sample_grid(fn, resolution, box, level=level,
-                                           sdf=loaded is None, coarse=coarse or None)
+        axis, volume, n_eval = sample_grid(fn, resolution, box, level=level, coarse=coarse,
+                                           rule=rule)
         verts, faces = extract_mesh(volume, axis, level, inside_low=rep == "sdf")
         object_to_pred = np.eye(4)
         object_to_pred[:3, :3] = rot
@@ -267,8 +324,11 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
                 gt_points=gt_points, convention=convention, iou_points=iou_points,
                 compute_iou=None if convention == "occnet" else False, seed=seed, uid=uid))
         if strata is not None:
-            values = fn(to_frame(strata[0], rot))
-            m["iou"] = iou_from_values(inside(values, rep), strata[1])
+            at = to_frame(strata[0], rot)
+            mesh_inside = (occupancy(verts, faces, at) if len(faces)
+                           else np.zeros(len(at), bool))  # no mesh: IoU 0, as the original
+            m["iou"] = iou_from_values(mesh_inside, strata[1])
+            m["iou_values"] = iou_from_values(inside(fn(at), rep), strata[1])
         m["seconds"] = time.perf_counter() - t0
         m["evaluated"] = int(n_eval)
         m["empty"] = len(faces) == 0
@@ -283,16 +343,20 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
         groups[f"category/{m['category']}"].append(m)
         groups[group_of(m["category"])].append(m)
     return {"mean": mean_of(list(objects.values())), "objects": objects,
+            "averages": averages(objects),
             "groups": {k: {"n": len(rows), **mean_of(rows)} for k, rows in sorted(groups.items())}}
 
 
 def write_prediction(out_dir: Path, uid: str, verts: np.ndarray, faces: np.ndarray,
                      item: dict | None, gt_points: np.ndarray, rotation: np.ndarray) -> None:
-    """OUT/<uid>.ply (the predicted mesh, in the run's frame) and, when there is a view,
+    """OUT/<uid>.ply (the predicted mesh, in the run's frame; none for an empty mesh),
+    OUT/<uid>.rotation.txt (the 3 x 3 rotation from the object frame to the run's frame, so
+    the mesh can be scored against the object's stored truth) and, when there is a view,
     OUT/<uid>.png: the input view, the predicted surface and the ground truth, both projected
     through the view's camera (colour: depth)."""
     if len(faces):
         trimesh.Trimesh(verts, faces, process=False).export(out_dir / f"{uid}.ply")
+    np.savetxt(out_dir / f"{uid}.rotation.txt", np.asarray(rotation, np.float64))
     if item is None:
         return
     to_cam = item["camera_rotation"] @ rotation.T  # the run's frame -> the camera frame
@@ -318,21 +382,32 @@ def write_prediction(out_dir: Path, uid: str, verts: np.ndarray, faces: np.ndarr
 
 
 def format_table(result: dict[str, Any], metrics: tuple[str, ...] = (
-        "cd", "nc", "iou", "fs@0.5", "fs@1", "fs@2", "fs@5", "fs@10", "fs@20")) -> str:
-    """The means per category, seen, unseen and overall as a text table."""
+        "cd", "nc", "iou", "iou_values", "fs@0.5", "fs@1", "fs@2", "fs@5", "fs@10", "fs@20")
+                 ) -> str:
+    """The means per category, then for seen, unseen and all objects both averages, as a
+    text table: ``<group>/object`` rows are per-object means (n objects), ``<group>/class``
+    rows class-balanced means (n classes)."""
     cols = [m for m in metrics if m in result["mean"]]
     rows = [(k.removeprefix("category/"), g) for k, g in result["groups"].items()
             if k.startswith("category/")]
-    rows += [(k, g) for k, g in result["groups"].items() if not k.startswith("category/")]
-    rows.append(("all", {"n": len(result["objects"]), **result["mean"]}))
-    head = f"{'group':<12}{'n':>5}" + "".join(f"{c:>9}" for c in cols)
+    avg = result.get("averages") or {"all": {"objects": len(result["objects"]),
+                                             "per_object": result["mean"]}}
+    for name in ("seen", "unseen", "all"):
+        if name not in avg:
+            continue
+        rows.append((f"{name}/object", {"n": avg[name]["objects"], **avg[name]["per_object"]}))
+        if "per_class" in avg[name]:
+            rows.append((f"{name}/class", {"n": avg[name]["classes"],
+                                           **avg[name]["per_class"]}))
+    head = f"{'group':<14}{'n':>5}" + "".join(f"{c:>11}" for c in cols)
     lines = [head, "-" * len(head)]
     for name, g in rows:
-        lines.append(f"{name:<12}{g['n']:>5}" + "".join(
-            f"{g.get(c, float('nan')):>9.4f}" for c in cols))
+        lines.append(f"{name:<14}{g['n']:>5}" + "".join(
+            f"{g.get(c, float('nan')):>11.4f}" for c in cols))
     return "\n".join(lines)
 
 
 __all__ = ["BOX", "RESOLUTION", "LoadedRun", "load_run", "auto_chunk", "network_field",
            "oracle_field", "grid_points", "predict_values", "extract_mesh", "sample_grid",
-           "evaluate", "format_table", "mean_of", "group_of", "write_prediction"]
+           "evaluate", "format_table", "mean_of", "class_mean_of", "averages", "group_of",
+           "write_prediction", "extraction_plan", "COARSE_OCC"]

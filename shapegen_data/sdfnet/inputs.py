@@ -7,6 +7,11 @@ of the view's planar depth over its silhouette (the original's ``depth_NPZ`` ``m
 the consumer turns it back into absolute depth ``d = n (d_max - d_min) + d_min`` on the
 ground-truth silhouette, background at BACKGROUND_DEPTH (the original ``dataloader.py``).
 
+8-bit depth, as the original loader (``dataloader.py``): its depth files hold ``1 - n`` as
+floats, which it turns into 8 bits (``np.uint8(x * 255)``, truncation) before resizing to
+the input size, then back to ``n`` and to absolute depth; :func:`quantize_depth` is that step
+(``depth_8bit=True``, the trainer's default; False keeps floats).
+
 Preprocessing is numpy (runs in DataLoader workers); :func:`compose_sketch` is its torch twin
 for estimates made on the training device.
 """
@@ -94,11 +99,34 @@ def estimator_target(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, si
     return sketch, m, rng
 
 
-def sketch_input(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, size: int
-                 ) -> np.ndarray:
+def quantize_depth(normalized):
+    """Normalized depth n in [0, 1] (numpy array or tensor, any shape) -> n as the
+    original's 8-bit files give it back: ``1 - floor((1 - n) * 255) / 255`` (it stored
+    ``1 - n`` and cast ``x * 255`` to uint8, which truncates). Values in [0, 1], steps of
+    1/255; the result's type and dtype are the input's."""
+    if isinstance(normalized, torch.Tensor):
+        x = (1.0 - normalized.clamp(0.0, 1.0)).double()
+        return (1.0 - torch.floor(x * 255.0) / 255.0).to(normalized.dtype)
+    n = np.asarray(normalized)
+    x = 1.0 - np.clip(n.astype(np.float64), 0.0, 1.0)
+    return (1.0 - np.floor(x * 255.0) / 255.0).astype(n.dtype if n.dtype.kind == "f"
+                                                     else np.float32)
+
+
+def sketch_input(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, size: int,
+                 depth_8bit: bool = False) -> np.ndarray:
     """The ``gt`` input (4, size, size) float32: depth with the background at
-    BACKGROUND_DEPTH, then the camera-frame unit normal (0 on the background)."""
+    BACKGROUND_DEPTH, then the camera-frame unit normal (0 on the background).
+
+    ``depth_8bit``: as the original loader, the view's depth (H, W) is normalized over its
+    silhouette (:func:`depth_range`), quantized to 8 bits (:func:`quantize_depth`) at the
+    stored resolution, resized, and made absolute again; False: the float depth, resized."""
     sketch, m = sketch_target(depth, normal, mask, size)
+    if depth_8bit:
+        rng = depth_range(depth, mask)
+        n = quantize_depth(normalize_depth(depth, mask, rng))
+        d = resize_nearest(n, size) * (rng[1] - rng[0]) + rng[0]
+        sketch[0] = d.astype(np.float32)
     sketch[0][m[0] == 0] = BACKGROUND_DEPTH
     return sketch
 
@@ -114,19 +142,25 @@ def absolute_depth(normalized: torch.Tensor, mask: torch.Tensor, rng: torch.Tens
     return torch.where(mask > 0.5, d, torch.full_like(d, BACKGROUND_DEPTH))
 
 
-def compose_sketch(estimate: torch.Tensor, mask: torch.Tensor, rng: torch.Tensor
-                   ) -> torch.Tensor:
+def compose_sketch(estimate: torch.Tensor, mask: torch.Tensor, rng: torch.Tensor,
+                   depth_8bit: bool = False) -> torch.Tensor:
     """The ``est`` input: estimator output (B, 5, H, W) (normalized depth, normal,
     silhouette logit), the ground-truth silhouette (B, 1, H, W) and each view's depth range
     (B, 2), as the paper uses them to make absolute depth -> (B, 4, H, W), laid out as
-    :func:`sketch_input` (background depth BACKGROUND_DEPTH, normals 0 there)."""
+    :func:`sketch_input` (background depth BACKGROUND_DEPTH, normals 0 there).
+    ``depth_8bit``: the normalized depth quantized as the original's files
+    (:func:`quantize_depth`) first."""
     fg = mask > 0.5
-    depth = absolute_depth(estimate[:, :1], mask, rng)
+    n = estimate[:, :1]
+    if depth_8bit:
+        n = quantize_depth(n)
+    depth = absolute_depth(n, mask, rng)
     normal = estimate[:, 1:4] * fg
     return torch.cat([depth, normal], dim=1)
 
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "BACKGROUND_DEPTH", "INPUT_KINDS",
            "DEFAULT_IMAGE_SIZE", "input_channels", "rgb_input", "resize_nearest",
-           "sketch_target", "sketch_input", "depth_range", "normalize_depth", "estimator_target",
+           "sketch_target", "sketch_input", "quantize_depth", "depth_range", "normalize_depth",
+           "estimator_target",
            "absolute_depth", "compose_sketch"]

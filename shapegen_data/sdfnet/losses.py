@@ -10,6 +10,9 @@ from torch.nn import functional as F
 #: 0.003 offset surface itself (the watertight mesh), so the same surface is our level 0.
 #: Occupancy targets are sdf <= ISO and meshes are extracted there.
 ISO = 0.0
+#: The original's iso: its values (distances to the polygon soup) are ours + RAW_SHIFT.
+RAW_SHIFT = 0.003
+#: The loss's 4x band, on the original's raw values: |raw| < 0.01, i.e. -0.013 < ours < 0.007.
 NEAR_SURFACE = 0.01
 NEAR_WEIGHT = 4.0
 #: OccNet extracts meshes at this occupancy probability.
@@ -18,10 +21,13 @@ REPS = ("sdf", "occ")
 
 
 def sdf_loss(pred: torch.Tensor, sdf: torch.Tensor, near: float = NEAR_SURFACE,
-             weight: float = NEAR_WEIGHT) -> torch.Tensor:
-    """L1 between predicted and true SDF (B, T), points with |sdf| < ``near`` weighted by
-    ``weight``; summed over the points, averaged over the batch (the original's LpLoss)."""
-    w = torch.where(sdf.abs() < near, torch.full_like(sdf, weight), torch.ones_like(sdf))
+             weight: float = NEAR_WEIGHT, shift: float = RAW_SHIFT) -> torch.Tensor:
+    """L1 between predicted and true SDF (B, T) (our stored values, surface at 0), points
+    whose original raw value ``sdf + shift`` has ``|sdf + shift| < near`` weighted by
+    ``weight`` (the original's LpLoss weights |raw| < 0.01 on values whose surface is the
+    0.003 level); summed over the points, averaged over the batch."""
+    w = torch.where((sdf + shift).abs() < near, torch.full_like(sdf, weight),
+                    torch.ones_like(sdf))
     return ((pred.float() - sdf).abs() * w).sum(dim=-1).mean()
 
 
@@ -65,5 +71,5 @@ def sketch_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) ->
     return mse + F.binary_cross_entropy_with_logits(pred[:, 4:5].float(), mask)
 
 
-__all__ = ["ISO", "NEAR_SURFACE", "NEAR_WEIGHT", "OCC_THRESHOLD", "REPS", "sdf_loss",
+__all__ = ["ISO", "RAW_SHIFT", "NEAR_SURFACE", "NEAR_WEIGHT", "OCC_THRESHOLD", "REPS", "sdf_loss",
            "occ_loss", "occupancy_targets", "shape_loss", "inside", "sketch_loss"]

@@ -31,7 +31,7 @@ from tqdm import tqdm
 from ..errors import InputError
 from .checkpoint import (append_log, best_path, checkpoint_path, load_checkpoint, read_log,
                          rng_state, save_checkpoint, set_rng_state, truncate_log)
-from .config import FIXED, VAL_BATCH, TrainConfig, describe_device, resolve_device
+from .config import FIXED, LEGACY, VAL_BATCH, TrainConfig, describe_device, resolve_device
 from .data import TRAIN_STREAM, VAL_STREAM, ViewDataset, ViewStream, open_reader, select_uids
 from .distributed import barrier, context, mean_over_ranks, sync_batch_norm
 from .losses import inside, shape_loss, sketch_loss
@@ -130,7 +130,8 @@ class Trainer:
         c = self.cfg
         return ViewDataset(self.source, uids, c.renders, task=c.task, input_kind=c.input_kind,
                            coords=c.coords, n_points=c.points if n_points is None else n_points,
-                           image_size=c.image_size, seed=c.seed, stream=stream)
+                           image_size=c.image_size, seed=c.seed, stream=stream,
+                           depth_8bit=c.depth_8bit)
 
     @property
     def epoch_steps(self) -> float:
@@ -167,7 +168,7 @@ class Trainer:
                 self.estimator_state = est.state_dict()
             return
         ckpt = load_checkpoint(path)
-        old = ckpt["config"]
+        old = {**LEGACY, **ckpt["config"]}
         changed = [k for k in FIXED if old.get(k) != getattr(self.cfg, k)]
         if changed:
             raise InputError(f"{path}: this run was trained with "
@@ -222,19 +223,32 @@ class Trainer:
                 return sketch_loss(out, batch["target"], batch["mask"])
             return shape_loss(self.cfg.rep, out, batch["values"])
 
+    def val_keys(self, step: int | None = None) -> list[tuple[int, int]]:
+        """The validation items of training step ``step`` (default: the current one):
+        ``(object index, draw)`` per val object, the draw ``epoch * n_val + j`` for val
+        object j in the epoch the step lies in, so each validation draws one random view
+        per object per epoch (the original's ``random_view``), seeded by (seed, epoch, j):
+        the same after a resume, new in the next epoch."""
+        step = self.step if step is None else step
+        epoch = max(step * self.cfg.batch_size - 1, 0) // len(self.uids)
+        n = len(self.val_uids)
+        return [(j, epoch * n + j) for j in range(n)]
+
     def validate(self) -> dict[str, float] | None:
-        """Validation over the val objects (a fixed view and ``val_points`` stored samples
-        each; 0: all of them), eval mode: ``val_loss`` (the training loss, per object) and for
+        """Validation over the val objects (a seeded random view of each per epoch,
+        :meth:`val_keys`, and ``val_points`` stored samples each; 0: all of them), eval
+        mode: ``val_loss`` (the training loss, per object) and for
         SDFNet ``val_iou``, the mean over objects of the IoU of the network's inside
         (SDF <= 0, or probability >= 0.2) against the samples' (SDF <= 0), as the original."""
         if not self.val_uids:
             return None
         ds = self._dataset(self.val_uids, VAL_STREAM, n_points=self.cfg.val_points)
+        keys = self.val_keys()
         self.net.eval()
         losses, ious = [], []
         with torch.no_grad():
             for i in range(0, len(ds), VAL_BATCH):
-                items = [ds[j] for j in range(i, min(i + VAL_BATCH, len(ds)))]
+                items = [ds[k] for k in keys[i:i + VAL_BATCH]]
                 try:
                     groups = [torch.utils.data.default_collate(items)]
                 except RuntimeError:  # objects with different sample counts: one at a time
@@ -295,7 +309,7 @@ class Trainer:
         if self.estimator_state is not None:
             est = SketchEstimator()
             est.load_state_dict(self.estimator_state)
-            self.adapter = SketchFromEstimate(est).to(self.device)
+            self.adapter = SketchFromEstimate(est, cfg.depth_8bit).to(self.device)
         if self.cuda:
             self.net.to(memory_format=torch.channels_last)
             if self.adapter is not None:

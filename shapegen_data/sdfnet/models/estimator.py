@@ -68,9 +68,10 @@ class SketchFromEstimate(nn.Module):
     absolute depth with the ground-truth silhouette and the view's depth range, and its
     normals there (background as in the ``gt`` input)."""
 
-    def __init__(self, estimator: nn.Module):
+    def __init__(self, estimator: nn.Module, depth_8bit: bool = False):
         super().__init__()
         self.estimator = estimator.eval().requires_grad_(False)
+        self.depth_8bit = bool(depth_8bit)  # the original's 8-bit depth files
 
     def train(self, mode: bool = True):  # the estimator stays in eval mode
         return self
@@ -78,4 +79,5 @@ class SketchFromEstimate(nn.Module):
     @torch.no_grad()
     def forward(self, rgb: torch.Tensor, mask: torch.Tensor, depth_range: torch.Tensor
                 ) -> torch.Tensor:
-        return compose_sketch(self.estimator(rgb).float(), mask, depth_range)
+        return compose_sketch(self.estimator(rgb).float(), mask, depth_range,
+                              self.depth_8bit)
