@@ -69,7 +69,7 @@ def test_coarse_to_fine_equals_the_dense_grid_for_an_exact_sdf():
     R = np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0]
     fn = lambda p: box_sdf(p @ R, half)  # noqa: E731
     axis, dense, n_dense = sample_grid(fn, 64, coarse=None)
-    _, fine, n_fine = sample_grid(fn, 64)
+    _, fine, n_fine = sample_grid(fn, 64, coarse=16)
     assert n_dense == 65 ** 3 and n_fine < 0.5 * n_dense
     # wherever the surface can be (within a cell's diagonal), the values are the dense ones
     near = np.abs(dense) < 2 * np.sqrt(3) * (axis[1] - axis[0])

@@ -104,7 +104,7 @@ def test_train_and_eval_from_the_command_line(disk_boxes, tmp_path):
                   "--device", "cpu", "--pred-points", 2000, "--iou-points", 500)
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
-    assert set(out) == {"mean", "objects"}
+    assert set(out) == {"mean", "objects", "averages", "groups"}  # the contract's keys and both averages
     assert sorted(out["objects"]) == ["box003", "box004"]  # the test subset
     for key in ("cd", "nc", "fs@1", "fs@5"):
         assert key in out["mean"]

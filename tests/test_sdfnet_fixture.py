@@ -50,6 +50,6 @@ def test_eval_on_fixture_shards_scores_the_test_objects(tiny_dataset, tmp_path):
         "--device", "cpu"], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
-    assert set(out) == {"mean", "objects"}
+    assert set(out) == {"mean", "objects", "averages", "groups"}  # the contract's keys and both averages
     assert sorted(out["objects"]) == sorted(open_dataset(tiny_dataset).subset("test"))
     assert all(o["category"] == "03797390" for o in out["objects"].values())  # the mug

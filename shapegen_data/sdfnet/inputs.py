@@ -101,16 +101,15 @@ def estimator_target(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, si
 
 def quantize_depth(normalized):
     """Normalized depth n in [0, 1] (numpy array or tensor, any shape) -> n as the
-    original's 8-bit files give it back: ``1 - floor((1 - n) * 255) / 255`` (it stored
-    ``1 - n`` and cast ``x * 255`` to uint8, which truncates). Values in [0, 1], steps of
-    1/255; the result's type and dtype are the input's."""
+    original's 8-bit files give it back: ``1 - floor((1 - n) * 255) / 255``, in float32 as
+    it computed (``convert_exr.py`` stored ``1 - n`` as float32, ``dataloader.py`` cast
+    ``x * 255`` to uint8, which truncates). Values in [0, 1], steps of 1/255; the result's
+    type is the input's (float32 for numpy, the input dtype for tensors)."""
     if isinstance(normalized, torch.Tensor):
-        x = (1.0 - normalized.clamp(0.0, 1.0)).double()
+        x = 1.0 - normalized.clamp(0.0, 1.0).float()
         return (1.0 - torch.floor(x * 255.0) / 255.0).to(normalized.dtype)
-    n = np.asarray(normalized)
-    x = 1.0 - np.clip(n.astype(np.float64), 0.0, 1.0)
-    return (1.0 - np.floor(x * 255.0) / 255.0).astype(n.dtype if n.dtype.kind == "f"
-                                                     else np.float32)
+    x = np.float32(1.0) - np.clip(np.asarray(normalized, np.float32), 0.0, 1.0)
+    return (1.0 - np.floor(x * np.float32(255.0)).astype(np.float64) / 255.0).astype(np.float32)
 
 
 def sketch_input(depth: np.ndarray, normal: np.ndarray, mask: np.ndarray, size: int,
