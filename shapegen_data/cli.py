@@ -409,8 +409,9 @@ def train_sdfnet(out, **opts):
                    "0: every node. N: coarse to fine from N cells; for SDF it refines every "
                    "cell with a corner within sqrt(3) x the cell's side of the surface "
                    "level, which gives the dense mesh exactly for an exact distance (the "
-                   "oracle) and for any network whose values change no faster than that; "
-                   "for occupancy, where values straddle the level.")
+                   "oracle) and for any network whose values change by at most 1 per unit "
+                   "of length (a steeper dip inside a cell can be missed); for occupancy, "
+                   "where values straddle the level.")
 @click.option("--convention", type=click.Choice(["paper", "occnet"]), default="paper",
               show_default=True)
 @click.option("--limit", type=int, default=None)
