@@ -1,7 +1,10 @@
 """The `shapegen` command line (CONTRACT.md). Thin: parses, calls the library, prints.
 
 torch is imported only by the commands that train or evaluate a network (sdfnet/), bpy only
-by the render worker's own process, so `shapegen build` never loads either.
+by the render worker's own process, so `shapegen build` never loads either. Each command
+imports its library modules in its own body, so `shapegen --help`, `--version` and every
+command's `--help` load click and nothing of numpy, h5py, trimesh, torch or bpy; this module
+imports only `errors` from the package at start (tests/test_cli.py checks it).
 
 Exit status: 0 success; 1 the job ran but something failed or a check found a problem;
 2 bad usage or bad input. Every failure prints a one-line cause.
@@ -19,16 +22,6 @@ import click
 
 from . import __version__
 from .errors import InputError, ShapegenError
-from .eval.cli import floor_command, metrics_command
-from .export import export_sdfnet_original
-from .pipeline import build_dataset, render_dataset
-from .pipeline.demo import run_demo
-from .report import ReportOptions, write_report
-from .sdfnet.cli import eval_command, train_estimator_command, train_sdfnet_command
-from .shards.inspect import inspect_dataset
-from .shards.verify import verify_dataset
-from .sources import discover
-from .splits import make_split, write_split
 
 
 def _run(fn):
@@ -184,6 +177,8 @@ def build(root, out, **opts):
     (one set per scene) -> HDF5 shards -> index.json. Failures go to OUT/failures.jsonl and
     the build goes on; a rerun resumes and skips what is done.
     """
+    from .pipeline import build_dataset
+
     geometry = {"sdf_layout": opts.pop("sdf_layout"), "offset": opts.pop("watertight_offset")}
     options = _pop_executor_options(opts)
     return build_dataset(root, out, executor_options=options, echo=click.echo,
@@ -208,6 +203,8 @@ def build(root, out, **opts):
 @_run
 def render(out, **opts):
     """(Re)render an existing dataset with a scene, reusing its geometry and poses."""
+    from .pipeline import render_dataset
+
     options = _pop_executor_options(opts)
     return render_dataset(out, executor_options=options, echo=click.echo, **opts)
 
@@ -220,6 +217,8 @@ def render(out, **opts):
 @_run
 def verify(out, pixels):
     """Check a dataset: checksums, schema, shapes, NaNs, mask vs depth, depth vs mesh."""
+    from .shards.verify import verify_dataset
+
     _require_dataset(out)
     problems = verify_dataset(out, pixels=pixels)
     for p in problems:
@@ -240,6 +239,8 @@ def verify(out, pixels):
 @_run
 def inspect(out, uid, preview, as_json):
     """Counts per split and category, sizes and failures of a dataset."""
+    from .shards.inspect import inspect_dataset
+
     _require_dataset(out)
     return inspect_dataset(out, uid=uid, preview=preview, as_json=as_json, echo=click.echo)
 
@@ -254,6 +255,9 @@ def inspect(out, uid, preview, as_json):
 @_run
 def split(root, source, preset, out):
     """Write a split file (the original project's JSON form) for the models under ROOT."""
+    from .sources import discover
+    from .splits import make_split, write_split
+
     records = discover(root, source)
     s = make_split(records, preset)
     write_split(s, out)
@@ -286,6 +290,8 @@ def split(root, source, preset, out):
 @_run
 def metrics(pred_mesh, gt_mesh, as_json, **opts):
     """Chamfer distance, normal consistency, F-scores and IoU of PRED_MESH against GT_MESH."""
+    from .eval.cli import metrics_command
+
     return metrics_command(pred_mesh, gt_mesh, as_json=as_json, echo=click.echo, **opts)
 
 
@@ -300,6 +306,8 @@ def metrics(pred_mesh, gt_mesh, as_json, **opts):
 @_run
 def floor(out, as_json, **opts):
     """The sampling floor: each surface scored against a second sampling of itself."""
+    from .eval.cli import floor_command
+
     return floor_command(out, as_json=as_json, echo=click.echo, **opts)
 
 
@@ -365,6 +373,8 @@ def _with(options):
 @_run
 def train_estimator(out, **opts):
     """Train the 2.5D sketch estimator (RGB -> depth and normals, MSE)."""
+    from .sdfnet.cli import train_estimator_command
+
     return train_estimator_command(out, echo=click.echo, **opts)
 
 
@@ -382,6 +392,8 @@ def train_estimator(out, **opts):
 @_run
 def train_sdfnet(out, **opts):
     """Train SDFNet (or the OccNet VC baseline with --rep occ)."""
+    from .sdfnet.cli import train_sdfnet_command
+
     return train_sdfnet_command(out, echo=click.echo, **opts)
 
 
@@ -420,6 +432,8 @@ def train_sdfnet(out, **opts):
 @_run
 def eval_(out, as_json, **opts):
     """Reconstruct each test object from one view and score it against its ground truth."""
+    from .sdfnet.cli import eval_command
+
     return eval_command(out, as_json=as_json, echo=click.echo, **opts)
 
 
@@ -442,6 +456,8 @@ def eval_(out, as_json, **opts):
 def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source):
     """Write a static HTML site of dataset OUT: overview, failures, shard listings and a page
     per object (every view of each scene, a 3D view of the watertight and source meshes)."""
+    from .report import ReportOptions, write_report
+
     _require_dataset(out)
     opts = ReportOptions(tile=tile, mesh_faces=mesh_faces, points=points, page_size=page_size,
                          source=not no_source)
@@ -462,6 +478,8 @@ def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source):
 def export(out, layout, scene, dest, subset, workers):
     """Write one render set and the geometry of OUT in another code's on-disk layout; objects
     whose geometry or render failed are left out and listed in DIR/excluded.json."""
+    from .export import export_sdfnet_original
+
     _require_dataset(out)
     return export_sdfnet_original(out, dest, scene, subset=subset, workers=workers,
                                   echo=click.echo)
@@ -474,6 +492,8 @@ def export(out, layout, scene, dest, subset, workers):
 @_run
 def demo(out):
     """Run the pipeline on the bundled sample meshes and photos."""
+    from .pipeline.demo import run_demo
+
     return run_demo(out, echo=click.echo)
 
 

@@ -1,4 +1,8 @@
-"""The `shapegen metrics` and `shapegen floor` commands: parse, call the library, print."""
+"""The `shapegen metrics` and `shapegen floor` commands: parse, call the library, print.
+
+`floor` alone reads shards and plots, so h5py and matplotlib load in its body: `metrics`
+loads only what scoring two meshes needs (numpy, trimesh, scipy, igl).
+"""
 
 from __future__ import annotations
 
@@ -11,8 +15,6 @@ import numpy as np
 
 from ..errors import InputError, MeshError
 from ..geometry.normalize import load_mesh, normalization
-from ..shards import open_dataset
-from .floor import FLOOR_THRESHOLDS, floor_summary, plot_floor, sampling_floor
 from .metrics import (DEFAULT_THRESHOLDS, EMPTY_NOTE, EmptyPredictionWarning,
                       parse_thresholds, threshold_key)
 from .score import pred_points_for, score_meshes
@@ -137,6 +139,9 @@ def _parse_samples(text) -> tuple[int, ...]:
 def floor_command(out, *, as_json: bool = False, echo=print, samples="10000,100000",
                   plot=None, limit: int | None = None, seed: int = 0, **_ignored) -> int:
     """The sampling floor of a dataset's watertight meshes; JSON as CONTRACT.md, a plot."""
+    from ..shards import open_dataset
+    from .floor import FLOOR_THRESHOLDS, floor_summary, plot_floor, sampling_floor
+
     out = Path(out)
     if not out.exists():
         raise InputError(f"{out}: dataset not found")

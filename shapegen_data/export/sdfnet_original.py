@@ -28,6 +28,14 @@ Written from what the original's code reads and writes (``SDFNet/dataloader.py``
     DIR/data_split.json                           {"train"|"val"|"test": {category: [ids]}}
     DIR/excluded.json                             objects left out, with stage and cause
     DIR/README.txt                                the config.py values for this export
+    DIR/shapegen-export.json                      the marker: dataset, render set, subset,
+                                                  and the objects whose files it wrote
+                                                  ("<category>/<model_id>")
+
+DIR must be empty (or absent), or hold an earlier export of the same dataset (by its
+marker), which the export then replaces whole: it first deletes the files that export wrote
+(the marker lists its objects; their file names are fixed) and the folders left empty, and
+keeps anything else found there. Any other folder is refused (InputError: exit 2).
 
 Conventions, each the original's:
 - depth is the original scene's z: ours times 0.8 (the original scales the object to longest
@@ -49,7 +57,7 @@ import json
 import math
 import multiprocessing as mp
 import os
-import shutil
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -75,6 +83,15 @@ IMAGE_DIR, DEPTH_DIR, NORMAL_DIR, SEG_DIR = ("image_output", "depth_NPZ", "norma
                                              "segmentation")
 #: cv (x right, y down, z forward) -> the original's (right, up, toward the camera).
 CV_TO_ORIGINAL = np.diag([1.0, -1.0, -1.0])
+#: The marker of an export folder, and the files an export writes at its top.
+MARKER = "shapegen-export.json"
+TOP_FILES = ("data_split.json", "excluded.json", "README.txt")
+#: The files an export writes in each object's folders (views: frame_name's pattern).
+VIEW_FILE = re.compile(r"Image\d{4,}\.(png|npz)")
+METADATA_FILES = ("metadata.txt", "hard_vc_metadata.txt", "3DOF_vc_metadata.txt")
+SDF_FILES = ("ori_sample.h5", "pointcloud.npz")
+#: The network input side of the original's config.py (data_setting['input_size']).
+ORIGINAL_INPUT_SIZE = 224
 
 
 class ExportError(ShapegenError):
@@ -237,7 +254,100 @@ def export_object(ds, uid: str, scene: str, paths: ExportPaths) -> dict:
     _metadata(rdir / "metadata.txt", np.column_stack([az, el]), "azim      elev")
     for name in ("hard_vc_metadata.txt", "3DOF_vc_metadata.txt"):  # loader's, renderer's
         _metadata(rdir / name, np.array([[init_az], [init_el]]).T, "init azim    init elev")
-    return {"category": cat, "model_id": mid, "split": info.get("split"), "views": n}
+    turned = not np.allclose(np.asarray(r["object_rotation"], np.float64), np.eye(3),
+                             atol=1e-6)
+    return {"category": cat, "model_id": mid, "split": info.get("split"), "views": n,
+            "size": [int(x) for x in r["rgb"].shape[1:3]], "turned": bool(turned)}
+
+
+# --------------------------------------------------------------------------- the folder
+def _plain_name(name, marker: Path) -> str:
+    """A category or model id from a marker, checked to be one path component (the marker
+    is a file a person can edit; nothing outside its folder may be deleted)."""
+    name = str(name)
+    if name in ("", ".", "..") or "/" in name or os.sep in name or "\0" in name:
+        raise InputError(f"{marker}: {name!r} is not a folder name; delete the folder by "
+                         f"hand or export elsewhere")
+    return name
+
+
+def earlier_export(dest: Path, dataset: Path) -> dict | None:
+    """The marker of the earlier export of ``dataset`` in ``dest``; None when ``dest`` is
+    absent or empty. Raises InputError naming ``dest`` for a file, a non-empty folder
+    without a marker, or the export of another dataset or layout."""
+    if not dest.exists():
+        return None
+    if not dest.is_dir():
+        raise InputError(f"{dest}: not a folder; export into an empty folder")
+    if not any(dest.iterdir()):
+        return None
+    marker = dest / MARKER
+    if not marker.is_file():
+        raise InputError(f"{dest}: folder is not empty and holds no shapegen export (no "
+                         f"{MARKER}); export into an empty folder, or into the folder of "
+                         f"an earlier export of {dataset}")
+    try:
+        m = json.loads(marker.read_text())
+        if not isinstance(m, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as e:
+        raise InputError(f"{marker}: unreadable export marker ({e})") from e
+    if m.get("layout") != LAYOUT or m.get("dataset") != str(dataset.resolve()):
+        raise InputError(f"{dest}: holds an export of {m.get('dataset')} (layout "
+                         f"{m.get('layout')}, render set '{m.get('scene')}'), not of "
+                         f"{dataset.resolve()}; export into an empty folder")
+    objects = []
+    for entry in m.get("objects", []):
+        cat, _, mid = str(entry).partition("/")
+        objects.append((_plain_name(cat, marker), _plain_name(mid, marker)))
+    m["objects"] = objects
+    return m
+
+
+def _remove_object_files(paths: "ExportPaths", cat: str, mid: str) -> None:
+    """Delete the files export_object writes for (cat, mid), then its folders if empty."""
+    rdir, sdir = paths.renders / cat / mid, paths.sdf / cat / mid
+    for sub in (IMAGE_DIR, DEPTH_DIR, NORMAL_DIR, SEG_DIR):
+        d = rdir / sub
+        if d.is_dir():
+            for f in d.iterdir():
+                if VIEW_FILE.fullmatch(f.name) and f.is_file():
+                    f.unlink()
+    for f in [rdir / n for n in METADATA_FILES] + [sdir / n for n in SDF_FILES]:
+        f.unlink(missing_ok=True)
+    for d in [rdir / sub for sub in (IMAGE_DIR, DEPTH_DIR, NORMAL_DIR, SEG_DIR)] + [
+            rdir, rdir.parent, sdir, sdir.parent]:
+        _rmdir_if_empty(d)
+
+
+def _rmdir_if_empty(d: Path) -> None:
+    try:
+        d.rmdir()
+    except OSError:  # absent, or holds files this export did not write: kept
+        pass
+
+
+def remove_earlier_export(dest: Path, marker: dict) -> None:
+    """Delete what the export recorded in ``marker`` wrote in ``dest`` (nothing else)."""
+    paths = ExportPaths(dest / "renders", dest / "sdf")
+    for cat, mid in marker["objects"]:
+        _remove_object_files(paths, cat, mid)
+    for name in TOP_FILES:
+        (dest / name).unlink(missing_ok=True)
+    _rmdir_if_empty(paths.renders)
+    _rmdir_if_empty(paths.sdf)
+
+
+def _write_marker(dest: Path, out: Path, ds, scene: str, subset: str, objects, complete: bool
+                  ) -> None:
+    """The marker, written whole under a temporary name: before any object (incomplete, all
+    the objects chosen, so an interrupted export is replaced whole too) and at the end."""
+    m = {"layout": LAYOUT, "dataset": str(out.resolve()),
+         "config_hash": ds.index.get("config_hash"), "scene": scene, "subset": subset,
+         "complete": complete, "objects": sorted(f"{c}/{o}" for c, o in objects)}
+    tmp = dest / f".{MARKER}.tmp"
+    tmp.write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, dest / MARKER)
 
 
 # --------------------------------------------------------------------------- workers
@@ -265,8 +375,9 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
                            echo: Callable[[str], None] = print) -> int:
     """Export render set ``scene`` and the geometry of dataset ``out`` to ``dest`` in the
     original layout; objects whose geometry or render failed are left out and listed in
-    ``dest/excluded.json``. -> exit status (1 if an object that was built could not be
-    written)."""
+    ``dest/excluded.json``. ``dest``: absent, empty, or an earlier export of ``out``, which
+    is replaced whole (module docstring); anything else is an InputError naming it.
+    -> exit status (1 if an object that was built could not be written)."""
     out, dest = Path(out), Path(dest)
     if not (out / "index.json").is_file():
         raise InputError(f"{out}: not a shapegen dataset (no index.json)")
@@ -292,8 +403,17 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
                                       or "not built"})
         else:
             chosen.append(uid)
+    earlier = earlier_export(dest, out)
+    if earlier is not None:
+        remove_earlier_export(dest, earlier)
     dest.mkdir(parents=True, exist_ok=True)
     paths = ExportPaths(dest / "renders", dest / "sdf")
+
+    def key(uid):
+        o = ds.objects[uid]
+        return str(o.get("category") or "unknown"), str(o.get("model_id") or uid)
+
+    _write_marker(dest, out, ds, scene, subset, [key(u) for u in chosen], complete=False)
     n_workers = workers or min(os.cpu_count() or 1, 8)
     done: dict[str, dict] = {}
     bar = tqdm(total=len(chosen), desc=f"export {scene}", unit="obj", dynamic_ncols=True,
@@ -316,11 +436,7 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
     for uid, meta, err in results:
         if meta is None:
             errors.append({"uid": uid, "error": err})
-            o = ds.objects[uid]
-            shutil.rmtree(paths.renders / str(o.get("category")) / str(o.get("model_id", uid)),
-                          ignore_errors=True)
-            shutil.rmtree(paths.sdf / str(o.get("category")) / str(o.get("model_id", uid)),
-                          ignore_errors=True)
+            _remove_object_files(paths, *key(uid))
         else:
             done[uid] = meta
     split: dict[str, dict[str, list[str]]] = {"train": {}, "val": {}, "test": {}}
@@ -334,32 +450,85 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
     (dest / "data_split.json").write_text(json.dumps(split, indent=1, sort_keys=True) + "\n")
     (dest / "excluded.json").write_text(json.dumps(
         {"excluded": excluded, "errors": errors}, indent=1, sort_keys=True) + "\n")
-    views = sorted({m["views"] for m in done.values()})
-    (dest / "README.txt").write_text(_readme(dest, out, scene, views))
+    (dest / "README.txt").write_text(_readme(dest, out, scene, subset, list(done.values())))
+    _write_marker(dest, out, ds, scene, subset, [key(u) for u in done], complete=True)
     for x in excluded[:20]:
         echo(f"export: left out {x['uid']} ({x['stage']}: {x['cause']})")
     for x in errors:
         echo(f"export: could not write {x['uid']}: {x['error']}")
-    echo(f"export: {len(done)} objects of render set '{scene}' in layout {LAYOUT} -> {dest}; "
-         f"{len(excluded)} left out (failed in the build, listed in {dest / 'excluded.json'})"
-         + (f", {len(errors)} could not be written" if errors else ""))
+    replaced = f" (replacing the earlier export of '{earlier['scene']}')" if earlier else ""
+    echo(f"export: {len(done)} objects of render set '{scene}' in layout {LAYOUT} -> {dest}"
+         + replaced
+         + (f"; {len(excluded)} left out (failed in the build, listed in "
+            f"{dest / 'excluded.json'})" if excluded else "")
+         + (f"; {len(errors)} could not be written" if errors else ""))
     return 1 if errors else 0
 
 
-def _readme(dest: Path, out: Path, scene: str, views: list[int]) -> str:
-    return f"""Export of {out} (render set '{scene}') in the layout of the original SDFNet code
-(rehg-lab/3DShapeGen), written by shapegen export --layout {LAYOUT}.
+def coord_system(objects: list[dict]) -> str:
+    """training['coord_system'] of the original for these exported objects: '3dvc' when any
+    object is turned before its views (3-DOF data: the turn is in hard_vc_metadata.txt,
+    which only '3dvc' reads), else '2dvc' (2-DOF data: metadata.txt alone)."""
+    return "3dvc" if any(m["turned"] for m in objects) else "2dvc"
 
-Set in SDFNet/config.py:
-  path['src_dataset_path']     = '{dest / 'renders'}'
-  path['input_image_path']     = '{IMAGE_DIR}'      (or None for depth + normals input)
-  path['input_depth_path']     = '{DEPTH_DIR}'
-  path['input_normal_path']    = '{NORMAL_DIR}'
-  path['input_seg_path']       = '{SEG_DIR}'
-  path['src_pt_path']          = '{dest / 'sdf'}'
-  path['data_split_json_path'] = '{dest / 'data_split.json'}'
-  data_setting['img_extension'] = 'png'
-  data_setting['seq_len']       = {views[0] if len(views) == 1 else views}   (views per object)
+
+def _one_or_all(values: list):
+    return values[0] if len(values) == 1 else values
+
+
+def _readme(dest: Path, out: Path, scene: str, subset: str, objects: list[dict]) -> str:
+    """README.txt: what was exported and the config.py lines the original needs for it
+    (Python that appends to the original's dicts: path, data_setting, training)."""
+    views = sorted({m["views"] for m in objects})
+    sizes = sorted({tuple(m["size"]) for m in objects})
+    cs = coord_system(objects)
+    dof = "3-DOF" if cs == "3dvc" else "2-DOF"
+    root = dest.resolve()
+    size_text = (" and ".join(f"{h} x {w}" for h, w in sizes) + " px") if sizes else "no"
+    if cs == "3dvc":
+        cs_note = ("3-DOF views: each object is turned before its views, and only '3dvc'\n"
+                   "#   reads that turn (hard_vc_metadata.txt); '2dvc' would train on wrong "
+                   "frames\n#   without any error.")
+    else:
+        cs_note = ("2-DOF views: no object turn, so metadata.txt alone gives each camera\n"
+                   "#   ('3dvc' reads angles of 0 from hard_vc_metadata.txt and gives the "
+                   "same frames).")
+    if sizes == [(ORIGINAL_INPUT_SIZE, ORIGINAL_INPUT_SIZE)]:
+        size_note = "the network's input side, the original's, and these renders' size too."
+    else:
+        size_note = (f"the network's input side, the original's: NOT these renders' size;"
+                     f" its loader\n#   resizes the {size_text} renders to it (the paper "
+                     f"trained on 224 px from 256 px\n#   renders). Set it to the render "
+                     f"size to feed every pixel as rendered.")
+    seq = _one_or_all(views) if views else 0
+    seq_note = ("views per object" if len(views) <= 1 else
+                "views per object DIFFER here; the original reads one seq_len for all")
+    return f"""Export of {out.resolve()} (render set '{scene}', subset {subset})
+in the layout of the original SDFNet code (rehg-lab/3DShapeGen), written by
+`shapegen export --layout {LAYOUT}`: {len(objects)} objects, {seq} views each,
+{size_text} renders, {dof} views.
+
+{MARKER} marks this folder as that export: exporting the same dataset into it again
+replaces every file this export wrote and keeps anything else; a folder that is not empty
+and holds no such export is refused.
+
+Append to SDFNet/config.py (its dicts path, data_setting and training keep their other keys):
+
+path['src_dataset_path'] = '{root / 'renders'}'
+path['input_image_path'] = '{IMAGE_DIR}'  # or None for depth + normals input
+path['input_depth_path'] = '{DEPTH_DIR}'
+path['input_normal_path'] = '{NORMAL_DIR}'
+path['input_seg_path'] = '{SEG_DIR}'
+path['src_pt_path'] = '{root / 'sdf'}'
+path['data_split_json_path'] = '{root / 'data_split.json'}'
+path['src_mesh_path'] = '{root / 'sdf'}'  # read by no code of the original; as it set it
+data_setting['input_size'] = {ORIGINAL_INPUT_SIZE}
+# {size_note}
+data_setting['img_extension'] = 'png'
+data_setting['random_view'] = True
+data_setting['seq_len'] = {seq}  # {seq_note}
+training['coord_system'] = '{cs}'
+# {cs_note}
 
 Units and conventions: depth is in the original scene's units (ours x {DEPTH_SCALE}: the
 original scales objects to longest side 0.8); SDF values are ours + {ORIGINAL_ISO} (the
@@ -372,4 +541,5 @@ our cameras. excluded.json lists the objects left out (failed in the build).
 
 __all__ = ["export_sdfnet_original", "export_object", "original_angles", "rotation_3dvc",
            "encode_depth", "encode_normals", "encode_segmentation", "frame_name",
-           "DEPTH_SCALE", "ORIGINAL_ISO", "LAYOUT", "ExportError"]
+           "DEPTH_SCALE", "ORIGINAL_ISO", "LAYOUT", "MARKER", "ExportError", "coord_system",
+           "earlier_export", "remove_earlier_export"]

@@ -22,13 +22,6 @@ import numpy as np
 from ..config import GeometryConfig
 from ..errors import MeshError
 from ..seeding import rng_for
-from .distance import MeshDistance
-from .normalize import file_sha256, load_normalized
-from .sampling import SDFNET_POINTS, sample_iou_points, sample_sdf
-from .simplify import simplify_to_budget
-from .validate import InvalidMesh, validate_closed_manifold
-from .watertight import (WatertightError, alpha_wrap, effective_offset, grid_spacing,
-                         merge_by_position, offset_surface)
 
 STAGE = "geometry"
 FIDELITY_SAMPLES = 20_000
@@ -56,6 +49,17 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     Randomness comes from rng_for(seed, uid, "geometry", step) only. Raises MeshError naming
     the file and the cause (unreadable, no faces, NaN, zero area, invalid watertight result).
     """
+    # The stage's libraries (igl, trimesh, manifold3d, skimage, fast_simplification) load
+    # here, not with the package: `shapegen metrics` and the readers use a few of its
+    # modules and would otherwise pay for all of them at start.
+    from .distance import MeshDistance
+    from .normalize import file_sha256, load_normalized
+    from .sampling import SDFNET_POINTS, sample_iou_points, sample_sdf
+    from .simplify import simplify_to_budget
+    from .validate import InvalidMesh, validate_closed_manifold
+    from .watertight import (WatertightError, alpha_wrap, effective_offset, grid_spacing,
+                             merge_by_position, offset_surface)
+
     path = Path(path)
     t = timings if timings is not None else {}
     t_start = clock = time.perf_counter()

@@ -195,10 +195,22 @@ def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
             failed_any = True
             for reason, n in (r.reasons or Counter()).most_common(5):
                 echo(f"  {n} x {reason}")
+    failures = _failures_listed(state.out / "failures.jsonl")
     echo(f"dataset: {len(state.objects)} objects, {len(state.index['shards'])} shards, "
-         f"{total_bytes / 1e6:.1f} MB, {seconds:.1f} s; failures in "
-         f"{state.out / 'failures.jsonl'}")
+         f"{total_bytes / 1e6:.1f} MB, {seconds:.1f} s"
+         + (f"; {failures} failure(s) listed in {state.out / 'failures.jsonl'}"
+            if failures else ""))
     return 1 if failed_any else 0
+
+
+def _failures_listed(path: Path) -> int:
+    """Lines of failures.jsonl (0 when it is absent or empty): the summary names the file
+    only when there is something in it to read."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return sum(1 for line in f if line.strip())
+    except FileNotFoundError:
+        return 0
 
 
 def _render_entry(cfg: BuildConfig, scene: SceneConfig, stage: Stage) -> dict:

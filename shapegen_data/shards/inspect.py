@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from matplotlib import colormaps
 from PIL import Image, ImageDraw
 
 from ..errors import InputError
@@ -65,6 +64,8 @@ def object_detail(out: str | Path, uid: str) -> dict:
 
 
 def _depth_colors(depth: np.ndarray) -> np.ndarray:
+    from matplotlib import colormaps  # the preview's alone: `inspect` starts without it
+
     on = depth > 0
     img = np.ones(depth.shape + (3,))
     if on.any():
@@ -110,6 +111,68 @@ def write_preview(out: str | Path, path: str | Path, objects: int = 4, views: in
     return path
 
 
+def _text(v) -> str:
+    """One attribute or index value as text: floats to 6 significant digits, arrays and
+    lists in brackets, bytes decoded."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    elif isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, bytes):
+        v = v.decode("utf-8", errors="replace")
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_text(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_text(x)}" for k, x in sorted(v.items())) + "}"
+    return str(v)
+
+
+def _shape(shape) -> str:
+    """An array's shape as text, e.g. '4096 x 3' ('scalar' for shape ())."""
+    return " x ".join(str(int(n)) for n in shape) or "scalar"
+
+
+def _rows(items, indent: str) -> list[str]:
+    items = list(items)
+    width = max((len(str(k)) for k, _ in items), default=0)
+    return [f"{indent}{str(k):<{width}}  {v}" for k, v in items]
+
+
+def format_detail(out, detail: dict) -> list[str]:
+    """`inspect --uid` as text lines: the object's index entry, its geometry arrays (shapes)
+    and attributes, each render set's arrays, and its remembered failures."""
+    info = detail["index"]
+    lines = [f"{out}: object {detail['uid']}"]
+    lines += _rows(((k, _text(v)) for k, v in sorted(info.items())
+                    if k not in ("geometry", "renders")), "  ")
+    if "geometry" in detail:
+        lines.append(f"geometry ({info.get('geometry')}):")
+        lines += _rows(((k, _shape(s)) for k, s in sorted(detail["geometry"].items())), "  ")
+        attrs = detail.get("geometry_attrs") or {}
+        if attrs:
+            lines.append("  attributes:")
+            lines += _rows(((k, _text(v)) for k, v in sorted(attrs.items())), "    ")
+    else:
+        lines.append("geometry: none")
+    for scene, arrays in sorted(detail["renders"].items()):
+        lines.append(f"render set {scene} ({info.get('renders', {}).get(scene)}):")
+        lines += _rows(((k, _shape(s)) for k, s in sorted(arrays.items())), "  ")
+    if not detail["renders"]:
+        lines.append("render sets: none")
+    fails = detail.get("failures") or {}
+    if fails:
+        lines.append("failures:")
+        for stage, f in sorted(fails.items()):
+            extra = ", ".join(x for x in (f.get("class"), f"attempts {f['attempts']}"
+                                          if "attempts" in f else None) if x)
+            lines.append(f"  {stage}: {f.get('error', '')}" + (f" ({extra})" if extra else ""))
+    else:
+        lines.append("failures: none")
+    return lines
+
+
 def inspect_dataset(out, *, uid=None, preview=None, as_json=False,
                     echo: Callable[[str], None] = print) -> int:
     result = object_detail(out, uid) if uid else summary(out)
@@ -119,7 +182,10 @@ def inspect_dataset(out, *, uid=None, preview=None, as_json=False,
         echo(json.dumps(result, sort_keys=True, default=str))
         return 0
     if uid:
-        echo(json.dumps(result, indent=1, sort_keys=True, default=str))
+        for line in format_detail(out, result):
+            echo(line)
+        if preview:
+            echo(f"preview: {result['preview']}")
         return 0
     echo(f"{out}: {result['objects']} objects in {result['shards']} shards")
     echo("splits: " + ", ".join(f"{k} {v}" for k, v in sorted(result["splits"].items())))
