@@ -1,6 +1,8 @@
+import json
 import subprocess
 import sys
 
+import pytest
 from click.testing import CliRunner
 
 from conftest import SHAPENET
@@ -38,3 +40,97 @@ def test_wrong_layout_exits_2(tmp_path):
     r = CliRunner().invoke(main, ["split", str(SHAPENET), "--source", "abc", "--preset",
                                   "abc-30k", "--out", str(tmp_path / "s.json")])
     assert r.exit_code == 2 and "not an ABC tree" in r.output
+
+
+# --------------------------------------------------------------------------- start-up
+#: What no command should load before it runs (the issue's list), and what `metrics`
+#: needs not: the readers' h5py, the plots' matplotlib, the trainer's torch, Blender.
+HEAVY = ("numpy", "h5py", "torch", "bpy", "trimesh")
+NOT_FOR_METRICS = ("h5py", "matplotlib", "torch", "bpy", "skimage", "fast_simplification")
+
+
+def _loaded_after(code: str, tops, cwd=None) -> list[str]:
+    """Run ``code`` in a fresh interpreter; -> the modules of ``tops`` it left loaded."""
+    probe = (code + "\nimport json, sys\n"
+             f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {tuple(tops)!r})))")
+    p = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=cwd)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def test_cli_starts_without_numpy_h5py_torch_bpy_trimesh():
+    """Importing the CLI, --help, --version and every command's --help load none of them
+    (each command imports its modules when it runs)."""
+    helps = [["--help"], ["--version"], ["train", "estimator", "--help"],
+             ["train", "sdfnet", "--help"]] + [[c, "--help"] for c in COMMANDS]
+    code = ("from click.testing import CliRunner\n"
+            "from shapegen_data.cli import main\n"
+            f"for args in {helps!r}:\n"
+            "    r = CliRunner().invoke(main, args)\n"
+            "    assert r.exit_code == 0 and r.output, (args, r.output)\n")
+    assert _loaded_after("import shapegen_data.cli", HEAVY) == []
+    assert _loaded_after(code, HEAVY) == []
+
+
+OCTAHEDRON = """v 0.5 0 0\nv -0.5 0 0\nv 0 0.5 0\nv 0 -0.5 0\nv 0 0 0.5\nv 0 0 -0.5
+f 1 3 5\nf 3 2 5\nf 2 4 5\nf 4 1 5\nf 3 1 6\nf 2 3 6\nf 4 2 6\nf 1 4 6
+"""
+
+
+def test_metrics_loads_only_what_scoring_needs(tmp_path):
+    (tmp_path / "a.obj").write_text(OCTAHEDRON)
+    (tmp_path / "b.obj").write_text(OCTAHEDRON.replace("0.5", "0.45"))
+    code = ("from click.testing import CliRunner\n"
+            "from shapegen_data.cli import main\n"
+            "r = CliRunner().invoke(main, ['metrics', 'a.obj', 'b.obj', '--convention', "
+            "'occnet', '--pred-points', '500', '--gt-points', '500', '--iou-points', '500', "
+            "'--json'])\n"
+            "assert r.exit_code == 0, r.output\n"
+            "import json; s = json.loads(r.output); assert 0 < s['iou'] < 1, s\n")
+    assert _loaded_after(code, NOT_FOR_METRICS, cwd=tmp_path) == []
+
+
+# --------------------------------------------------------------------------- messages
+def test_inspect_uid_prints_text_unless_json(tmp_path):
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    ds = SyntheticDataset(2, views=2, resolution=16, sdf_points=1000).write(tmp_path / "ds")
+    r = CliRunner().invoke(main, ["inspect", str(ds), "--uid", "box001"])
+    assert r.exit_code == 0, r.output
+    with pytest.raises(ValueError):
+        json.loads(r.output)
+    lines = r.output.splitlines()
+    assert lines[0] == f"{ds}: object box001"
+    rows = {tuple(line.split(None, 1)) for line in lines if line.startswith("  ")}
+    assert ("sdf_points", "1000 x 3") in rows and ("rgb", "2 x 16 x 16 x 3") in rows
+    assert ("split", "train") in rows and ("category", "03001627") in rows
+    assert "render set basic (renders/basic/shard-00000.h5):" in lines
+    assert lines[-1] == "failures: none"
+
+    r = CliRunner().invoke(main, ["inspect", str(ds), "--uid", "box001", "--json"])
+    assert r.exit_code == 0
+    detail = json.loads(r.output)
+    assert detail["geometry"]["sdf_points"] == [1000, 3]
+    assert detail["renders"]["basic"]["rgb"] == [2, 16, 16, 3]
+
+
+@pytest.mark.slow
+def test_summary_names_failures_jsonl_only_when_it_has_lines(tmp_path):
+    """A build with no failure ends without naming failures.jsonl; one with a failure
+    names it, with its count."""
+    root, out = tmp_path / "root", tmp_path / "out"
+    (root / "shapes").mkdir(parents=True)
+    (root / "shapes" / "octahedron.obj").write_text(OCTAHEDRON)
+    args = ["build", str(root), "--source", "folder", "--out", str(out), "--stages",
+            "geometry", "--sdf-points", "500", "--surface-points", "500", "--iou-points",
+            "500", "--grid-resolution", "32", "--workers", "1"]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    assert (out / "failures.jsonl").read_text() == ""
+    assert "failures.jsonl" not in r.output and r.output.splitlines()[-1].startswith("dataset:")
+
+    (root / "shapes" / "points.obj").write_text("v 0 0 0\nv 1 0 0\n")  # no faces
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 1
+    assert len((out / "failures.jsonl").read_text().splitlines()) == 1
+    assert r.output.splitlines()[-1].endswith(
+        f"; 1 failure(s) listed in {out / 'failures.jsonl'}")

@@ -221,3 +221,138 @@ def test_export_rejects_an_unknown_render_set(tmp_path):
     r = CliRunner().invoke(main, ["export", str(dataset), "--layout", "sdfnet-original",
                                   "--scene", "nope", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "no render set 'nope'" in r.output
+
+
+# --------------------------------------------------------------------------- the folder
+def _export_cli(dataset, dest, scene, *extra):
+    return CliRunner().invoke(main, ["export", str(dataset), "--layout", "sdfnet-original",
+                                     "--scene", scene, "--out", str(dest), "--workers", "1",
+                                     *extra])
+
+
+def _files(root):
+    return {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()}
+
+
+@pytest.mark.slow
+def test_export_over_an_earlier_export_replaces_it_whole(dataset, tmp_path):
+    """basic (all objects), then lrbg --subset test into the same folder: the folder then
+    holds exactly what lrbg --subset test writes into an empty one (no basic image, the
+    split of the test objects), plus the files a person put there."""
+    dest, fresh = tmp_path / "export", tmp_path / "fresh"
+    r = _export_cli(dataset, dest, "basic")
+    assert r.exit_code == 0, r.output
+    first = _files(dest)
+    (dest / "notes.txt").write_text("mine")
+    mine = dest / "renders" / "04379243" / "mine.txt"
+    mine.write_text("mine too")
+    r = _export_cli(dataset, dest, "lrbg", "--subset", "test")
+    assert r.exit_code == 0, r.output
+    assert "replacing the earlier export of 'basic'" in r.output
+    r = _export_cli(dataset, fresh, "lrbg", "--subset", "test")
+    assert r.exit_code == 0, r.output
+
+    want = _files(fresh)
+    assert _files(dest) == want | {"notes.txt", "renders/04379243/mine.txt"}
+    assert len(first - want) > 0  # the first export wrote objects the second does not have
+    for rel in want:  # the images and the text files are the second export's, byte for byte
+        if rel.endswith((".png", ".txt", ".json")) and rel != "README.txt":
+            assert (dest / rel).read_bytes() == (fresh / rel).read_bytes(), rel
+    split = json.loads((dest / "data_split.json").read_text())
+    assert split["train"] == {} and split["val"] == {} and split["test"]
+    marker = json.loads((dest / "shapegen-export.json").read_text())
+    assert (marker["scene"], marker["subset"], marker["complete"]) == ("lrbg", "test", True)
+    assert (dest / "notes.txt").read_text() == "mine" and mine.read_text() == "mine too"
+
+
+def _boxes(path, **kw):
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    return SyntheticDataset(4, views=3, resolution=16, splits=("train", "test"), **kw
+                            ).write(path)
+
+
+def test_export_refuses_a_folder_that_is_not_an_export_of_the_dataset(tmp_path):
+    ds = _boxes(tmp_path / "ds")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("keep me")
+    r = _export_cli(ds, foreign, "basic")
+    assert r.exit_code == 2
+    lines = [line for line in r.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(foreign) in lines[0] and "not empty" in lines[0]
+    assert _files(foreign) == {"thesis.tex"}  # nothing written, nothing deleted
+
+    # the export of another dataset is refused too, and left as it was
+    other = _boxes(tmp_path / "other", seed=1)
+    theirs = tmp_path / "theirs"
+    assert _export_cli(other, theirs, "basic").exit_code == 0
+    before = {rel: (theirs / rel).read_bytes() for rel in _files(theirs)}
+    r = _export_cli(ds, theirs, "basic")
+    assert r.exit_code == 2
+    assert str(theirs) in r.output and str(other.resolve()) in r.output
+    assert {rel: (theirs / rel).read_bytes() for rel in _files(theirs)} == before
+
+    # a file where the folder should be
+    (tmp_path / "a_file").write_text("")
+    r = _export_cli(ds, tmp_path / "a_file", "basic")
+    assert r.exit_code == 2 and str(tmp_path / "a_file") in r.output
+
+
+def test_export_replaces_an_unfinished_export_and_only_its_files(tmp_path):
+    """An export stopped half way (its marker lists every object it chose, complete false)
+    is replaced whole; files that are not the export's stay, even inside its folders."""
+    ds = _boxes(tmp_path / "ds")
+    dest = tmp_path / "export"
+    assert _export_cli(ds, dest, "basic").exit_code == 0
+    marker = json.loads((dest / "shapegen-export.json").read_text())
+    marker["complete"] = False
+    (dest / "shapegen-export.json").write_text(json.dumps(marker))
+    extra = dest / "renders" / "03001627" / "box000" / "image_output" / "Image0007.png"
+    extra.write_bytes(b"a view a later export would not write")  # the export's name: stale
+    own = dest / "renders" / "03001627" / "box000" / "image_output" / "thumb.png"
+    own.write_bytes(b"not the export's")
+    assert _export_cli(ds, dest, "basic", "--subset", "test").exit_code == 0
+    assert not extra.exists() and own.exists()
+    split = json.loads((dest / "data_split.json").read_text())
+    exported = {o for objs in split["test"].values() for o in objs}
+    assert exported == {"box001", "box003"}
+    assert {p.name for p in (dest / "renders" / "03001627").iterdir()} == exported | {"box000"}
+    assert _files(dest / "renders" / "03001627" / "box000") == {"image_output/thumb.png"}
+    assert not (dest / "sdf" / "03001627" / "box000").exists()
+
+
+def _config_of(readme: str) -> dict:
+    """Run README.txt's config.py lines as the original's config.py would, appended."""
+    path, data_setting, training = {}, {}, {}
+    code = [line for line in readme.splitlines()
+            if line.startswith(("path[", "data_setting[", "training["))]
+    exec("\n".join(code), {}, {"path": path, "data_setting": data_setting,
+                               "training": training})
+    return {"path": path, "data_setting": data_setting, "training": training}
+
+
+@pytest.mark.parametrize("dof, coords", [(2, "2dvc"), (3, "3dvc")])
+def test_readme_gives_the_config_values_the_original_needs(tmp_path, dof, coords):
+    ds = _boxes(tmp_path / "ds", dof=dof)
+    dest = tmp_path / "export"
+    assert _export_cli(ds, dest, "basic").exit_code == 0
+    readme = (dest / "README.txt").read_text()
+    cfg = _config_of(readme)
+    root = dest.resolve()
+    # the keys the original's SDFNet/config.py and dataloader.py read
+    assert cfg["path"] == {
+        "src_dataset_path": str(root / "renders"), "input_image_path": "image_output",
+        "input_depth_path": "depth_NPZ", "input_normal_path": "normal_output",
+        "input_seg_path": "segmentation", "src_pt_path": str(root / "sdf"),
+        "data_split_json_path": str(root / "data_split.json"),
+        "src_mesh_path": str(root / "sdf")}
+    assert cfg["data_setting"] == {"input_size": 224, "img_extension": "png",
+                                   "random_view": True, "seq_len": 3}
+    assert cfg["training"] == {"coord_system": coords}
+    assert "NOT these renders' size" in readme and "16 x 16 px" in readme
+    assert f"{dof}-DOF views" in readme
+    # each path it names is there, and the loader's split file lists the objects exported
+    for key in ("src_dataset_path", "src_pt_path", "data_split_json_path"):
+        assert os.path.exists(cfg["path"][key])
+    split = json.loads((dest / "data_split.json").read_text())
+    assert sum(len(v) for s in split.values() for v in s.values()) == 4
