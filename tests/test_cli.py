@@ -52,15 +52,17 @@ NOT_FOR_METRICS = ("h5py", "matplotlib", "torch", "bpy", "skimage", "fast_simpli
 def _loaded_after(code: str, tops, cwd=None) -> list[str]:
     """Run ``code`` in a fresh interpreter; -> the modules of ``tops`` it left loaded."""
     probe = (code + "\nimport json, sys\n"
-             f"print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in {tuple(tops)!r})))")
+             f"print(json.dumps(sorted(m for m in sys.modules "
+             f"if m.split('.')[0] in {tuple(tops)!r})))")
     p = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=cwd)
     assert p.returncode == 0, p.stderr
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def test_cli_starts_without_numpy_h5py_torch_bpy_trimesh():
-    """Importing the CLI, --help, --version and every command's --help load none of them
-    (each command imports its modules when it runs)."""
+    """Importing the CLI (and the config it validates options with), --help, --version and
+    every command's --help load none of them (each command imports its modules when it
+    runs)."""
     helps = [["--help"], ["--version"], ["train", "estimator", "--help"],
              ["train", "sdfnet", "--help"]] + [[c, "--help"] for c in COMMANDS]
     code = ("from click.testing import CliRunner\n"
@@ -68,7 +70,7 @@ def test_cli_starts_without_numpy_h5py_torch_bpy_trimesh():
             f"for args in {helps!r}:\n"
             "    r = CliRunner().invoke(main, args)\n"
             "    assert r.exit_code == 0 and r.output, (args, r.output)\n")
-    assert _loaded_after("import shapegen_data.cli", HEAVY) == []
+    assert _loaded_after("import shapegen_data.cli, shapegen_data.config", HEAVY) == []
     assert _loaded_after(code, HEAVY) == []
 
 
