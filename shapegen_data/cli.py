@@ -119,8 +119,11 @@ def _pop_executor_options(opts: dict) -> dict | None:
 @click.argument("root", type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="Dataset folder to write (created; reruns resume).")
-@click.option("--source", type=click.Choice(["shapenet", "abc", "folder"]), default="shapenet",
-              show_default=True, help="Layout of ROOT.")
+@click.option("--source", type=click.Choice(["shapenet", "abc", "folder", "objaverse"]),
+              default="shapenet", show_default=True, help="Layout of ROOT.")
+@click.option("--categories", type=click.Path(path_type=Path), default=None,
+              help="objaverse: an LVIS-style category file {category: [uid, ...]} (Objaverse's "
+                   "lvis-annotations.json); only the objects it names are built.")
 @click.option("--split", "split", default=None,
               help="Split file (JSON) or preset name; default: the source's preset.")
 @click.option("--subset", type=click.Choice(["train", "val", "test", "all"]), default="all",
@@ -255,18 +258,20 @@ def inspect(out, uid, preview, as_json):
 
 @main.command()
 @click.argument("root", type=click.Path(path_type=Path))
-@click.option("--source", type=click.Choice(["shapenet", "abc"]), required=True)
+@click.option("--source", type=click.Choice(["shapenet", "abc", "objaverse"]), required=True)
 @click.option("--preset", required=True,
-              help="Split preset: shapenet-13-42, abc-30k, or your own .toml (a copy of one "
-                   "in splits/).")
+              help="Split preset: shapenet-13-42, abc-30k, objaverse-counts, or your own .toml "
+                   "(a copy of one in splits/).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Split file.")
+@click.option("--categories", type=click.Path(path_type=Path), default=None,
+              help="objaverse: an LVIS-style category file {category: [uid, ...]}.")
 @_run
-def split(root, source, preset, out):
+def split(root, source, preset, out, categories):
     """Write a split file (the original project's JSON form) for the models under ROOT."""
     from .sources import discover
     from .splits import make_split, write_split
 
-    records = discover(root, source)
+    records = discover(root, source, categories)
     s = make_split(records, preset)
     write_split(s, out)
     counts = {k: sum(len(v) for v in s[k].values()) for k in s}

@@ -69,6 +69,12 @@ class PoseConfig:
 
 
 # --------------------------------------------------------------------------- geometry
+#: glTF scenes above this many faces are simplified before the watertight step
+GLTF_FACE_LIMIT = 1_000_000
+#: ... and above this many are refused before loading (memory, and a stage of about a minute)
+GLTF_MAX_FACES = 5_000_000
+
+
 @dataclass(frozen=True)
 class GeometryConfig:
     """Watertight surface and the samples taken from it (issue 3)."""
@@ -85,6 +91,19 @@ class GeometryConfig:
                              "original code's 256^3 grid bins")
     surface_points: int = _f(100_000, lo=1, hi=100_000_000)
     iou_points: int = _f(100_000, lo=1, hi=100_000_000)
+    gltf_face_limit: int = _f(GLTF_FACE_LIMIT, lo=1000, hi=100_000_000,
+                              doc="glTF scenes with more faces are simplified to this many "
+                                  "(quadric) for the watertight step; normalization and "
+                                  "renders keep the whole scene")
+    gltf_max_faces: int = _f(GLTF_MAX_FACES, lo=1000, hi=1_000_000_000,
+                             doc="glTF scenes with more faces fail as an input error before "
+                                 "they are loaded (memory)")
+
+    def unused_fields(self) -> set[str]:
+        """The glTF limits at their defaults are left out of the hash: they change nothing
+        for other sources, so datasets built before they existed keep their hash."""
+        return {k for k, d in (("gltf_face_limit", GLTF_FACE_LIMIT),
+                               ("gltf_max_faces", GLTF_MAX_FACES)) if getattr(self, k) == d}
 
 
 # --------------------------------------------------------------------------- scenes
@@ -103,12 +122,24 @@ class MaterialConfig:
                                                            "drawn per object")
     roughness_range: tuple[float, float] = _f((0.5, 0.5), lo=0.0, hi=1.0,
                                               doc="Principled roughness, drawn per object")
+    pbr: str = _f("keep", choices=("keep", "jitter"),
+                  doc="mode 'original' on glTF objects: keep their PBR materials as they are, "
+                      "or jitter specular and roughness as ShapeNet's")
+    alpha_threshold: float = _f(0.5, lo=0.0, hi=1.0,
+                                doc="glTF objects: a surface enters the mask, depth and normals "
+                                    "where its alpha is at least this (0: wherever there is "
+                                    "geometry, as for OBJ sources)")
 
     def unused_fields(self) -> set[str]:
-        """Fields that cannot change the renders in this mode (left out of the hash)."""
+        """Fields that cannot change the renders in this mode (left out of the hash); ``pbr``
+        and ``alpha_threshold`` at their defaults too (they act on glTF objects only), so
+        scenes made before them keep their hash."""
+        out = {"pbr"} if self.mode != "original" or self.pbr == "keep" else set()
+        if self.alpha_threshold == 0.5:
+            out.add("alpha_threshold")
         if self.mode == "lambertian":
-            return {"specular_ior_level_range", "roughness_range"}
-        return {"color"}  # original: the model's own; random_color: drawn
+            return out | {"specular_ior_level_range", "roughness_range"}
+        return out | {"color"}  # original: the model's own; random_color: drawn
 
 
 @dataclass(frozen=True)
@@ -532,7 +563,7 @@ class SplitPreset:
 
     name: str = _f("custom")
     kind: str = _f("categories", choices=("categories", "counts"))
-    source: str = _f("shapenet", choices=("shapenet", "abc", "folder"),
+    source: str = _f("shapenet", choices=("shapenet", "abc", "folder", "objaverse"),
                      doc="the source layout the preset is meant for")
     fractions: SubsetFractions = field(default_factory=SubsetFractions)
     counts: SubsetCounts = field(default_factory=SubsetCounts)

@@ -7,6 +7,8 @@ validated like scene presets (`config.load_split_preset`); copy one to define a 
 - ``abc-30k`` (kind "counts"): 30,000 models, 20,000 train, 2,500 val, 7,500 test (the
   paper's ABC split); a smaller set is split in the same proportions; a larger one keeps the
   first 30,000.
+- ``objaverse-counts`` (kind "counts"): 80/10/10 of Objaverse 1.0's 800,000 objects, by a
+  hash of each uid; each object keeps its category (LVIS's with ``--categories``).
 
 Assignment depends on the model ids alone: each id is ranked by a hash of the preset name and
 the id, and the ranks are cut by exact counts (largest remainder). The same ids give the same
@@ -41,7 +43,8 @@ SHAPENET_SEEN_13 = _SHAPENET.seen
 SHAPENET_UNSEEN_42 = _SHAPENET.unseen
 #: The shipped presets, and each source's default.
 PRESETS = tuple(split_preset_names())
-DEFAULT_PRESET = {"shapenet": "shapenet-13-42", "abc": "abc-30k"}
+DEFAULT_PRESET = {"shapenet": "shapenet-13-42", "abc": "abc-30k",
+                  "objaverse": "objaverse-counts"}
 
 
 def _rank_key(preset: str, model_id: str) -> str:
@@ -101,8 +104,12 @@ def make_split(records: Iterable[Record], preset: str | Path | SplitPreset
             for s in SUBSETS:
                 if parts[s]:
                     split[s][cat] = parts[s]
-    else:  # counts: every model pooled, one category named after the source
+    else:  # counts: every model pooled and cut; each keeps its category in the split file
         ids = [i for cat_ids in by_cat.values() for i in cat_ids]
+        cats_of: dict[str, list[str]] = defaultdict(list)
+        for cat, cat_ids in sorted(by_cat.items()):
+            for i in set(cat_ids):
+                cats_of[i].append(cat)
         want = to_dict(preset.counts)
         total = sum(want.values())
         n = min(len(set(ids)), total)
@@ -110,8 +117,9 @@ def make_split(records: Iterable[Record], preset: str | Path | SplitPreset
                   else _counts(n, {k: v / total for k, v in want.items()}))
         parts = _cut(ids, preset.name, counts)
         for s in SUBSETS:
-            if parts[s]:
-                split[s][preset.source] = parts[s]
+            for i in parts[s]:  # ABC's records all have the category "abc"
+                for cat in cats_of[i]:
+                    split[s].setdefault(cat, []).append(i)
     return split
 
 

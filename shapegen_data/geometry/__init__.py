@@ -53,9 +53,10 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     # here, not with the package: `shapegen metrics` and the readers use a few of its
     # modules and would otherwise pay for all of them at start.
     from .distance import MeshDistance
+    from .gltf import is_gltf
     from .normalize import file_sha256, load_normalized
     from .sampling import SDFNET_POINTS, sample_iou_points, sample_sdf
-    from .simplify import simplify_to_budget
+    from .simplify import simplify_source, simplify_to_budget
     from .validate import InvalidMesh, validate_closed_manifold
     from .watertight import (WatertightError, alpha_wrap, effective_offset, grid_spacing,
                              merge_by_position, offset_surface)
@@ -70,10 +71,21 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
         t[name] = now - clock
         clock = now
 
-    mesh, center, scale = load_normalized(path)
+    gltf = is_gltf(path)
+    mesh, center, scale = load_normalized(path, max_faces=cfg.gltf_max_faces if gltf else None)
     sha = file_sha256(path)
     src_v = np.asarray(mesh.vertices, dtype=np.float64)
     src_f = np.asarray(mesh.faces, dtype=np.int64)
+    scene_faces = len(src_f)
+    if gltf and len(src_f) > cfg.gltf_face_limit:
+        # the normalization above is the whole scene's (the renders show all of it); only
+        # the watertight step works on fewer faces
+        try:
+            src_v, src_f = simplify_source(src_v, src_f, cfg.gltf_face_limit)
+        except MemoryError as e:
+            raise MeshError(f"{path}: out of memory simplifying {scene_faces} faces") from e
+        if len(src_f) == 0:
+            raise MeshError(f"{path}: simplifying {scene_faces} faces left none")
     lap("load")
 
     # The offset each method actually used is what attrs records (verify's tolerance and
@@ -92,6 +104,9 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
                    "source_faces": int(len(src_f)), "watertight_method": cfg.watertight,
                    "watertight_offset": offset, "grid_resolution": int(cfg.grid_resolution),
                    "grid_spacing": grid_spacing(cfg.grid_resolution)}
+    if scene_faces != len(src_f):  # glTF only: ShapeNet's and ABC's attrs stay as they were
+        attrs["source_faces"] = int(scene_faces)
+        attrs["source_faces_simplified"] = int(len(src_f))
     stats: dict = {}
     src_distance = None
     try:

@@ -70,4 +70,18 @@ def simplify_to_budget(vertices: np.ndarray, faces: np.ndarray, budget: int, tol
     return v, f, info
 
 
-__all__ = ["two_sided_distance", "simplify_to_budget"]
+def simplify_source(vertices: np.ndarray, faces: np.ndarray, limit: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """A source soup of more than ``limit`` faces simplified to about ``limit`` (quadric edge
+    collapse) -> (vertices (V', 3) float64, faces (F', 3) int64); returned as is when it has
+    at most ``limit``. For the watertight step only: the soup need not be manifold, and the
+    offset surface's own grid (about 1/256 of the box) is coarser than what is collapsed."""
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) <= limit:
+        return np.asarray(vertices, dtype=np.float64), f
+    sv, sf = fast_simplification.simplify(np.asarray(vertices, dtype=np.float32),
+                                          f.astype(np.int32), target_count=int(limit))
+    return np.asarray(sv, dtype=np.float64), np.asarray(sf, dtype=np.int64)
+
+
+__all__ = ["two_sided_distance", "simplify_to_budget", "simplify_source"]

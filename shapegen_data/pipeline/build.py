@@ -281,7 +281,7 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
                   sdf_points=100_000, surface_points=100_000, iou_points=100_000,
                   grid_resolution=256, shard_size=128, workers=0, executor="local",
                   limit=None, seed=0, stages="geometry,render", device="auto",
-                  ray_address=None, merge_only=False, retry_failed=False,
+                  ray_address=None, merge_only=False, retry_failed=False, categories=None,
                   echo: Callable[[str], None] | None = None,
                   geometry_overrides: dict | None = None, executor_options: dict | None = None,
                   render_worker: RenderWorkerConfig | None = None,
@@ -289,7 +289,8 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
     """Build (or resume) the dataset at ``out`` from the tree at ``root``; -> exit status.
     ``render_worker``: how the render workers run (recycling, memory, timeout, threads).
     ``profile``: "paper" for every original choice (config.PAPER_SCENE, PAPER_BUILD; photo
-    scenes need ``backgrounds``); ``pose_mode`` None: the profile's, else "uniform"."""
+    scenes need ``backgrounds``); ``pose_mode`` None: the profile's, else "uniform";
+    ``categories``: an LVIS-style category file for the objaverse source."""
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
     todo = _parse_stages(stages)
@@ -320,7 +321,7 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
     if "render" in todo:  # a paper build without SUN backgrounds stops before any work
         for scene, name in zip(scene_cfgs, names):
             check_backgrounds(scene, name, backgrounds, 0, profile)
-    records = discover(root, source)
+    records = discover(root, source, categories)
     subsets = resolve_split(records, source, split)
     chosen = select(records, subsets, subset)
     if limit is not None:

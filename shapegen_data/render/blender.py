@@ -19,6 +19,7 @@ from mathutils import Matrix  # bpy's, as bmesh
 
 from ..camera import blender_camera_matrix
 from ..config import CyclesConfig
+from ..geometry.gltf import is_gltf
 from .materials import sanitize_obj
 from .plan import ObjectPlan, ViewPlan, crop_box
 
@@ -218,6 +219,8 @@ def _matrix(m: np.ndarray):
 def load_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
     """Import the mesh in the normalized frame with its materials set per the plan; return
     warnings (missing or refused material libraries and textures)."""
+    if is_gltf(plan.mesh_path):
+        return load_gltf_object(plan, work_dir)
     san = sanitize_obj(plan.mesh_path, plan.root, work_dir, plan.uid)
     before = set(bpy.data.objects.keys())
     # forward Y, up Z: no axis conversion, so Blender's world is the source frame
@@ -251,6 +254,16 @@ def load_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
     else:
         _jitter_materials(meshes, plan.specular_ior_level, plan.roughness)
     return san.warnings
+
+
+def load_gltf_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
+    """A glTF asset (.glb, .gltf) through Blender's glTF importer, with its own PBR materials
+    as the scene's material mode decides (render/gltf.py); its own normals are kept."""
+    from .gltf import assign_gltf_materials, import_gltf
+    meshes, verts, warnings = import_gltf(plan, work_dir)
+    _OBJECT["vertices"] = verts
+    assign_gltf_materials(plan, meshes)
+    return warnings
 
 
 def _shade(mesh, shading: str, smooth_angle: float) -> None:

@@ -11,8 +11,9 @@ from pathlib import Path
 class Record:
     """One source mesh.
 
-    uid: unique, stable, HDF5-safe id; dataset: 'shapenet' | 'abc' | 'folder';
-    category: synset id (ShapeNet), 'abc', or the first-level folder; model_id: the id the
+    uid: unique, stable, HDF5-safe id; dataset: 'shapenet' | 'abc' | 'folder' | 'objaverse';
+    category: synset id (ShapeNet), 'abc', the first-level folder, or the LVIS category
+    (Objaverse; 'objaverse' without a category file); model_id: the id the
     split presets and split files use; path: absolute path of the mesh file;
     rel_path: the path relative to ROOT (POSIX form), recorded in the shards.
     """
