@@ -90,6 +90,9 @@ def _executor_options(fn):
         click.option("--ray-render-cpus", type=click.IntRange(min=1), default=None,
                      help="Cores per render actor on a CPU Ray cluster (default: one actor "
                           "per node using all its cores)."),
+        click.option("--ray-window", type=click.IntRange(min=1), default=None,
+                     help="Geometry units in flight on the Ray cluster at most (default: 2 "
+                          "per CPU of the live cluster)."),
         click.option("--slurm-partition", default=None,
                      help="SLURM partition (--executor slurm)."),
         click.option("--slurm-gpus", type=click.IntRange(min=0), default=0, show_default=True,
@@ -102,6 +105,10 @@ def _executor_options(fn):
                      show_default=True, help="Time limit per SLURM array task (minutes)."),
         click.option("--slurm-array-parallelism", type=click.IntRange(min=1), default=256,
                      show_default=True, help="At most this many array tasks run at once."),
+        click.option("--slurm-max-array-size", type=click.IntRange(min=1), default=None,
+                     help="Tasks per SLURM array at most (default: "
+                          "SHAPEGEN_SLURM_MAX_ARRAY_SIZE, else the cluster's MaxArraySize "
+                          "from `scontrol show config`, else 1001)."),
         click.option("--slurm-cluster", type=click.Choice(["auto", "slurm", "local"]),
                      default="auto", show_default=True,
                      help="local: run the array tasks as processes on this machine (to try "
@@ -117,7 +124,7 @@ def _pop_executor_options(opts: dict) -> dict | None:
     slurm = {k: opts.pop(k) for k in list(opts) if k.startswith("slurm_")}
     cluster = slurm.pop("slurm_cluster")
     slurm["cluster"] = None if cluster == "auto" else cluster
-    ray = {"render_cpus": opts.pop("ray_render_cpus")}
+    ray = {"render_cpus": opts.pop("ray_render_cpus"), "window": opts.pop("ray_window")}
     return {"slurm": slurm, "ray": ray}.get(opts["executor"])
 
 
@@ -438,13 +445,18 @@ def eval_(out, as_json, **opts):
 @click.option("--page-size", type=int, default=200, show_default=True,
               help="Objects per listing page.")
 @click.option("--no-source", is_flag=True, help="Leave the source meshes out of the 3D view.")
+@click.option("--objects", type=click.IntRange(min=0), default=None,
+              help="Object pages: a sample stratified by category, split and failure "
+                   "(default 5000; 0: every object). Counts, histograms and failures "
+                   "cover every object whatever it is.")
 @_run
-def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source):
+def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source, objects):
     """Write a static HTML site of dataset OUT: overview, failures, shard listings and a page
     per object (every view of each scene, a 3D view of the watertight and source meshes)."""
     _require_dataset(out)
     opts = ReportOptions(tile=tile, mesh_faces=mesh_faces, points=points, page_size=page_size,
-                         source=not no_source)
+                         source=not no_source,
+                         **({} if objects is None else {"objects": objects}))
     return write_report(out, dest, workers=workers, options=opts, echo=click.echo)
 
 

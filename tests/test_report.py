@@ -234,3 +234,104 @@ def test_per_view_light_records_are_found_whatever_their_form():
     assert got == {"lights": {"type": "AREA", "i": 1},
                    "light_record": [{"type": "POINT", "i": 1}], "light_power": [2.0, 3.0]}
     assert _per_view_extras({"rgb": r["rgb"], "attrs": {}}, 0, n) == {}
+
+
+# --------------------------------------------------------------------------- the sample
+def _dataset_for_sampling(tmp_path: Path) -> Path:
+    """15 objects: 12 boxes over 2 categories and 3 splits (render timings in the index, as
+    a build records them), one box whose render failed too, and 3 objects that failed every
+    stage; the index is edited through DatasetState, the build's own writer of it."""
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from shapegen_data.shards.index import DatasetState
+    out = SyntheticDataset(12, views=1, resolution=8, sdf_points=64, surface_points=64,
+                           splits=("train", "val", "test"),
+                           categories=("02691156", "03001627")).write(tmp_path / "ds")
+    with DatasetState(out, create=False) as st:
+        for i, uid in enumerate(sorted(st.objects)):
+            st.objects[uid]["render_timing"] = {"basic": {"total_s": 1.0 + i,
+                                                          "cycles_s": 0.5 + i}}
+        for k in range(3):
+            uid = f"lost{k}"
+            st.objects[uid] = {"dataset": "synthetic", "category": "03001627",
+                               "split": "train", "renders": {}}
+            st.record_failure(uid, "geometry", f"/src/{uid}.obj: no faces", "key")
+        st.record_failure("box004", "render:basic", "box004: the render worker crashed", "",
+                          cls="transient")
+        st.save()
+    return out
+
+
+def _table_after(html_text: str, heading: str) -> list[list[str]]:
+    """The cells of the table right after ``<h2>heading</h2>``, row by row (header left)."""
+    part = html_text.split(f"<h2>{heading}</h2>", 1)[1]
+    table = part.split("<table", 1)[1].split("</table>", 1)[0]
+    return [re.findall(r"<td[^>]*>(.*?)</td>", row)
+            for row in table.split("<tr>")[1:] if "<td" in row]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_report_on_a_sample_counts_every_object_and_pages_exactly_the_sample(tmp_path,
+                                                                           workers):
+    """--objects 9 of 15: the overview's counts and histograms cover all 15 objects, pages
+    exist for exactly the stratified sample (every stratum has one), and the failure pages
+    list every failure, linking only to pages that exist."""
+    from shapegen_data.report.sample import stratified_sample
+    out = _dataset_for_sampling(tmp_path)
+    site = tmp_path / "site"
+    r = CliRunner().invoke(main, ["report", str(out), "--out", str(site), "--workers",
+                                  str(workers), "--objects", "9", "--page-size", "1"])
+    assert r.exit_code == 0, r.output
+    ds = open_dataset(out)
+    objects = ds.objects
+    failures = [json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()]
+    failed = {f["uid"] for f in failures}
+    strata = {u: (o["category"], o["split"], u in failed) for u, o in objects.items()}
+    sample = stratified_sample(strata, 9)
+    assert len(sample) == 9 and set(strata.values()) == {strata[u] for u in sample}
+    pages = {p.stem for p in (site / "objects").glob("*.html")}
+    assert pages == sample
+    assert {p.name for p in (site / "objects").iterdir() if p.is_dir()} == \
+        {u for u in sample if not u.startswith("lost")}  # stubs have no files
+    overview = (site / "index.html").read_text()
+    # counts per category and split: the whole dataset's
+    got = {(row[0], s): int(v) for row in _table_after(overview, "objects per category and "
+                                                                 "split")
+           for s, v in zip(("test", "train", "val"), row[2:5])}
+    for cat in ("02691156", "03001627"):
+        for split in ("test", "train", "val"):
+            assert got[(cat, split)] == sum(1 for o in objects.values()
+                                            if o["category"] == cat and o["split"] == split)
+    assert got[("all", "train")] == sum(1 for o in objects.values() if o["split"] == "train")
+    # histograms over every object with geometry or render timings, not over the pages
+    assert re.search(r"watertight mesh faces</b><br>n 12,", overview)
+    assert re.search(r"render time per object, basic \(s\)</b><br>n 12,", overview)
+    sample_rows = _table_after(overview, "object pages")
+    assert sum(int(row[3]) for row in sample_rows) == 15
+    assert sum(int(row[4]) for row in sample_rows) == 9
+    assert "9 of 15 objects have a page" in overview
+    # failures: every record, across the pages (two per page at --page-size 1)
+    listed, links = [], set()
+    fail_pages = sorted(site.glob("failures-*.html"))
+    assert len(fail_pages) == 2  # 4 records, two per page
+    for p in fail_pages:
+        text = p.read_text()
+        listed += re.findall(r"<tr><td>(?:<a [^>]*>)?([^<]+)(?:</a>)?</td><td>", text)
+        links |= set(re.findall(r'href="objects/([^"]+)\.html"', text))
+    assert sorted(listed) == sorted(f["uid"] for f in failures)
+    assert links == failed & sample and links  # a link only where a page exists
+
+
+def test_sample_allocation_is_proportional_with_one_page_per_stratum():
+    from shapegen_data.report.sample import allocate, stratified_sample
+    sizes = {"big": 900, "mid": 90, "small": 9, "one": 1}
+    got = allocate(sizes, 100)
+    assert sum(got.values()) == 100 and min(got.values()) >= 1
+    assert got["big"] > got["mid"] > got["small"] >= got["one"] == 1
+    assert abs(got["big"] - (1 + 96 * 899 / 996)) < 1  # one each, the rest by what is left
+    assert allocate(sizes, 2) == {"big": 1, "mid": 1, "small": 0, "one": 0}
+    assert allocate(sizes, 5000) == sizes
+    strata = {f"u{i}": i % 3 for i in range(30)}
+    a = stratified_sample(strata, 6)
+    assert len(a) == 6 and sorted(strata[u] for u in a) == [0, 0, 1, 1, 2, 2]
+    assert a == stratified_sample(dict(reversed(list(strata.items()))), 6)  # order-free
+    assert stratified_sample(strata, 0) == set(strata)

@@ -49,7 +49,8 @@ def test_slurm_local_executor_matches_local(local_reference, tmp_path):
 
 def test_slurm_driver_killed_then_merge_only_then_resume(local_reference, tmp_path):
     """Array tasks outlive their driver; `--merge-only` merges what they wrote, and a rerun
-    submits only what is missing."""
+    submits only what is missing. With arrays of at most 2 tasks (the cluster's MaxArraySize
+    overridden), the 3 units go out as two arrays, and the merge takes the results of both."""
     tree, ref = local_reference
     out = tmp_path / "merge"
     cmd = [sys.executable, "-m", "shapegen_data.cli", "build", str(tree), "--out", str(out),
@@ -57,11 +58,19 @@ def test_slurm_driver_killed_then_merge_only_then_resume(local_reference, tmp_pa
            "--views", "2", "--resolution", "32", "--samples", "2", "--sdf-points", "3000",
            "--surface-points", "1000", "--iou-points", "1000", "--grid-resolution", "64",
            "--shard-size", "1", "--workers", "2", "--seed", "3"]
+    env = {**os.environ, "SHAPEGEN_SLURM_MAX_ARRAY_SIZE": "2"}
     driver = subprocess.Popen(cmd + ["--stages", "geometry"], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+                              stderr=subprocess.DEVNULL, env=env)
     jobs = out / "logs" / "slurm"
+    arrays_file = jobs / "arrays.jsonl"
+
+    def arrays() -> list[dict]:
+        text = arrays_file.read_text() if arrays_file.is_file() else ""
+        return [json.loads(x) for x in text.splitlines() if x.endswith("}")]
+
     deadline = time.time() + 120
-    while len(list(jobs.glob("*/*_submitted.pkl"))) < 3 and time.time() < deadline:
+    while (len(list(jobs.glob("*/*_submitted.pkl"))) < 3 or len(arrays()) < 2) and \
+            time.time() < deadline:
         time.sleep(0.05)
     driver.kill()  # the driver dies right after submitting; its array tasks go on
     driver.wait()
@@ -69,6 +78,8 @@ def test_slurm_driver_killed_then_merge_only_then_resume(local_reference, tmp_pa
     while len(list(jobs.glob("*/*_result.pkl"))) < 3 and time.time() < deadline:
         time.sleep(0.2)
     assert len(list(jobs.glob("*/*_result.pkl"))) == 3
+    assert [len(a["tasks"]) for a in arrays()] == [2, 1]
+    array_shards = {shard for a in arrays() for _, shard in a["tasks"]}
     saved = len(list((out / ".units").glob("*.json")))
     assert saved >= 1
     r = subprocess.run(cmd + ["--merge-only"], capture_output=True, text=True)
@@ -76,10 +87,31 @@ def test_slurm_driver_killed_then_merge_only_then_resume(local_reference, tmp_pa
     assert f"merged {saved} finished unit(s)" in r.stdout + r.stderr
     ds = open_dataset(out)
     assert all(ds.info(u).get("geometry") for u in ds.uids)
+    assert {ds.info(u)["geometry"] for u in ds.uids} == array_shards  # both arrays' units
     r = subprocess.run(cmd, capture_output=True, text=True)  # renders only: geometry is done
     assert r.returncode == 0, r.stderr
     assert "geometry: 0 built, 3 already done" in r.stdout + r.stderr
     _assert_same_arrays(ref, out)
+
+
+def test_max_array_size_from_scontrol_and_arrays_cut_at_it(monkeypatch):
+    from shapegen_data.errors import InputError
+    from shapegen_data.pipeline.slurm_executor import (DEFAULT_MAX_ARRAY_SIZE,
+                                                       env_max_array_size,
+                                                       parse_max_array_size, split_arrays)
+    text = ("Configuration data as of 2026-01-01T00:00:00\nMaxArraySize            = 5001\n"
+            "MaxJobCount             = 10000\nMaxStepCount            = 40000\n")
+    assert parse_max_array_size(text) == 5001
+    assert parse_max_array_size("MaxJobCount = 10000\n") is None
+    assert DEFAULT_MAX_ARRAY_SIZE == 1001
+    parts = split_arrays(list(range(2500)), 1001)
+    assert [len(p) for p in parts] == [1001, 1001, 498]
+    assert [x for p in parts for x in p] == list(range(2500))
+    monkeypatch.setenv("SHAPEGEN_SLURM_MAX_ARRAY_SIZE", "0")
+    with pytest.raises(InputError, match="SHAPEGEN_SLURM_MAX_ARRAY_SIZE"):
+        env_max_array_size()
+    monkeypatch.setenv("SHAPEGEN_SLURM_MAX_ARRAY_SIZE", "64")
+    assert env_max_array_size() == 64
 
 
 def _ray_build_cmd(tree: Path, out: Path) -> list[str]:

@@ -6,6 +6,12 @@ each own a persistent Blender worker and ask Ray for one GPU where the cluster h
 Every task runs `run_unit`, and the driver merges each result into the index as it arrives,
 exactly as the local executor does.
 
+The driver never holds the cluster up: geometry units are submitted in a bounded window (a
+few per CPU of the live cluster, ``window`` to fix it), not all at once (a unit pickles to
+about 47 KB, every plan to gigabytes at a million objects), and the merges run in a thread of
+their own (`_Committer`), so the loop that hands out units keeps the window full while the
+index commits.
+
 A CPU cluster gets one render actor per node (sized to that node's cores, or one per
 ``render_cpus`` cores), pinned to it. A cluster that dies does not hang the build: a
 heartbeat asks Ray for its live nodes every few seconds, and when Ray stops answering, no node
@@ -18,9 +24,11 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
 import sys
 import threading
 import time
+from collections import deque
 from typing import Any, Callable
 
 from ..config import BuildConfig, replace
@@ -40,6 +48,9 @@ UNANSWERED_S = 25.0
 #: No unit finished for this long = stalled (a render unit of 128 objects at 25 views takes
 #: well under an hour on one GPU); SHAPEGEN_RAY_STALL_S overrides it.
 STALL_S = 4 * 3600.0
+#: Geometry units in flight per CPU of the live cluster: one running and one queued, so a
+#: core that finishes a unit finds its next one already on the node.
+UNITS_PER_CPU = 2
 
 
 class ClusterLost(ShapegenError):
@@ -67,6 +78,7 @@ class _Heartbeat:
         self.ray = ray
         self.last_answer = time.monotonic()
         self.alive: int | None = None
+        self.cpus: int | None = None  # CPUs of the alive nodes, at the last answer
         self.cause: str | None = None
         self.acknowledged = False
         self._stop = threading.Event()
@@ -78,7 +90,9 @@ class _Heartbeat:
     def _loop(self) -> None:
         while not self._stop.is_set():
             try:
-                self.alive = sum(1 for n in self.ray.nodes() if n.get("Alive"))
+                alive = [n for n in self.ray.nodes() if n.get("Alive")]
+                self.alive = len(alive)
+                self.cpus = sum(int(n.get("Resources", {}).get("CPU", 0)) for n in alive)
                 self.last_answer = time.monotonic()
             except Exception as e:  # noqa: BLE001 - an unreachable GCS raises or hangs
                 log.debug("ray heartbeat: %s", e)
@@ -111,6 +125,47 @@ class _Heartbeat:
 
     def close(self) -> None:
         self._stop.set()
+
+
+class _Committer:
+    """Merges finished units (``on_object`` for each object, then ``on_unit``) in a thread of
+    its own, in the order they arrive, so the driver's loop goes on handing out units while
+    the index commits. A failed merge stops the merging: `check` (called by the loop at each
+    arrival) and `close` raise it in the driver."""
+
+    def __init__(self, on_object: Callable[[str, bool], None],
+                 on_unit: Callable[[UnitSpec, UnitResult], None]):
+        self.on_object, self.on_unit = on_object, on_unit
+        self.error: BaseException | None = None
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="ray-commit")
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while (item := self._queue.get()) is not None:
+            if self.error is not None:
+                continue  # the index is in doubt after a failed merge: merge no more
+            spec, res = item
+            try:
+                for o in spec.objects:
+                    self.on_object(o.uid, o.uid in res.done)
+                self.on_unit(spec, res)
+            except BaseException as e:  # noqa: BLE001 - handed to the driver's thread
+                self.error = e
+
+    def put(self, spec: UnitSpec, res: UnitResult) -> None:
+        self.check()
+        self._queue.put((spec, res))
+
+    def check(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def close(self) -> None:
+        """Merge everything handed over so far (finished shards are kept even when the
+        cluster is lost), then stop the thread."""
+        self._queue.put(None)
+        self._thread.join()
 
 
 def _import_ray():
@@ -156,10 +211,17 @@ class RayExecutor:
 
     def __init__(self, cfg: BuildConfig, ray_address: str | None = None,
                  num_cpus: int | None = None, render_cpus: int | None = None,
-                 stall_timeout_s: float | None = None):
+                 stall_timeout_s: float | None = None, window: int | None = None):
+        """``window``: geometry units in flight at most (default UNITS_PER_CPU per CPU of the
+        live cluster, following nodes that come and go)."""
         self.ray = _import_ray()
         self.cfg = cfg
         self.render_cpus = render_cpus
+        if window is not None and window < 1:
+            raise InputError(f"--ray-window {window}: expected at least 1 unit in flight")
+        self.window = window
+        #: the most units in flight at once in the last run (what the window allowed)
+        self.peak_in_flight = 0
         self.stall_s = float(stall_timeout_s or os.environ.get("SHAPEGEN_RAY_STALL_S")
                              or STALL_S)
         self._lost = False
@@ -177,6 +239,7 @@ class RayExecutor:
             self._started = True
         resources = self.ray.cluster_resources()
         self.gpus = int(resources.get("GPU", 0))
+        self._cpus = int(resources.get("CPU", 0))
         self._heartbeat = _Heartbeat(self.ray)
         log.info("ray: %d CPUs, %d GPUs", int(resources.get("CPU", 0)), self.gpus)
 
@@ -214,57 +277,83 @@ class RayExecutor:
             self._lost = True
             raise
 
-    def _collect(self, ref, spec: UnitSpec, on_object, on_unit, *,
-                 requeue_if_actor_died: bool = False) -> bool:
-        """Merge one finished unit; a unit whose task failed on every retry is recorded as a
+    def _window(self) -> int:
+        if self.window:
+            return self.window
+        return UNITS_PER_CPU * max(1, self._heartbeat.cpus or self._cpus)
+
+    def _fetch(self, ref, spec: UnitSpec, *, requeue_if_actor_died: bool = False
+               ) -> UnitResult | None:
+        """The result of one finished unit; a unit whose task failed on every retry becomes a
         failure of each of its objects, and the build goes on. With
-        ``requeue_if_actor_died``, a unit whose actor is gone for good (restarts used up) is
-        not merged: -> False, and the caller gives it to another actor."""
+        ``requeue_if_actor_died``, a unit whose actor is gone for good (restarts used up) ->
+        None, and the caller gives it to another actor."""
         try:
-            res = self.ray.get(ref)
+            return self.ray.get(ref)
         except self.ray.exceptions.ActorDiedError as e:
             if requeue_if_actor_died:
                 log.warning("ray: a render actor died for good (%s); %s goes to another",
                             str(e).splitlines()[0][:120], spec.shard_path)
-                return False
-            res = UnitResult.lost(spec, f"ray task for {spec.shard_path} failed: "
-                                        f"{type(e).__name__}: {e}")
+                return None
+            return UnitResult.lost(spec, f"ray task for {spec.shard_path} failed: "
+                                         f"{type(e).__name__}: {e}")
         except Exception as e:  # noqa: BLE001 - RayTaskError, WorkerCrashedError, ...
-            res = UnitResult.lost(spec, f"ray task for {spec.shard_path} failed: "
-                                        f"{type(e).__name__}: {e}")
-        for o in spec.objects:
-            on_object(o.uid, o.uid in res.done)
-        on_unit(spec, res)
-        return True
+            return UnitResult.lost(spec, f"ray task for {spec.shard_path} failed: "
+                                         f"{type(e).__name__}: {e}")
 
     def run(self, stage: Stage, units: list[UnitSpec],
             on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
-        ray = self.ray
         self._check()
-        if stage.kind == "geometry":
-            task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES,
-                              retry_exceptions=False)(geometry_unit_task)
-            pending = {task.remote(spec): spec for spec in units}
-            progress = [time.monotonic()]
-            while pending:
-                ref = self._wait_one(pending, progress)
-                self._collect(ref, pending.pop(ref), on_object, on_unit)
-            return
+        self.peak_in_flight = 0
+        committer = _Committer(on_object, on_unit)
+        try:
+            if stage.kind == "geometry":
+                self._run_geometry(stage, units, committer)
+            else:
+                self._run_render(stage, units, committer)
+        finally:
+            committer.close()  # what finished is merged, whatever stopped the loop
+        committer.check()
+
+    def _run_geometry(self, stage: Stage, units: list[UnitSpec], committer: _Committer
+                      ) -> None:
+        task = self.ray.remote(num_cpus=1, max_retries=TASK_RETRIES,
+                               retry_exceptions=False)(geometry_unit_task)
+        todo, pending = deque(units), {}
+        progress = [time.monotonic()]
+        while todo or pending:
+            window = self._window()
+            while todo and len(pending) < window:
+                spec = todo.popleft()
+                pending[task.remote(spec)] = spec
+            self.peak_in_flight = max(self.peak_in_flight, len(pending))
+            ref = self._wait_one(pending, progress)
+            spec = pending.pop(ref)
+            committer.put(spec, self._fetch(ref, spec))
+        log.info("ray: %s: %d units, at most %d in flight (window %d)", stage.plan_name,
+                 len(units), self.peak_in_flight, self._window())
+
+    def _run_render(self, stage: Stage, units: list[UnitSpec], committer: _Committer
+                    ) -> None:
+        ray = self.ray
         actors = self._render_actors(stage, units)
         try:
-            queue, pending, idle = list(units), {}, list(actors)
+            todo, pending, idle = deque(units), {}, list(actors)
             progress = [time.monotonic()]
-            while queue or pending:
-                while idle and queue:
-                    spec, actor = queue.pop(0), idle.pop()
+            while todo or pending:
+                while idle and todo:
+                    spec, actor = todo.popleft(), idle.pop()
                     pending[actor.run.remote(spec)] = (spec, actor)
+                self.peak_in_flight = max(self.peak_in_flight, len(pending))
                 ref = self._wait_one(pending, progress)
                 spec, actor = pending.pop(ref)
-                if self._collect(ref, spec, on_object, on_unit, requeue_if_actor_died=True):
-                    idle.append(actor)
+                res = self._fetch(ref, spec, requeue_if_actor_died=True)
+                if res is not None:
+                    idle.append(actor)  # its next unit goes out before this one is merged
+                    committer.put(spec, res)
                     continue
-                queue.insert(0, spec)  # its actor is gone for good: another one takes it
+                todo.appendleft(spec)  # its actor is gone for good: another one takes it
                 if not idle and not pending:
                     self._lost = True
                     raise ClusterLost("every render actor died (restarts used up); finished "

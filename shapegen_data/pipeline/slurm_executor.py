@@ -6,11 +6,22 @@ results as the tasks finish. If the driver is gone before they do, `shapegen bui
 --merge-only` merges what finished; a rerun submits only the shards that are still missing.
 Tests use submitit's local executor (``cluster="local"``), which runs the same tasks as local
 processes.
+
+A stage of more units than the cluster's ``MaxArraySize`` goes out as several arrays of at
+most that many tasks (SLURM refuses a larger one); each array is recorded, one JSON line, in
+``OUT/logs/slurm/arrays.jsonl`` (stage, job id, its shards) for `scancel` and `sacct`. The
+results do not depend on the array that made them, so `--merge-only` merges the finished
+tasks of every array.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
+import re
+import shutil
+import subprocess
 import time
 from pathlib import Path
 from typing import Callable
@@ -22,6 +33,51 @@ from .units import (UnitResult, UnitSpec, geometry_results, result_path, run_ren
                     run_unit, save_result)
 
 log = logging.getLogger(__name__)
+
+#: SLURM's own default MaxArraySize (array indices 0 to 1000).
+DEFAULT_MAX_ARRAY_SIZE = 1001
+#: Overrides the cluster's MaxArraySize (and --slurm-max-array-size's default).
+MAX_ARRAY_ENV = "SHAPEGEN_SLURM_MAX_ARRAY_SIZE"
+
+
+def parse_max_array_size(config_text: str) -> int | None:
+    """MaxArraySize from the text of `scontrol show config` (``MaxArraySize = 1001``), or
+    None when the text has no such line."""
+    m = re.search(r"^\s*MaxArraySize\s*=\s*(\d+)\s*$", config_text, re.MULTILINE)
+    return int(m.group(1)) if m and int(m.group(1)) >= 1 else None
+
+
+def cluster_max_array_size() -> int:
+    """The cluster's MaxArraySize as `scontrol show config` gives it; DEFAULT_MAX_ARRAY_SIZE
+    where scontrol is absent, fails or does not say."""
+    exe = shutil.which("scontrol")
+    if exe is None:
+        return DEFAULT_MAX_ARRAY_SIZE
+    try:
+        r = subprocess.run([exe, "show", "config"], capture_output=True, text=True,
+                           timeout=30)
+    except (OSError, subprocess.SubprocessError) as e:
+        log.warning("scontrol show config: %s; arrays of at most %d tasks", e,
+                    DEFAULT_MAX_ARRAY_SIZE)
+        return DEFAULT_MAX_ARRAY_SIZE
+    return parse_max_array_size(r.stdout) or DEFAULT_MAX_ARRAY_SIZE
+
+
+def env_max_array_size() -> int | None:
+    """SHAPEGEN_SLURM_MAX_ARRAY_SIZE as a number, None when unset; InputError when it is not a
+    positive whole number."""
+    text = os.environ.get(MAX_ARRAY_ENV, "").strip()
+    if not text:
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise InputError(f"{MAX_ARRAY_ENV}={text!r}: expected a positive whole number of "
+                         f"tasks per SLURM array")
+    return int(text)
+
+
+def split_arrays(units: list, size: int) -> list[list]:
+    """``units`` in order, cut into consecutive arrays of at most ``size``."""
+    return [units[i:i + size] for i in range(0, len(units), size)]
 
 
 def slurm_unit_task(spec: UnitSpec) -> UnitResult:
@@ -40,7 +96,10 @@ class SlurmExecutor:
     def __init__(self, cfg: BuildConfig, *, slurm_partition: str | None = None,
                  slurm_gpus: int = 0, slurm_cpus: int = 8, slurm_mem_gb: int = 32,
                  slurm_time_min: int = 240, slurm_array_parallelism: int = 256,
+                 slurm_max_array_size: int | None = None,
                  cluster: str | None = None, poll_s: float = 2.0):
+        """``slurm_max_array_size``: tasks per array at most (default: SHAPEGEN_SLURM_MAX_
+        ARRAY_SIZE, else the cluster's MaxArraySize, else 1001)."""
         try:
             import submitit
         except ImportError as e:  # pragma: no cover - depends on the install
@@ -57,6 +116,7 @@ class SlurmExecutor:
             self.params["slurm_partition"] = slurm_partition
         self.cluster = cluster
         self.poll_s = poll_s
+        self.max_array_size = slurm_max_array_size or env_max_array_size()
 
     def run(self, stage: Stage, units: list[UnitSpec],
             on_object: Callable[[str, bool], None],
@@ -70,11 +130,17 @@ class SlurmExecutor:
         ex.update_parameters(name=f"shapegen-{stage.plan_name.replace(':', '-')}", **params)
         for spec in units:  # a stale result of an earlier try must not be merged again
             result_path(spec.out, spec.shard_path).unlink(missing_ok=True)
-        with ex.batch():
-            jobs = [ex.submit(slurm_unit_task, spec) for spec in units]
-        log.info("submitted %d %s tasks (job %s)", len(jobs), ex.cluster,
-                 jobs[0].job_id if jobs else "-")
-        pending = dict(zip(jobs, units))
+        size = self.max_array_size or (cluster_max_array_size() if ex.cluster == "slurm"
+                                       else DEFAULT_MAX_ARRAY_SIZE)
+        pending = {}
+        arrays = split_arrays(units, size)
+        for k, part in enumerate(arrays):
+            with ex.batch():
+                jobs = [ex.submit(slurm_unit_task, spec) for spec in part]
+            pending.update(zip(jobs, part))
+            _record_array(out, stage.plan_name, jobs, part)
+            log.info("submitted array %d of %d: %d %s tasks (job %s)", k + 1, len(arrays),
+                     len(jobs), ex.cluster, jobs[0].job_id if jobs else "-")
         while pending:
             finished = [j for j in pending if j.done()]
             if not finished:
@@ -97,6 +163,17 @@ class SlurmExecutor:
     def close(self) -> None:
         pass
 
+
+def _record_array(out: Path, plan_name: str, jobs: list, units: list[UnitSpec]) -> None:
+    """One line of OUT/logs/slurm/arrays.jsonl: the array's stage, its job id (the first
+    task's, "<array>_0" on SLURM) and each task's job id and shard, appended."""
+    path = out / "logs" / "slurm" / "arrays.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    line = json.dumps({"stage": plan_name, "job": str(jobs[0].job_id) if jobs else "",
+                       "tasks": [[str(j.job_id), u.shard_path] for j, u in zip(jobs, units)]})
+    with open(path, "a") as f:
+        f.write(line + "\n")
+
     def __enter__(self) -> "SlurmExecutor":
         return self
 
@@ -104,4 +181,5 @@ class SlurmExecutor:
         self.close()
 
 
-__all__ = ["SlurmExecutor", "slurm_unit_task"]
+__all__ = ["SlurmExecutor", "slurm_unit_task", "parse_max_array_size", "split_arrays",
+           "cluster_max_array_size", "DEFAULT_MAX_ARRAY_SIZE"]

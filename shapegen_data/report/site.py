@@ -1,18 +1,24 @@
 """`shapegen report OUT --out DIR`: a static site of a dataset that opens from disk.
 
 Layout of DIR:
-    index.html                     overview: counts per category and split, size, failures,
-                                   histograms of geometry attributes and render timings
+    index.html                     overview of every object: counts per category and split,
+                                   size, failures, histograms of geometry attributes and
+                                   render timings, the sample of object pages
     failures-<n>.html              every failure (stage, class, cause), paginated
-    shards/<kind>-<stem>-<n>.html  the objects of one shard, paginated, with thumbnails
-    objects/<uid>.html             one object: geometry attributes, 3D view, each scene's
-                                   views (RGB, depth with its scale, normals, mask, angles,
-                                   lights)
+    shards/<kind>-<stem>-<n>.html  the sampled objects of one shard, paginated, thumbnails
+    objects/<uid>.html             one sampled object: geometry attributes, 3D view, each
+                                   scene's views (RGB, depth with its scale, normals, mask,
+                                   angles, lights)
     objects/<uid>/                 thumb.jpg, <scene>.jpg (a sheet of every view), mesh.js
     assets/                        three.js (MIT, LICENSE-three.txt), viewer.js, report.css
 
-Object pages are written by worker processes, each with its own reader (``open_dataset``);
-the overview and listings are written last from what the workers return.
+Object pages go to a stratified sample (`sample.py`; ``ReportOptions.objects``, every object
+of a dataset no larger than that): a page costs tens of milliseconds and about 180 kB, and a
+million of them would take hours and a disk. The overview's counts come from the index and
+its histograms from the shards' group attributes (read per shard, no array decoded), so they
+cover every object whatever the sample. Worker processes, each with its own reader
+(``open_dataset``), read the shards' attributes and write the object pages; the overview and
+listings are written last from what they return.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
+import h5py
 import numpy as np
 from tqdm import tqdm
 
@@ -37,6 +44,7 @@ from ..geometry.normalize import load_mesh
 from ..shards import open_dataset
 from . import images, meshdata
 from .pages import card, esc, light_text, page, pager, table
+from .sample import DEFAULT_OBJECTS, stratified_sample
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 ASSET_FILES = ("three.report.min.js", "LICENSE-three.txt", "viewer.js", "report.css")
@@ -56,13 +64,15 @@ _KNOWN_RENDER = {"rgb", "depth", "normal", "mask", "albedo", "K", "world_to_came
 @dataclass(frozen=True)
 class ReportOptions:
     """tile: pixels per image in the view sheets; mesh_faces: faces shown per mesh (display
-    decimation); points: surface points shown; page_size: objects per listing page."""
+    decimation); points: surface points shown; page_size: objects per listing page;
+    objects: object pages (a stratified sample; 0: one for every object)."""
 
     tile: int = 96
     mesh_faces: int = 10_000
     points: int = 4000
     page_size: int = 200
     source: bool = True
+    objects: int = DEFAULT_OBJECTS
 
 
 def safe_name(uid: str) -> str:
@@ -256,6 +266,37 @@ def _run_chunk(uids: list[str]) -> list[dict]:
     return rows
 
 
+def _scan_worker(part: list[tuple[str, list[str]]]) -> dict:
+    return geometry_values(_WORKER["ds"].root, part)
+
+
+def geometry_values(out: str | Path, part: list[tuple[str, list[str]]]) -> dict:
+    """The histogram attributes (GEOMETRY_HISTOGRAMS) of the objects of some geometry
+    shards, (shard path, its objects' uids) each, read from the groups' attributes alone:
+    -> {attribute: [values]} and "unreadable": [(shard, cause)]. ``mesh_faces`` falls back
+    to the stored mesh's face count, which is metadata too."""
+    keys = [k for k, *_ in GEOMETRY_HISTOGRAMS]
+    vals: dict = {k: [] for k in keys}
+    vals["unreadable"] = []
+    for rel, uids in part:
+        try:
+            with h5py.File(Path(out) / rel, "r") as f:
+                groups = f["objects"]
+                for uid in uids:
+                    g = groups[uid]
+                    a = g.attrs
+                    for k in keys:
+                        v = a.get(k)
+                        if v is None and k == "mesh_faces" and "mesh_faces" in g:
+                            v = g["mesh_faces"].shape[0]
+                        if isinstance(v, (int, float, np.integer, np.floating)) and \
+                                not isinstance(v, (bool, np.bool_)):
+                            vals[k].append(float(v))
+        except (OSError, KeyError) as e:  # the listings' pages say more; the rest goes on
+            vals["unreadable"].append((rel, f"{type(e).__name__}: {e}"))
+    return vals
+
+
 def _one(ds, uid, dest, opts, listing) -> dict:
     try:
         return object_page(ds, uid, dest, opts, listing.get(uid))
@@ -286,11 +327,11 @@ def _failures(out: Path, index: dict) -> list[dict]:
     return sorted(recs, key=lambda r: (str(r.get("stage")), str(r.get("uid"))))
 
 
-def _listing_pages(ds, opts: ReportOptions) -> dict[str, list[list[str]]]:
-    """shard path -> pages of uids: every object under its geometry shard, or its first
-    render shard, or 'no shard' when every stage failed."""
+def _listing_pages(ds, opts: ReportOptions, sample: set[str]) -> dict[str, list[list[str]]]:
+    """shard path -> pages of uids: every sampled object under its geometry shard, or its
+    first render shard, or 'no shard' when every stage failed."""
     by_shard: dict[str, list[str]] = defaultdict(list)
-    for uid in sorted(ds.objects):
+    for uid in sorted(sample):
         o = ds.objects[uid]
         shard = o.get("geometry") or next(iter(sorted(o.get("renders", {}).values())), None)
         by_shard[shard or "no shard"].append(uid)
@@ -322,18 +363,40 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
     for name in ASSET_FILES:
         shutil.copyfile(ASSETS / name, dest / "assets" / name)
 
-    listings = _listing_pages(ds, opts)
+    fails = _failures(out, ds.index)
+    failed = {str(f.get("uid")) for f in fails}
+    strata = {u: (str(o.get("category") or "?"), str(o.get("split") or "none"), u in failed)
+              for u, o in ds.objects.items()}
+    sample = stratified_sample(strata, opts.objects)
+    listings = _listing_pages(ds, opts, sample)
     listing_of = {u: _listing_name(s, k + 1) for s, pages_ in listings.items()
                   for k, p in enumerate(pages_) for u in p}
-    uids = [u for u in sorted(ds.objects) if ds.objects[u].get("geometry")
+    uids = [u for u in sorted(sample) if ds.objects[u].get("geometry")
             or ds.objects[u].get("renders")]
+    by_geometry: dict[str, list[str]] = defaultdict(list)
+    for u, o in ds.objects.items():
+        if o.get("geometry"):
+            by_geometry[o["geometry"]].append(u)
+    scan = sorted(by_geometry.items())
     n_workers = workers or min(os.cpu_count() or 1, 8)
     chunk = max(1, min(16, math.ceil(len(uids) / max(n_workers * 4, 1))))
     chunks = [uids[i:i + chunk] for i in range(0, len(uids), chunk)]
+    per = max(1, min(32, math.ceil(len(scan) / max(n_workers * 4, 1))))
+    scan_parts = [scan[i:i + per] for i in range(0, len(scan), per)]
     rows: list[dict] = []
-    bar = tqdm(total=len(uids), desc="report", unit="obj", dynamic_ncols=True,
+    values: dict = {k: [] for k, *_ in GEOMETRY_HISTOGRAMS}
+    values["unreadable"] = []
+
+    def add_values(v: dict) -> None:
+        for k, x in v.items():
+            values[k].extend(x)
+
+    bar = tqdm(total=len(uids) + len(scan), desc="report", unit="item", dynamic_ncols=True,
                disable=None if progress is None else not progress)
-    if n_workers <= 1 or len(chunks) <= 1:
+    if n_workers <= 1 or len(chunks) + len(scan_parts) <= 1:
+        for part in scan_parts:
+            add_values(geometry_values(out, part))
+            bar.update(len(part))
         for u in uids:
             rows.append(_one(ds, u, dest, opts, listing_of))
             bar.update(1)
@@ -341,23 +404,27 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
         ctx = mp.get_context("spawn")  # no inherited h5py handles or threads
         with ctx.Pool(n_workers, initializer=_init_worker,
                       initargs=(str(out), str(dest), asdict(opts), listing_of)) as pool:
+            for n, v in zip([len(p) for p in scan_parts],
+                            pool.imap(_scan_worker, scan_parts)):
+                add_values(v)
+                bar.update(n)
             for part in pool.imap_unordered(_run_chunk, chunks):
                 rows.extend(part)
                 bar.update(len(part))
     bar.close()
     ds.close()
     by_uid = {r["uid"]: r for r in rows}
-    for uid in ds.objects:  # objects that failed every stage: a card, no page
+    for uid in sorted(sample):  # sampled objects that failed every stage: a stub page
         if uid not in by_uid:
             o = ds.objects[uid]
             by_uid[uid] = {"uid": uid, "file": safe_name(uid), "category": o.get("category"),
                            "split": o.get("split"), "shard": None,
                            "failed_stages": sorted(ds.index.get("failures", {}).get(uid, {})),
                            "listing": listing_of.get(uid), "no_page": True}
-    fails = _failures(out, ds.index)
     _write_listings(dest, listings, by_uid)
     n_failure_pages = _write_failures(dest, fails, by_uid, opts)
-    _write_overview(dest, out, ds, by_uid, listings, fails, time.perf_counter() - t0)
+    _write_overview(dest, out, ds, by_uid, listings, fails, values, strata,
+                    time.perf_counter() - t0)
     for uid in by_uid:
         if by_uid[uid].get("no_page"):
             _write_stub(dest, by_uid[uid], ds.index.get("failures", {}).get(uid, {}))
@@ -368,10 +435,12 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
     broken = [r for r in by_uid.values() if r.get("report_errors")]
     for r in broken[:10]:
         echo(f"report: {r['uid']}: {'; '.join(r['report_errors'])}")
-    echo(f"report: {len(uids)} object pages, {len(fails)} failures, "
+    for rel, cause in values["unreadable"][:10]:
+        echo(f"report: {out / rel}: attributes unreadable ({cause})")
+    echo(f"report: {len(uids)} object pages (of {len(strata)} objects), {len(fails)} failures, "
          f"{sum(len(p) for p in listings.values())} listing pages in "
          f"{time.perf_counter() - t0:.1f} s -> {dest / 'index.html'}")
-    return 1 if broken else 0
+    return 1 if broken or values["unreadable"] else 0
 
 
 _REPORT_TITLE = "shapegen report: "  # the overview's title: how an earlier report is known
@@ -464,8 +533,25 @@ def _size(n: float) -> str:
     return str(n)
 
 
+def _views_of(idx: dict, scene: str) -> int | None:
+    """Views per object of render set ``scene``, as the index records its poses."""
+    poses = idx.get("renders", {}).get(scene, {}).get("poses") or \
+        idx.get("config", {}).get("poses") or {}
+    v = poses.get("views")
+    return int(v) if isinstance(v, (int, float)) and v > 0 else None
+
+
+def _sample_rows(strata: dict, by_uid: dict) -> list[list]:
+    """One row per stratum (category, split, failed): objects, and pages in the sample."""
+    total, pages_ = Counter(strata.values()), Counter(strata[u] for u in by_uid if u in strata)
+    return [[c, sp, "yes" if f else "no", n, pages_.get((c, sp, f), 0)]
+            for (c, sp, f), n in sorted(total.items())]
+
+
 def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
-                    fails: list[dict], seconds: float) -> None:
+                    fails: list[dict], values: dict, strata: dict, seconds: float) -> None:
+    """The overview: counts from the index and histograms of ``values`` (every object's
+    geometry attributes) and the index's render timings, whatever the sample (``by_uid``)."""
     idx = ds.index
     objs = ds.objects
     splits = sorted({o.get("split") or "none" for o in objs.values()})
@@ -490,36 +576,44 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
     stage_counts = Counter((f.get("stage"), f.get("class", "")) for f in fails)
     fail_rows = [[st, cl, n] for (st, cl), n in sorted(stage_counts.items(),
                                                         key=lambda x: str(x))]
-    first = [[("raw", f'<a href="objects/{esc(safe_name(str(f.get("uid"))))}.html">'
-                      f'{esc(str(f.get("uid")))}</a>'), f.get("stage"), f.get("error", "")]
+    def uid_link(uid: str) -> tuple | str:
+        return (("raw", f'<a href="objects/{esc(safe_name(uid))}.html">{esc(uid)}</a>')
+                if uid in by_uid else uid)
+
+    first = [[uid_link(str(f.get("uid"))), f.get("stage"), f.get("error", "")]
              for f in fails[:15]]
 
-    rows = list(by_uid.values())
     hists = []
     for key, title, logx in GEOMETRY_HISTOGRAMS:
-        hists.append(images.histogram_svg([r.get("attrs", {}).get(key) for r in rows], title,
-                                          log=logx))
+        hists.append(images.histogram_svg(values.get(key, []), title, log=logx))
     timing_rows = []
     for sc in ds.scenes:
-        tot = [r.get("timing", {}).get(sc, {}).get("total_s") for r in rows]
-        per_view = [r["timing"][sc]["total_s"] / r["views"][sc] for r in rows
-                    if r.get("timing", {}).get(sc, {}).get("total_s") and r.get("views", {})
-                    .get(sc)]
-        if any(t is not None for t in tot):
-            hists.append(images.histogram_svg(tot, f"render time per object, {sc} (s)",
-                                              log=True))
-            hists.append(images.histogram_svg(per_view, f"render time per view, {sc} (s)",
-                                              log=True))
-        keys = sorted({k for r in rows for k in r.get("timing", {}).get(sc, {})})
-        for k in keys:
-            vals = np.asarray([r["timing"][sc][k] for r in rows
-                               if k in r.get("timing", {}).get(sc, {})], np.float64)
+        # Render seconds per step, as the build recorded them in the index (run-specific,
+        # so not in the shards); every rendered object, not only the sampled ones.
+        steps: dict[str, list[float]] = defaultdict(list)
+        for o in objs.values():
+            for k, v in (o.get("render_timing", {}).get(sc) or {}).items():
+                if isinstance(v, (int, float)):
+                    steps[k].append(float(v))
+        views = _views_of(idx, sc)
+        if steps.get("total_s"):
+            hists.append(images.histogram_svg(steps["total_s"],
+                                              f"render time per object, {sc} (s)", log=True))
+            if views:
+                hists.append(images.histogram_svg([t / views for t in steps["total_s"]],
+                                                  f"render time per view, {sc} (s)",
+                                                  log=True))
+        for k in sorted(steps):
+            vals = np.asarray(steps[k], np.float64)
             if vals.size:
                 timing_rows.append([sc, k, vals.size, f"{vals.mean():.3f}",
                                     f"{np.median(vals):.3f}", f"{np.percentile(vals, 95):.3f}",
                                     f"{vals.sum() / 3600:.2f}"])
-    shard_rows = [[("raw", f'<a href="{_listing_name(s, 1)}">{esc(s)}</a>'),
-                   sum(len(p) for p in pages_), len(pages_)] for s, pages_ in listings.items()]
+    in_shard = Counter(o.get("geometry") or next(iter(sorted(o.get("renders", {}).values())),
+                                                  None) or "no shard" for o in objs.values())
+    shard_rows = [[("raw", f'<a href="{_listing_name(s, 1)}">{esc(s)}</a>') if s in listings
+                   else s, n, sum(len(p) for p in listings.get(s, [])), len(listings.get(s, []))]
+                  for s, n in sorted(in_shard.items())]
     cfg = idx.get("config", {})
     body = (
         f"<h1>dataset {esc(str(out))}</h1>"
@@ -541,11 +635,15 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
         + ("<h3>render timings (seconds per object)</h3>" + table(
             ["scene", "step", "objects", "mean", "median", "p95", "total (h)"], timing_rows,
             num_cols=range(2, 7)) if timing_rows else
-           "<p class=muted>render timings: not recorded in this dataset (neither a render "
-           "group's <code>timing</code> attribute nor an index entry's "
-           "<code>render_timing</code>)</p>")
-        + "<h2>shards</h2>" + table(["shard", "objects", "pages"], shard_rows,
-                                    num_cols=(1, 2))
+           "<p class=muted>render timings: not recorded in this dataset (no index entry "
+           "has a <code>render_timing</code>)</p>")
+        + f"<h2>object pages</h2><p>{len(by_uid)} of {len(objs)} objects have a page: a "
+          f"sample stratified by category, split and failure (counts and histograms above "
+          f"cover every object).</p>"
+        + table(["category", "split", "failed", "objects", "pages"],
+                _sample_rows(strata, by_uid), num_cols=(3, 4))
+        + "<h2>shards</h2>" + table(["shard", "objects", "sampled", "pages"], shard_rows,
+                                    num_cols=(1, 2, 3))
         + "<h2>build configuration</h2><pre>"
         + esc(json.dumps(cfg, indent=1, sort_keys=True, default=str)[:20000]) + "</pre>")
     (dest / "index.html").write_text(page(f"{_REPORT_TITLE}{out}", body))
