@@ -90,6 +90,17 @@ def slurm_unit_task(spec: UnitSpec) -> UnitResult:
     return res
 
 
+def _record_array(out: Path, plan_name: str, jobs: list, units: list[UnitSpec]) -> None:
+    """One line of OUT/logs/slurm/arrays.jsonl: the array's stage, its job id (the first
+    task's, "<array>_0" on SLURM) and each task's job id and shard, appended."""
+    path = out / "logs" / "slurm" / "arrays.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    line = json.dumps({"stage": plan_name, "job": str(jobs[0].job_id) if jobs else "",
+                       "tasks": [[str(j.job_id), u.shard_path] for j, u in zip(jobs, units)]})
+    with open(path, "a") as f:
+        f.write(line + "\n")
+
+
 class SlurmExecutor:
     """Submit units as a SLURM job array (or, with cluster="local", as local processes)."""
 
@@ -162,17 +173,6 @@ class SlurmExecutor:
 
     def close(self) -> None:
         pass
-
-
-def _record_array(out: Path, plan_name: str, jobs: list, units: list[UnitSpec]) -> None:
-    """One line of OUT/logs/slurm/arrays.jsonl: the array's stage, its job id (the first
-    task's, "<array>_0" on SLURM) and each task's job id and shard, appended."""
-    path = out / "logs" / "slurm" / "arrays.jsonl"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    line = json.dumps({"stage": plan_name, "job": str(jobs[0].job_id) if jobs else "",
-                       "tasks": [[str(j.job_id), u.shard_path] for j, u in zip(jobs, units)]})
-    with open(path, "a") as f:
-        f.write(line + "\n")
 
     def __enter__(self) -> "SlurmExecutor":
         return self
