@@ -1,9 +1,13 @@
 """How long `shapegen report` takes on a large dataset: a synthetic index of N objects (10,000
 by default; boxes ray-cast without Blender, written through the shard writer) in shards of
-128, two render sets, some failures; then the report of all of it, timed.
+128, two render sets, some failures; then the report of it, timed twice: with one object
+page (the overview's pass over every object: counts, the shards' attributes, failures) and
+with --pages object pages, so the cost of each part and the default sample's cost at a
+million objects can be told apart.
 
-    .venv/bin/python benchmarks/report.py [--objects 10000] [--views 6] [--resolution 128]
-                                          [--workers 2] [--dir /tmp/report-bench] [--keep]
+    .venv/bin/python benchmarks/report.py [--objects 10000] [--pages 1000] [--views 6]
+                                          [--resolution 128] [--workers 2]
+                                          [--dir /tmp/report-bench] [--keep]
 
 To keep generation and disk small, one template shard of 128 distinct objects is written per
 kind and copied for the other shards with its groups renamed, so every object is a real,
@@ -84,9 +88,7 @@ def template(tmp: Path, views: int, resolution: int, surface: int) -> dict[str, 
                   "elevation": v.elevation.astype(np.float32),
                   "object_rotation": v.object_rotation.astype(np.float32)}
         for s in SCENES:
-            t = float(rng.uniform(5, 40))
             writers[s].add(uid, arrays, {
-                "timing": {"total_s": t, "cycles_s": 0.8 * t, "load_s": 0.05 * t},
                 "lights": [{"type": "AREA", "location": [0, 0, 3.5], "strength": 400.0}] * views})
     for w in writers.values():
         w.close()
@@ -119,10 +121,15 @@ def build(dest: Path, n: int, views: int, resolution: int, surface: int, failed:
                            "objects": count, "kind": "geometry" if kind == "geometry"
                            else "render"})
         for j, u in enumerate(uids):
+            t = [float(x) for x in np.random.default_rng((k, j)).uniform(5, 40, len(SCENES))]
+            # render timings where a build keeps them: the index entry (run-specific)
             objects[u] = {"dataset": "synthetic", "category": CATEGORIES[j % 13],
                           "model_id": u, "split": ("train", "train", "val", "test")[j % 4],
                           "geometry": f"geometry/{shard_name(k)}",
-                          "renders": {s: f"renders/{s}/{shard_name(k)}" for s in SCENES}}
+                          "renders": {s: f"renders/{s}/{shard_name(k)}" for s in SCENES},
+                          "render_timing": {s: {"total_s": x, "cycles_s": 0.8 * x,
+                                                "load_s": 0.05 * x}
+                                            for s, x in zip(SCENES, t)}}
     for i in range(failed):
         u = f"failed{i:05d}"
         objects[u] = {"dataset": "synthetic", "category": CATEGORIES[i % 13], "model_id": u,
@@ -130,7 +137,8 @@ def build(dest: Path, n: int, views: int, resolution: int, surface: int, failed:
         failures[u] = {"geometry": {"error": f"{u}.obj: no faces", "key": "bench"}}
     index = {"schema": SCHEMA, "config": {}, "config_hash": "bench", "objects": objects,
              "shards": shards, "failures": failures, "root": str(dest / "no-root"),
-             "renders": {s: {"scene": {"name": s}, "scene_hash": "bench"} for s in SCENES}}
+             "renders": {s: {"scene": {"name": s}, "scene_hash": "bench",
+                             "poses": {"views": views}} for s in SCENES}}
     (dest / "index.json").write_text(json.dumps(index))
     (dest / "failures.jsonl").write_text("".join(
         json.dumps({"uid": u, "stage": "geometry", "error": f["geometry"]["error"],
@@ -143,9 +151,38 @@ def build(dest: Path, n: int, views: int, resolution: int, surface: int, failed:
     return dest
 
 
+def timed_report(ds: Path, dest: Path, pages: int, workers: int) -> dict:
+    """One report of ``ds`` into ``dest`` with ``pages`` object pages: wall and CPU seconds
+    (this process and its workers), peak memory of the main process and of the largest
+    worker (MB), the report's size on disk (bytes), the exit status."""
+    import os
+    import resource
+    shutil.rmtree(dest, ignore_errors=True)
+    c0 = os.times()
+    t0 = time.perf_counter()
+    code = write_report(ds, dest, workers=workers, options=ReportOptions(objects=pages),
+                        progress=True)
+    wall = time.perf_counter() - t0
+    c1 = os.times()
+    # CPU seconds of this process and its worker processes: on a shared machine the wall
+    # time depends on the other load, the CPU time hardly.
+    cpu = (c1.user - c0.user) + (c1.system - c0.system) + (c1.children_user -
+                                                           c0.children_user) + \
+        (c1.children_system - c0.children_system)
+    size = sum(p.stat().st_size for p in dest.rglob("*") if p.is_file())
+    return {"wall": wall, "cpu": cpu, "bytes": size, "code": code,
+            "rss_main": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "rss_worker": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
+
+
 def main(argv=None) -> int:
+    import os
+
+    from shapegen_data.report.sample import DEFAULT_OBJECTS
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--objects", type=int, default=10_000)
+    ap.add_argument("--pages", type=int, default=1000,
+                    help="Object pages in the second report (the first has one).")
     ap.add_argument("--views", type=int, default=6)
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--surface-points", type=int, default=10_000)
@@ -154,32 +191,38 @@ def main(argv=None) -> int:
     ap.add_argument("--dir", type=Path, default=Path("/tmp/shapegen-report-bench"))
     ap.add_argument("--keep", action="store_true", help="Keep the dataset and the report.")
     a = ap.parse_args(argv)
+    if not 1 < a.pages <= a.objects:
+        ap.error(f"--pages {a.pages}: expected 2 to --objects ({a.objects})")
     shutil.rmtree(a.dir, ignore_errors=True)
     ds = build(a.dir / "dataset", a.objects, a.views, a.resolution, a.surface_points, a.failed)
-    import os
-    c0 = os.times()
-    t0 = time.perf_counter()
-    code = write_report(ds, a.dir / "report", workers=a.workers, options=ReportOptions(),
-                        progress=True)
-    dt = time.perf_counter() - t0
-    c1 = os.times()
-    # CPU seconds of this process and its worker processes: on a shared machine the wall
-    # time depends on the other load, the CPU time hardly.
-    cpu = (c1.user - c0.user) + (c1.system - c0.system) + (c1.children_user -
-                                                           c0.children_user) + \
-        (c1.children_system - c0.children_system)
-    size = sum(p.stat().st_size for p in (a.dir / "report").rglob("*") if p.is_file())
+    n = a.objects + a.failed
+    base = timed_report(ds, a.dir / "report-1", 1, a.workers)
+    full = timed_report(ds, a.dir / "report", a.pages, a.workers)
+    per_object = base["cpu"] / n  # the overview's pass, every object
+    per_page = (full["cpu"] - base["cpu"]) / (a.pages - 1)
+    page_bytes = (full["bytes"] - base["bytes"]) / (a.pages - 1)
+    cores = max(os.cpu_count() or 1, 1)
     load = os.getloadavg()[0]
-    print(f"report of {a.objects + a.failed} objects: wall {dt:.1f} s ({dt / 60:.1f} min), "
-          f"CPU {cpu:.1f} s ({cpu / a.objects * 1000:.1f} ms per object; "
-          f"{cpu / 60 / max(os.cpu_count() or 1, 1):.1f} min on {os.cpu_count()} idle cores), "
-          f"load average {load:.1f}; report {size / 1e9:.2f} GB, exit {code}")
-    print(f"BENCH report: {a.objects + a.failed} objects in {dt:.1f} s wall, "
-          f"{cpu / a.objects * 1000:.1f} CPU ms per object | no baseline (the original wrote "
-          f"no report)")
+    for name, r, pages in (("overview only", base, 1), ("with pages", full, a.pages)):
+        print(f"report of {n} objects, {pages} object pages ({name}): wall {r['wall']:.1f} s, "
+              f"CPU {r['cpu']:.1f} s, report {r['bytes'] / 1e6:.1f} MB, peak memory "
+              f"{r['rss_main']:.0f} MB (main) / {r['rss_worker']:.0f} MB (largest worker), "
+              f"exit {r['code']}")
+    print(f"per object (overview): {per_object * 1000:.2f} CPU ms; per object page: "
+          f"{per_page * 1000:.1f} CPU ms and {page_bytes / 1e3:.0f} kB; load average "
+          f"{load:.1f} on {cores} cores")
+    for cores_1m in (8, cores):
+        cpu_1m = 1_000_000 * per_object + DEFAULT_OBJECTS * per_page
+        print(f"a 1M-object report at the default {DEFAULT_OBJECTS} pages, estimated: "
+              f"{cpu_1m / 60:.1f} CPU min ({cpu_1m / 60 / cores_1m:.1f} min on {cores_1m} "
+              f"idle cores), {(DEFAULT_OBJECTS * page_bytes) / 1e9:.2f} GB of pages "
+              f"(the index's own memory aside)")
+    print(f"BENCH report: {n} objects, {a.pages} pages in {full['wall']:.1f} s wall, "
+          f"{per_page * 1000:.1f} CPU ms per page, {per_object * 1000:.2f} CPU ms per object "
+          f"in the overview | no baseline (the original wrote no report)")
     if not a.keep:
         shutil.rmtree(a.dir, ignore_errors=True)
-    return code
+    return max(base["code"], full["code"])
 
 
 if __name__ == "__main__":
