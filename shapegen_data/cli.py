@@ -65,8 +65,8 @@ def _run(fn):
 
 
 def _require_dataset(out: Path) -> None:
-    if not (Path(out) / "index.json").is_file():
-        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    from .shards.reader import require_dataset
+    require_dataset(out)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

@@ -20,7 +20,8 @@ from conftest import BROKEN, REPO, TINY_BUILD, TINY_MODELS, make_tree
 from shapegen_data.cli import main
 from shapegen_data.fileio import file_sha256
 from shapegen_data.pipeline import build_dataset
-from shapegen_data.shards import open_dataset
+from shapegen_data.shards import open_dataset, read_index
+from shapegen_data.shards.index import DatasetState
 from shapegen_data.shards.verify import verify_dataset
 
 
@@ -57,9 +58,21 @@ def _copy(src: Path, dst: Path) -> Path:
     return dst
 
 
+def _relist(ds: Path, rel: str) -> None:
+    """List shard ``rel``'s present checksum and size (so only a content check catches an
+    edit of it)."""
+    with DatasetState(ds) as st:
+        entry = st.shard(rel)
+        entry["sha256"], entry["bytes"] = file_sha256(ds / rel), (ds / rel).stat().st_size
+        st.add_shard(entry)
+        st.save()
+
+
 def test_index_lists_everything(tiny_dataset):
-    idx = json.loads((tiny_dataset / "index.json").read_text())
-    assert idx["schema"] == "shapegen/1" and idx["config_hash"]
+    idx = read_index(tiny_dataset)
+    assert (tiny_dataset / "index.sqlite").is_file()
+    assert not (tiny_dataset / "index.json").exists()
+    assert idx["schema"] == "shapegen/2" and idx["config_hash"]
     assert idx["config"]["camera"]["distance"] == 2.75
     assert {"bpy", "numpy", "h5py", "shapegen"} <= set(idx["versions"])
     assert set(idx["renders"]) == {"basic", "lrbg"}
@@ -105,7 +118,7 @@ def test_verify_passes_then_catches_a_flipped_byte(tiny_dataset, tmp_path):
     r = CliRunner().invoke(main, ["verify", str(tiny_dataset)])
     assert r.exit_code == 0, r.output
     bad = _copy(tiny_dataset, tmp_path / "bad")
-    shard = json.loads((bad / "index.json").read_text())["shards"][3]["path"]
+    shard = read_index(bad)["shards"][3]["path"]
     data = bytearray((bad / shard).read_bytes())
     data[len(data) // 2] ^= 0x40
     (bad / shard).write_bytes(bytes(data))
@@ -116,7 +129,7 @@ def test_verify_passes_then_catches_a_flipped_byte(tiny_dataset, tmp_path):
 
 def test_verify_names_shard_and_object_for_inconsistent_arrays(tiny_dataset, tmp_path):
     bad = _copy(tiny_dataset, tmp_path / "bad2")
-    idx = json.loads((bad / "index.json").read_text())
+    idx = read_index(bad)
     uid = sorted(idx["objects"])[0]
     rel = idx["objects"][uid]["renders"]["basic"]
     with h5py.File(bad / rel, "r+") as f:
@@ -125,10 +138,7 @@ def test_verify_names_shard_and_object_for_inconsistent_arrays(tiny_dataset, tmp
         arr[arr > 0] += 0.3  # depth no longer lands on the mesh
         d[...] = arr
     # Re-list the shard's checksum so only the content check can catch it.
-    for s in idx["shards"]:
-        if s["path"] == rel:
-            s["sha256"], s["bytes"] = file_sha256(bad / rel), (bad / rel).stat().st_size
-    (bad / "index.json").write_text(json.dumps(idx))
+    _relist(bad, rel)
     problems = verify_dataset(bad)
     assert any(rel in p and uid in p and "back-projected" in p for p in problems), problems
 
@@ -136,15 +146,12 @@ def test_verify_names_shard_and_object_for_inconsistent_arrays(tiny_dataset, tmp
 def test_verify_takes_the_depth_tolerance_from_the_objects_attrs(tiny_dataset, tmp_path):
     """No default stands in for the offset and grid spacing: an object without them fails."""
     bad = _copy(tiny_dataset, tmp_path / "bad3")
-    idx = json.loads((bad / "index.json").read_text())
+    idx = read_index(bad)
     uid = sorted(idx["objects"])[0]
     rel = idx["objects"][uid]["geometry"]
     with h5py.File(bad / rel, "r+") as f:
         del f[f"objects/{uid}"].attrs["grid_spacing"]
-    for s in idx["shards"]:
-        if s["path"] == rel:
-            s["sha256"], s["bytes"] = file_sha256(bad / rel), (bad / rel).stat().st_size
-    (bad / "index.json").write_text(json.dumps(idx))
+    _relist(bad, rel)
     problems = verify_dataset(bad)
     assert any(uid in p and "'grid_spacing' missing" in p for p in problems), problems
 
@@ -166,7 +173,7 @@ def test_rerun_does_nothing_and_changes_nothing(tiny_dataset, tmp_path):
     ds = _copy(tiny_dataset, tmp_path / "again")
     before = {p: file_sha256(p) for p in ds.rglob("*.h5")}
     lines = []
-    tree = Path(json.loads((ds / "index.json").read_text())["root"])
+    tree = Path(read_index(ds)["root"])
     assert build_dataset(tree, ds, echo=lines.append, **TINY_BUILD) == 0
     assert any(l.startswith("geometry: 0 built, 3 already done") for l in lines), lines
     assert any(l.startswith("lrbg: 0 built, 3 already done") for l in lines), lines
@@ -175,7 +182,7 @@ def test_rerun_does_nothing_and_changes_nothing(tiny_dataset, tmp_path):
 
 def test_changed_scene_rerenders_only_that_scene(tiny_dataset, tmp_path):
     ds = _copy(tiny_dataset, tmp_path / "scene")
-    tree = Path(json.loads((ds / "index.json").read_text())["root"])
+    tree = Path(read_index(ds)["root"])
     geo_before = {p: file_sha256(p) for p in (ds / "geometry").glob("*.h5")}
     basic_before = {p: file_sha256(p) for p in (ds / "renders/basic").glob("*.h5")}
     text = (REPO / "blender_scenes/lrbg.toml").read_text()
@@ -193,7 +200,7 @@ def test_changed_scene_rerenders_only_that_scene(tiny_dataset, tmp_path):
     assert {p: file_sha256(p) for p in (ds / "renders/basic").glob("*.h5")} == basic_before
     assert verify_dataset(ds) == []
     # The stale lrbg shards are gone from disk and index; the new ones are listed.
-    idx = json.loads((ds / "index.json").read_text())
+    idx = read_index(ds)
     listed = {s["path"] for s in idx["shards"]}
     on_disk = {str(p.relative_to(ds)) for p in ds.rglob("*.h5")}
     assert listed == on_disk
@@ -201,7 +208,7 @@ def test_changed_scene_rerenders_only_that_scene(tiny_dataset, tmp_path):
 
 def test_changed_sdf_settings_recompute_only_geometry(tiny_dataset, tmp_path):
     ds = _copy(tiny_dataset, tmp_path / "sdf")
-    tree = Path(json.loads((ds / "index.json").read_text())["root"])
+    tree = Path(read_index(ds)["root"])
     renders_before = {p: file_sha256(p) for p in (ds / "renders").rglob("*.h5")}
     lines = []
     code = build_dataset(tree, ds, echo=lines.append, **{**TINY_BUILD, "sdf_points": 3000})
@@ -260,7 +267,7 @@ def test_bad_inputs_exit_2(tmp_path):
     r = CliRunner().invoke(main, ["render", str(tmp_path / "none"), "--scene", "basic"])
     assert r.exit_code == 2 and "not a shapegen dataset" in r.output
     r = CliRunner().invoke(main, ["verify", str(tmp_path / "none")])
-    assert r.exit_code == 2 and "index.json" in r.output
+    assert r.exit_code == 2 and "index.sqlite" in r.output
     r = CliRunner().invoke(main, ["build", str(tmp_path), "--out", str(tmp_path / "o"),
                                   "--source", "folder", "--samples", "0"])
     assert r.exit_code == 2 and "cycles.samples" in r.output
@@ -340,8 +347,7 @@ def test_full_disk_stops_with_a_clear_error_and_keeps_finished_work(tiny_dataset
                                                                     monkeypatch):
     from shapegen_data.shards import writer
     ds = _copy(tiny_dataset, tmp_path / "full")
-    index_before = (ds / "index.json").read_text()
-    tree = Path(json.loads(index_before)["root"])
+    tree = Path(read_index(ds)["root"])
     # Ask for more free space than any disk has: the writer must refuse before HDF5 fails.
     monkeypatch.setattr(writer, "RESERVE_BYTES", 1 << 60)
     r = CliRunner().invoke(main, ["build", str(tree), "--out", str(ds), "--scene", "basic",
@@ -355,8 +361,8 @@ def test_full_disk_stops_with_a_clear_error_and_keeps_finished_work(tiny_dataset
 
 def test_render_of_a_moved_dataset_names_the_root(tiny_dataset, tmp_path):
     ds = _copy(tiny_dataset, tmp_path / "moved")
-    idx = json.loads((ds / "index.json").read_text())
-    idx["root"] = str(tmp_path / "gone")
-    (ds / "index.json").write_text(json.dumps(idx))
+    with DatasetState(ds) as st:
+        st.index["root"] = str(tmp_path / "gone")
+        st.save()
     r = CliRunner().invoke(main, ["render", str(ds), "--scene", "basic", "--name", "again"])
     assert r.exit_code == 2 and str(tmp_path / "gone") in r.output

@@ -13,7 +13,7 @@ import pytest
 
 from shapegen_data.pipeline import build_dataset
 from shapegen_data.pipeline.merge import MAX_ATTEMPTS
-from shapegen_data.shards import open_dataset
+from shapegen_data.shards import open_dataset, read_index
 
 pytestmark = pytest.mark.slow
 
@@ -45,7 +45,7 @@ def _tree(tmp_path: Path) -> Path:
 
 
 def _uid(out: Path, stem: str) -> str:
-    index = json.loads((out / "index.json").read_text())
+    index = read_index(out)
     (uid,) = [u for u in index["objects"] if f"_{stem}_" in u]
     return uid
 
@@ -93,7 +93,8 @@ def test_crash_is_retried_then_capped_then_retried_on_request(tmp_path, monkeypa
     assert _render_attempts(out, mug) == MAX_ATTEMPTS
     assert build_dataset(tree, out, retry_failed=True, echo=lambda s: None, **TINY) == 0
     assert _render_attempts(out, mug) == MAX_ATTEMPTS + 1
-    assert (out / "failures.jsonl").read_text() == ""
+    assert read_index(out)["failures"] == {}  # the index forgets it; the log keeps its lines
+    assert len((out / "failures.jsonl").read_text().splitlines()) == MAX_ATTEMPTS
     assert open_dataset(out).info(mug)["renders"]["basic"]
 
 

@@ -14,7 +14,7 @@ from shapegen_data.config import BuildConfig
 from shapegen_data.pipeline.build import make_stage_geometry, run_stage
 from shapegen_data.pipeline.merge import MAX_ATTEMPTS, merge_pending
 from shapegen_data.pipeline.units import (Transient, UnitResult, run_unit, save_result)
-from shapegen_data.shards import open_dataset
+from shapegen_data.shards import open_dataset, read_index
 from shapegen_data.shards.index import DatasetState
 from shapegen_data.sources import Record
 
@@ -90,12 +90,11 @@ def test_killed_run_resumes_into_the_same_shards(tmp_path):
     with pytest.raises(Killed):
         _run(out, recs, FakeExecutor(stop_after=1))
     with DatasetState(out) as st:
-        assert st.pending_units() == 2 and len(st.index["shards"]) == 1
+        assert st.pending_units() == 2 and st.shard_totals()[0] == 1
     again = FakeExecutor()
     _run(out, recs, again)
     assert again.seen == list("cdef")  # only the unfinished units ran
-    a, b = json.loads((ref / "index.json").read_text()), json.loads((out / "index.json")
-                                                                  .read_text())
+    a, b = read_index(ref), read_index(out)
     assert [s["path"] for s in a["shards"]] == [s["path"] for s in b["shards"]]
     assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
     assert b["plans"] == {}
@@ -121,7 +120,12 @@ def test_input_failures_are_remembered_transient_ones_capped(tmp_path):
     ex = FakeExecutor()
     rep = _run(out, recs, ex, retry_failed=True)
     assert sorted(ex.seen) == ["a", "b"] and rep.failed == 0
-    assert (out / "failures.jsonl").read_text() == ""
+    assert read_index(out)["failures"] == {}
+    # the log is appended, never rewritten: one line per failure recorded, in order
+    lines = [json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()]
+    assert [(f["uid"], f["attempts"]) for f in lines if f["uid"] == "b"] == \
+        [("b", min(r, MAX_ATTEMPTS)) for r in range(1, MAX_ATTEMPTS + 1)]
+    assert [f["uid"] for f in lines].count("a") == 1
 
 
 def test_saved_results_of_absent_driver_are_merged_once(tmp_path):
@@ -165,8 +169,10 @@ def test_attempts_start_again_when_the_input_changes(tmp_path):
         rep = run_stage(st, make_stage_geometry(CFG), recs, CFG, str(out),
                         FakeExecutor({"a": "transient"}))
     assert rep.failed == 1
+    now = read_index(out)["failures"]
+    assert [(u, f["attempts"]) for u, fs in now.items() for f in fs.values()] == [("a", 1)]
     lines = [json.loads(x) for x in (out / "failures.jsonl").read_text().splitlines()]
-    assert [(f["uid"], f["attempts"]) for f in lines] == [("a", 1)]
+    assert [(f["uid"], f["attempts"]) for f in lines] == [("a", 1), ("a", 2), ("a", 1)]
 
 
 def test_a_bad_thread_setting_fails_once_before_any_object(tmp_path, monkeypatch):

@@ -25,6 +25,7 @@ from shapegen_data import camera as C
 from shapegen_data.config import CameraConfig, PoseConfig, load_scene, replace
 from shapegen_data.geometry.normalize import load_normalized
 from shapegen_data.render import RenderJob, RenderWorker
+from shapegen_data.shards import read_index
 
 from conftest import SHAPENET, make_tree  # noqa: E402
 
@@ -231,11 +232,11 @@ def test_build_flags_reach_the_config_and_the_stage_hash(tmp_path):
                                          "original", "--sdf-layout", "sdfnet-code",
                                          "--watertight-offset", "0.005"])
     assert r.exit_code == 0, r.output
-    cfg = json.loads((tmp_path / "a" / "index.json").read_text())["config"]
+    cfg = read_index(tmp_path / "a")["config"]
     assert cfg["poses"]["rotation"] == "original"
     assert cfg["geometry"]["sdf_layout"] == "sdfnet-code"
     assert cfg["geometry"]["offset"] == 0.005
-    built = from_dict(BuildConfig, cfg, "index.json")
+    built = from_dict(BuildConfig, cfg, "index.sqlite")
     key = geometry_key(built)
     assert geometry_key(replace(built, **{"geometry.offset": 0.003})) != key
     assert geometry_key(replace(built, **{"geometry.sdf_layout": "paper"})) != key

@@ -16,7 +16,7 @@ import pytest
 
 from conftest import make_tree
 from shapegen_data.pipeline import build_dataset
-from shapegen_data.shards import open_dataset
+from shapegen_data.shards import open_dataset, read_index
 from shapegen_data.shards.verify import verify_dataset
 from test_build import _assert_same_arrays
 
@@ -186,7 +186,7 @@ def test_ray_build_whose_cluster_is_stopped_exits_1_then_local_rerun_completes(
     assert waited < 120, waited
     last = err.strip().splitlines()[-1]
     assert last.startswith("shapegen: failed:") and "Ray" in last, err[-2000:]
-    index = json.loads((out / "index.json").read_text())
+    index = read_index(out)
     assert index["shards"], "the shards finished before the stop are listed"
     for s in index["shards"]:
         assert (out / s["path"]).is_file()

@@ -144,7 +144,7 @@ def test_estimator_then_est_input_from_the_command_line(disk_boxes, tmp_path):
 
 def test_bad_usage_exits_2(disk_boxes, tmp_path):
     res = run_cli("eval", tmp_path, "--checkpoint", tmp_path / "nothing")
-    assert res.exit_code == 2 and "index.json" in res.output
+    assert res.exit_code == 2 and "index.sqlite" in res.output
     res = run_cli("eval", disk_boxes, "--checkpoint", tmp_path / "nothing", "--device", "cpu")
     assert res.exit_code == 2 and "checkpoint" in res.output
     res = run_cli("train", "sdfnet", disk_boxes, "--renders", "nosuch", "--out",

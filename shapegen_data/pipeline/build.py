@@ -31,7 +31,7 @@ from ..fileio import file_sha256
 from ..geometry.distance import default_threads as geometry_threads
 from ..render.backgrounds import resolve_backgrounds
 from ..shards.index import DatasetState
-from ..shards.schema import GEOMETRY_DIR, RENDERS_DIR
+from ..shards.schema import GEOMETRY_DIR, INDEX, RENDERS_DIR
 from ..sources import Record, discover, safe_name
 from ..splits import resolve_split, select
 from .executors import make_executor
@@ -185,7 +185,7 @@ def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[s
 
 def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
                echo: Callable[[str], None]) -> int:
-    total_bytes = sum(s["bytes"] for s in state.index["shards"])
+    n_shards, total_bytes = state.shard_totals()
     failed_any = False
     for r in reports:
         line = (f"{r.name}: {r.done} built, {r.skipped} already done, {r.failed} failed "
@@ -195,14 +195,14 @@ def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
             failed_any = True
             for reason, n in (r.reasons or Counter()).most_common(5):
                 echo(f"  {n} x {reason}")
-    echo(f"dataset: {len(state.objects)} objects, {len(state.index['shards'])} shards, "
+    echo(f"dataset: {len(state.objects)} objects, {n_shards} shards, "
          f"{total_bytes / 1e6:.1f} MB, {seconds:.1f} s; failures in "
          f"{state.out / 'failures.jsonl'}")
     return 1 if failed_any else 0
 
 
 def _render_entry(cfg: BuildConfig, scene: SceneConfig, stage: Stage) -> dict:
-    """index.json's record of a render set: its scene, and the poses it was rendered with."""
+    """The index's record of a render set: its scene, and the poses it was rendered with."""
     # "camera" is the build's (what `shapegen render` starts from); "render_camera" the one
     # the images were made with, after the values the scene fixes (the abc presets' 35 mm).
     return {"scene": to_dict(scene), "scene_hash": stable_hash(scene), "key": stage.key,
@@ -274,7 +274,7 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
     with DatasetState(out) as state:
         if merge_only:  # SLURM tasks may still be writing: leave their temporaries alone
             n = merge_pending(state)
-            echo(f"merged {n} finished unit(s) into {state.out / 'index.json'}; "
+            echo(f"merged {n} finished unit(s) into {state.out / INDEX}; "
                  f"{state.pending_units()} still pending")
             return 0
         if merge_pending(state):  # finished SLURM tasks of a driver that is gone
@@ -322,7 +322,7 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
     with DatasetState(out, create=False) as state:
         state.remove_stale_temporaries()
         index = state.index
-        where = f"{Path(out) / 'index.json'}"
+        where = f"{Path(out) / INDEX}"
         cfg = replace(from_dict(BuildConfig, index["config"], where), workers=workers,
                       device=device, render_worker=render_worker or RenderWorkerConfig())
         # Poses come from the render sets already there (a later `build --stages geometry`

@@ -12,6 +12,7 @@ from typing import Callable
 
 from ..report import write_report
 from ..shards.inspect import write_preview
+from ..shards.schema import INDEX
 from ..shards.verify import verify_dataset
 from ..sources import discover
 from ..splits import make_split, write_split
@@ -49,7 +50,7 @@ def run_demo(out: Path, echo: Callable[[str], None] = print) -> int:
         echo(f"verify: {'OK' if not problems else f'{len(problems)} problem(s)'}")
         status = max(status, 1 if problems else 0)
         png = write_preview(ds, out / f"preview-{source}.png", objects=3, views=3)
-        echo(f"dataset: {ds}  (index {ds / 'index.json'})")
+        echo(f"dataset: {ds}  (index {ds / INDEX})")
         echo(f"preview: {png}")
         site = out / ("report" if source == "shapenet" else f"report-{source}")
         status = max(status, write_report(ds, site, echo=echo))

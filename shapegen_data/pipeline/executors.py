@@ -11,7 +11,10 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
-from concurrent.futures import ProcessPoolExecutor
+import queue
+import threading
+from collections import deque
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator
 
@@ -35,6 +38,56 @@ def cpu_count() -> int:
 
 def _set_geometry_threads(threads: str) -> None:
     os.environ["SHAPEGEN_GEOMETRY_THREADS"] = threads
+
+
+class Committer:
+    """Runs the driver's merge of each finished unit (``on_unit``) on one thread of its own,
+    in the order handed over, so the executor goes on dispatching while the index commits.
+
+    ``commit(spec, res)`` hands a unit over (waiting only when ``depth`` units are already
+    queued); leaving the ``with`` block waits until every unit handed over is committed. A
+    merge that raises stops the merges; the error is raised in the executor's thread (at
+    the next hand-over, or on leaving the block)."""
+
+    _DONE = object()
+
+    def __init__(self, on_unit: Callable[[UnitSpec, UnitResult], None], depth: int = 64):
+        self._on_unit = on_unit
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._loop, name="shapegen-commit",
+                                        daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is self._DONE:
+                return
+            if self._error is None:
+                try:
+                    self._on_unit(*item)
+                except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
+                    self._error = e
+
+    def __call__(self, spec: UnitSpec, res: UnitResult) -> None:
+        if self._error is not None:
+            raise self._error
+        self._queue.put((spec, res))
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._queue.put(self._DONE)
+            self._thread.join()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def __enter__(self) -> "Committer":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
 
 
 class LocalExecutor:
@@ -70,34 +123,59 @@ class LocalExecutor:
                 self._reset_pool()
                 yield o.uid, None, Transient(f"{o.path}: the geometry worker process crashed")
 
+    def _submit(self, spec: UnitSpec) -> list[Future]:
+        pool = self._geometry_pool()
+        return [pool.submit(geometry_object, o, spec.config) for o in spec.objects]
+
     def run(self, stage: Stage, units: list[UnitSpec], on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
-        if stage.kind == "geometry":
-            for spec in units:
-                seen: set[str] = set()
+        # The driver's commits run on a thread of their own, in order, so the next unit's
+        # shard is written (and, for geometry, its objects computed) while the last commits.
+        with Committer(on_unit) as commit:
+            if stage.kind == "geometry":
+                self._run_geometry(units, on_object, commit)
+                return
+            workers = make_render_workers(stage, self.cfg, units[0].out, stage.name)
+            try:
+                for spec in units:
+                    commit(spec, run_unit(spec, render_unit_results(spec, workers), on_object))
+            finally:
+                for w in workers:
+                    w.close()
 
-                def once(uid: str, ok: bool) -> None:  # a retried unit reports each once
-                    if uid not in seen:
-                        seen.add(uid)
-                        on_object(uid, ok)
+    def _run_geometry(self, units: list[UnitSpec], on_object: Callable[[str, bool], None],
+                      commit: Callable[[UnitSpec, UnitResult], None]) -> None:
+        """The units' objects go to the pool ahead of the unit being written (at least two
+        objects per worker queued), so the pool never drains while a shard is written or
+        committed; shards are still written, and committed, in the units' order."""
+        ahead = max(2 * self.workers, 1)
+        inflight: deque[tuple[UnitSpec, list[Future]]] = deque()
+        todo = deque(units)
+        queued = 0
+        while todo or inflight:
+            while todo and (not inflight or queued < ahead):
+                spec = todo.popleft()
+                inflight.append((spec, self._submit(spec)))
+                queued += len(spec.objects)
+            spec, futures = inflight.popleft()
+            queued -= len(spec.objects)
+            seen: set[str] = set()
 
-                try:
-                    res = run_unit(spec, geometry_results(spec.objects, spec.config,
-                                                          self._geometry_pool()), once)
-                except BrokenProcessPool:
-                    log.warning("a geometry worker crashed in %s; retrying its objects one "
-                                "by one", spec.shard_path)
-                    self._reset_pool()
-                    res = run_unit(spec, self._isolated(spec), once)
-                on_unit(spec, res)
-            return
-        workers = make_render_workers(stage, self.cfg, units[0].out, stage.name)
-        try:
-            for spec in units:
-                on_unit(spec, run_unit(spec, render_unit_results(spec, workers), on_object))
-        finally:
-            for w in workers:
-                w.close()
+            def once(uid: str, ok: bool) -> None:  # a retried unit reports each once
+                if uid not in seen:
+                    seen.add(uid)
+                    on_object(uid, ok)
+
+            try:
+                res = run_unit(spec, (f.result() for f in futures), once)
+            except BrokenProcessPool:
+                log.warning("a geometry worker crashed in %s; retrying its objects one "
+                            "by one", spec.shard_path)
+                self._reset_pool()
+                res = run_unit(spec, self._isolated(spec), once)
+                # the units queued behind it died with the pool: queue them again
+                inflight = deque((s, self._submit(s)) for s, _ in inflight)
+            commit(spec, res)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -124,4 +202,4 @@ def make_executor(name: str, cfg: BuildConfig, ray_address: str | None = None,
     raise InputError(f"unknown executor '{name}' (expected local, ray or slurm)")
 
 
-__all__ = ["LocalExecutor", "make_executor", "cpu_count"]
+__all__ = ["LocalExecutor", "Committer", "make_executor", "cpu_count"]

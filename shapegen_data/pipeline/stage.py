@@ -26,7 +26,7 @@ class Stage:
 
     @property
     def plan_name(self) -> str:
-        """The stage's name in index.json's plans and failures: geometry | render:<name>."""
+        """The stage's name in the index's plans and failures: geometry | render:<name>."""
         return "geometry" if self.kind == "geometry" else f"render:{self.name}"
 
     @classmethod

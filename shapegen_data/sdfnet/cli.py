@@ -25,8 +25,8 @@ def _config(out: Path, task: str, opts: dict):
     unknown = sorted(k for k in opts if k not in fields)
     if unknown:
         raise InputError(f"unknown trainer option(s): {', '.join(unknown)}")
-    if not (Path(out) / "index.json").is_file():
-        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    from ..shards.reader import require_dataset
+    require_dataset(out)
     cfg = TrainConfig(task=task, dataset=str(out), **opts)
     for name in ("steps", "epochs", "batch_size", "image_size", "points"):
         value = getattr(cfg, name)
@@ -72,8 +72,8 @@ def eval_command(out, *, checkpoint=None, oracle: bool = False, as_json: bool = 
     writes the means per category and seen/unseen class to a JSON file."""
     _torch()
     from .evaluate import evaluate, format_table
-    if not (Path(out) / "index.json").is_file():
-        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    from ..shards.reader import require_dataset
+    require_dataset(out)
     if (checkpoint is None) == (not oracle):
         raise InputError("eval needs exactly one of --checkpoint RUN and --oracle")
     if oracle and opts.get("last"):

@@ -13,7 +13,7 @@ dataset can be handed to DataLoader worker processes.
 
 from __future__ import annotations
 
-import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -36,23 +36,25 @@ def open_reader(source: Any):
     return source
 
 
-def object_table(reader) -> dict[str, dict]:
-    """uid -> its index.json entry (category, split, renders, ...)."""
+def object_table(reader) -> Mapping[str, dict]:
+    """uid -> its index entry (category, split, renders, ...); for a dataset on disk a
+    mapping that reads each entry from the index as asked for."""
     objects = getattr(reader, "objects", None)
-    if isinstance(objects, dict):
+    if isinstance(objects, Mapping):
         return objects
-    index = getattr(reader, "index", None)
-    if isinstance(index, dict) and "objects" in index:
-        return index["objects"]
     root = getattr(reader, "root", None) or getattr(reader, "path", None)
     if root is not None:
-        return json.loads((Path(root) / "index.json").read_text())["objects"]
+        return open_dataset(root).objects
     return {uid: {} for uid in reader.uids}
 
 
 def select_uids(reader, subset: str, renders: str | None) -> list[str]:
     """Sorted uids of ``subset`` (train/val/test/all) that have geometry and the render set
-    ``renders`` (objects whose geometry or render stage failed are left out)."""
+    ``renders`` (objects whose geometry or render stage failed are left out). A dataset on
+    disk answers with one indexed query (no object's entry is read)."""
+    select = getattr(reader, "select", None)
+    if callable(select):
+        return select(subset, renders, geometry=True)
     table = object_table(reader)
     out = []
     for uid in reader.uids:
@@ -84,7 +86,7 @@ def num_views(reader, uid: str, renders: str) -> int:
     cfg = getattr(reader, "config", None)
     if cfg is None:
         root = getattr(reader, "root", None) or getattr(reader, "path", None)
-        cfg = json.loads((Path(root) / "index.json").read_text()).get("config", {})
+        cfg = open_dataset(root).config
     return int(cfg["poses"]["views"])
 
 

@@ -10,7 +10,6 @@ planar camera-frame z (0 off the object), normals are camera-frame unit normals.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from ..camera import sample_views
 from ..config import CameraConfig, PoseConfig
 from ..geometry.surface import sample_surface
 from ..shards.schema import SCHEMA, shard_name
+from ..shards.index import write_index
 from ..shards.writer import ShardWriter
 
 
@@ -130,8 +130,8 @@ class SyntheticDataset:
                                  "geometry": "memory", "renders": {scene: "memory"}}
 
     def write(self, out) -> Path:
-        """Write the boxes as a dataset folder (schema shapegen/1: index.json, geometry and
-        render shards) through the shard writer; ``open_dataset(out)`` then reads them."""
+        """Write the boxes as a dataset folder (the index, geometry and render shards)
+        through the shard writer; ``open_dataset(out)`` then reads them."""
 
         out = Path(out)
         scene = self.scenes[0]
@@ -157,7 +157,7 @@ class SyntheticDataset:
         index = {"schema": SCHEMA, "config": self.config, "config_hash": "synthetic",
                  "objects": objects, "shards": shards,
                  "renders": {scene: {"scene": {"name": scene}, "scene_hash": "synthetic"}}}
-        (out / "index.json").write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
+        write_index(out, index)
         return out
 
     def num_views(self, uid: str, scene: str) -> int:

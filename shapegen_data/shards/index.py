@@ -1,8 +1,14 @@
-"""The dataset's ``index.json``: the one list of shards, objects, render sets and failures.
+"""The dataset's index while it is built: ``DatasetState`` over ``OUT/index.sqlite``.
 
-The index is rewritten atomically after every finished shard, so a build killed at any moment
-leaves an index that lists exactly the shards that are whole; ``failures.jsonl`` is rewritten
-from the index's failure records at the same time.
+Every change a merge makes (object entries, the shard, failures, the unit struck from the
+plan) is held in one open transaction and committed by :meth:`DatasetState.save`: one
+transaction per finished unit, fully synced, so a build killed at any moment leaves an
+index that lists exactly the shards that are whole. The work of a commit is proportional to
+the unit (its objects' rows), never to the dataset: nothing is rewritten whole.
+``failures.jsonl`` is the failures' log, appended (one line per failure recorded).
+
+A schema-1 dataset (``index.json``) is converted once, atomically, by :func:`migrate`
+(``shapegen migrate OUT``, or the first ``DatasetState`` a build opens on it).
 """
 
 from __future__ import annotations
@@ -11,28 +17,178 @@ import fcntl
 import json
 import os
 import socket
+import sqlite3
+from collections.abc import MutableMapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
-from ..errors import InputError
-from ..fileio import write_json_atomic, write_text_atomic
-from .reader import read_index
-from .schema import FAILURES, INDEX, SCHEMA
+from ..errors import InputError, ShardError
+from . import db
+from .schema import FAILURES, INDEX, INDEX_V1, SCHEMA, SCHEMA_V1
+
+#: The top-level records ``DatasetState.index`` holds (the small ones, kept in memory).
+META_DEFAULTS = {"schema": SCHEMA, "config": {}, "config_hash": ""}
 
 
-def empty_index() -> dict:
-    return {"schema": SCHEMA, "config": {}, "config_hash": "", "objects": {}, "shards": [],
-            "renders": {}, "failures": {}, "plans": {}}
+def _read_v1(path: Path) -> dict:
+    try:
+        index = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ShardError(f"{path}: unreadable index ({e})") from e
+    if index.get("schema") != SCHEMA_V1:
+        raise ShardError(f"{path}: schema {index.get('schema')!r}, expected {SCHEMA_V1!r}")
+    return index
+
+
+def migrate(out: str | Path) -> bool:
+    """Convert a schema-1 dataset (``index.json``) to schema 2 (``index.sqlite``) in place,
+    atomically: the database is built under a temporary name, synced and renamed into place
+    (a reader sees the old index or the new one), then ``index.json`` is renamed to
+    ``index.json.schema1`` (kept, not read). -> True if it converted, False if ``out`` was
+    already schema 2. The caller holds ``OUT/.lock`` (``DatasetState`` does)."""
+    out = Path(out)
+    new, old = out / INDEX, out / INDEX_V1
+    if new.is_file():
+        if old.is_file():  # a migration killed after its rename: finish it
+            os.replace(old, out / (INDEX_V1 + ".schema1"))
+        return False
+    if not old.is_file():
+        raise InputError(f"{out}: not a shapegen dataset (no {INDEX} or {INDEX_V1})")
+    write_index(out, _read_v1(old))
+    os.replace(old, out / (INDEX_V1 + ".schema1"))
+    db.fsync_dir(out)
+    return True
+
+
+def write_index(out: str | Path, index: dict) -> Path:
+    """Write ``index`` (the schema-1 form: objects, shards, renders, failures, plans, and
+    the top-level records) as ``out``'s index database, atomically: built under a temporary
+    name, synced, renamed into place. -> its path. For converters and synthetic datasets;
+    a build goes through ``DatasetState``."""
+    out = Path(out)
+    new = out / INDEX
+    tmp = out / f".{INDEX}.tmp-{socket.gethostname()}-{os.getpid()}"
+    for p in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm"), Path(f"{tmp}-journal")):
+        p.unlink(missing_ok=True)
+    try:
+        conn = sqlite3.connect(tmp, isolation_level=None)
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.executescript(db.TABLES)
+        db.import_v1(conn, index)
+        conn.execute("PRAGMA journal_mode=WAL")  # persistent: every later opener uses WAL
+        conn.close()  # a clean close checkpoints the WAL into the file and removes it
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, new)
+        db.fsync_dir(out)
+    except (OSError, sqlite3.Error) as e:
+        tmp.unlink(missing_ok=True)
+        raise ShardError(f"{new}: cannot write the index ({e})") from e
+    return new
+
+
+class ObjectTable(MutableMapping):
+    """uid -> object entry (dict), read from the database on first use and written back by
+    the next ``save()`` where changed. An entry handed out may be changed in place until then
+    (the entries are the schema-1 form: dataset, category, split, geometry, renders, ...)."""
+
+    def __init__(self, state: "DatasetState"):
+        self._state = state
+        self._cache: dict[str, dict] = {}
+        self._stored: dict[str, str | None] = {}   # uid -> the row's JSON when read (None: new)
+
+    def _load(self, uid: str) -> dict | None:
+        got = self._cache.get(uid)
+        if got is not None:
+            return got
+        row = self._state._conn.execute("SELECT entry FROM objects WHERE uid = ?",
+                                        (uid,)).fetchone()
+        if row is None:
+            return None
+        entry = json.loads(row[0])
+        self._cache[uid], self._stored[uid] = entry, row[0]
+        return entry
+
+    def __getitem__(self, uid: str) -> dict:
+        entry = self._load(uid)
+        if entry is None:
+            raise KeyError(uid)
+        return entry
+
+    def __setitem__(self, uid: str, entry: dict) -> None:
+        if uid not in self._stored:
+            row = self._state._conn.execute("SELECT entry FROM objects WHERE uid = ?",
+                                            (uid,)).fetchone()
+            self._stored[uid] = row[0] if row else None
+        self._cache[uid] = entry
+
+    def __delitem__(self, uid: str) -> None:
+        if uid not in self:
+            raise KeyError(uid)
+        self._cache.pop(uid, None)
+        self._stored.pop(uid, None)
+        self._state._begin()
+        self._state._conn.execute("DELETE FROM objects WHERE uid = ?", (uid,))
+        self._state._conn.execute("DELETE FROM object_shards WHERE uid = ?", (uid,))
+
+    def __contains__(self, uid: object) -> bool:
+        return isinstance(uid, str) and self._load(uid) is not None
+
+    def _new(self) -> list[str]:
+        return [u for u, t in self._stored.items() if t is None and u in self._cache]
+
+    def __iter__(self) -> Iterator[str]:
+        new = set(self._new())
+        for (uid,) in self._state._conn.execute("SELECT uid FROM objects ORDER BY uid"):
+            new.discard(uid)
+            yield uid
+        yield from sorted(new)
+
+    def __len__(self) -> int:
+        (n,) = self._state._conn.execute("SELECT COUNT(*) FROM objects").fetchone()
+        return int(n) + len(self._new())
+
+    def get(self, uid: str, default: Any = None) -> Any:
+        entry = self._load(uid)
+        return default if entry is None else entry
+
+    def setdefault(self, uid: str, default: Any = None) -> Any:
+        entry = self._load(uid)
+        if entry is None:
+            entry = {} if default is None else default
+            self[uid] = entry
+        return entry
+
+    def flush(self) -> int:
+        """Write the entries that changed since read (inside the open transaction) and
+        forget the cache; -> rows written."""
+        conn, n = self._state._conn, 0
+        for uid, entry in self._cache.items():
+            text = db.dumps(entry)
+            if text != self._stored.get(uid):
+                self._state._begin()
+                db.write_object(conn, uid, entry, text)
+                n += 1
+        self._cache.clear()
+        self._stored.clear()
+        return n
 
 
 class DatasetState:
-    """The index of one dataset being built, held under an exclusive lock on ``OUT/.lock``."""
+    """The index of one dataset being built, held under an exclusive lock on ``OUT/.lock``.
+
+    ``objects``: uid -> entry (:class:`ObjectTable`); ``index``: the small top-level records
+    (``config``, ``config_hash``, ``root``, ``source``, ``versions``, and ``renders``: name ->
+    render set entry), changed in place and written by ``save()``. Shards, failures and plans
+    have methods of their own. Opening a schema-1 dataset converts it (:func:`migrate`).
+    """
 
     def __init__(self, out: str | Path, *, create: bool = True):
         self.out = Path(out)
         if self.out.exists() and not self.out.is_dir():
             raise InputError(f"{self.out}: exists and is not a directory")
-        if not create and not (self.out / INDEX).exists():
+        if not create and not (self.out / INDEX).exists() and \
+                not (self.out / INDEX_V1).exists():
             raise InputError(f"{self.out}: not a shapegen dataset (no {INDEX})")
         self.out.mkdir(parents=True, exist_ok=True)
         self._lock = open(self.out / ".lock", "w")
@@ -41,113 +197,216 @@ class DatasetState:
         except BlockingIOError:
             self._lock.close()
             raise InputError(f"{self.out}: another shapegen process is writing this dataset")
-        self.index = read_index(self.out) if (self.out / INDEX).exists() else empty_index()
-        for k, v in empty_index().items():
-            self.index.setdefault(k, v)
+        try:
+            if (self.out / INDEX_V1).exists():
+                migrate(self.out)
+            self._conn = db.connect_writer(self.out / INDEX)
+        except BaseException:
+            self.close()
+            raise
+        self._in_tx = False
+        self.objects = ObjectTable(self)
+        self._failures: dict[str, dict[str, dict]] = db.read_failures(self._conn)
+        self._failures_dirty: set[tuple[str, str]] = set()
+        self._log: list[str] = []   # failures.jsonl lines of the open transaction
+        meta = db.read_meta(self._conn)
+        self.index: dict[str, Any] = {**META_DEFAULTS, **meta}
+        self.index["schema"] = SCHEMA
+        self.index["renders"] = db.read_render_sets(self._conn)
+        self._saved_meta = {k: db.dumps(v) for k, v in meta.items()}
+        self._saved_renders = {k: db.dumps(v) for k, v in self.index["renders"].items()}
 
-    # ----------------------------------------------------------------- objects
-    @property
-    def objects(self) -> dict[str, dict]:
-        return self.index["objects"]
+    def _begin(self) -> None:
+        if not self._in_tx:
+            self._conn.execute("BEGIN IMMEDIATE")
+            self._in_tx = True
 
+    # ----------------------------------------------------------------- shards
     def shard_entries(self, directory: str) -> list[dict]:
-        prefix = directory.rstrip("/") + "/"
-        return [s for s in self.index["shards"] if s["path"].startswith(prefix)]
+        """The listed shards under ``directory`` (e.g. "geometry"), by path."""
+        lo = directory.rstrip("/") + "/"
+        return [json.loads(e) for (e,) in self._conn.execute(
+            "SELECT entry FROM shards WHERE path >= ? AND path < ? ORDER BY path",
+            (lo, lo[:-1] + "0"))]
+
+    def shard(self, path: str) -> dict | None:
+        row = self._conn.execute("SELECT entry FROM shards WHERE path = ?", (path,)).fetchone()
+        return json.loads(row[0]) if row else None
+
+    def shard_totals(self) -> tuple[int, int]:
+        """(listed shards, their bytes)."""
+        n, b = self._conn.execute("SELECT COUNT(*), COALESCE(SUM(bytes), 0) FROM shards"
+                                  ).fetchone()
+        return int(n), int(b)
 
     def next_shard_number(self, directory: str) -> int:
-        nums = [int(Path(s["path"]).stem.split("-")[1]) for s in self.shard_entries(directory)]
-        for plan in self.index["plans"].values():
-            for unit in plan.get("units", []):
-                if unit["path"].startswith(directory.rstrip("/") + "/"):
-                    nums.append(int(Path(unit["path"]).stem.split("-")[1]))
+        lo = directory.rstrip("/") + "/"
+        paths = [p for (p,) in self._conn.execute(
+            "SELECT path FROM shards WHERE path >= ? AND path < ?", (lo, lo[:-1] + "0"))]
+        paths += [p for (p,) in self._conn.execute(
+            "SELECT path FROM plan_units WHERE substr(path, 1, ?) = ?", (len(lo), lo))]
+        nums = [int(Path(p).stem.split("-")[1]) for p in paths
+                if "/" not in p[len(lo):]]
         return max(nums, default=-1) + 1
+
+    def add_shard(self, entry: dict) -> None:
+        """List a finished shard (replacing any entry of the same path)."""
+        self._begin()
+        self._conn.execute("INSERT OR REPLACE INTO shards VALUES (?, ?, ?, ?)",
+                           db.shard_row(entry))
 
     # ----------------------------------------------------------------- plans
     def plan(self, name: str) -> dict | None:
         """The unit plan of stage ``name`` (geometry | render:<scene>) a run left: {key,
         units: [{path, uids}]}, or None."""
-        return self.index["plans"].get(name)
+        row = self._conn.execute("SELECT key FROM plans WHERE name = ?", (name,)).fetchone()
+        if row is None:
+            return None
+        units = [{"path": p, "uids": json.loads(u)} for p, u in self._conn.execute(
+            "SELECT path, uids FROM plan_units WHERE name = ? ORDER BY path", (name,))]
+        return {"key": row[0], "units": units}
 
     def plans(self) -> list[tuple[str, dict]]:
-        """(stage name, plan) of every plan with units still to finish (a copy)."""
-        return [(n, {"key": p["key"], "units": [dict(u) for u in p["units"]]})
-                for n, p in sorted(self.index["plans"].items())]
+        """(stage name, plan) of every plan with units still to finish."""
+        return sorted(db.read_plans(self._conn).items())
 
     def pending_units(self) -> int:
-        return sum(len(p["units"]) for p in self.index["plans"].values())
+        return int(self._conn.execute("SELECT COUNT(*) FROM plan_units").fetchone()[0])
 
     def set_plan(self, name: str, key: str, units: list[tuple[str, list[str]]]) -> None:
-        """Replace stage ``name``'s plan by ``units``, (shard path, uids) each."""
-        self.index["plans"][name] = {"key": key,
-                                     "units": [{"path": p, "uids": list(u)} for p, u in units]}
+        """Replace stage ``name``'s plan by ``units``, (shard path, uids) each (once per
+        stage and run: the merges then strike units one row at a time)."""
+        self._begin()
+        self._conn.execute("DELETE FROM plan_units WHERE name = ?", (name,))
+        self._conn.execute("INSERT OR REPLACE INTO plans VALUES (?, ?)", (name, key))
+        self._conn.executemany("INSERT INTO plan_units VALUES (?, ?, ?)",
+                               [(name, p, db.dumps(list(u))) for p, u in units])
+        if not units:
+            self._conn.execute("DELETE FROM plans WHERE name = ?", (name,))
 
     def finish_unit(self, name: str, shard_path: str) -> None:
         """Strike a finished unit from stage ``name``'s plan (the plan goes when empty)."""
-        plan = self.index["plans"].get(name)
-        if plan:
-            plan["units"] = [u for u in plan["units"] if u["path"] != shard_path]
-            if not plan["units"]:
-                del self.index["plans"][name]
+        self._begin()
+        self._conn.execute("DELETE FROM plan_units WHERE name = ? AND path = ?",
+                           (name, shard_path))
+        if self._conn.execute("SELECT 1 FROM plan_units WHERE name = ? LIMIT 1",
+                              (name,)).fetchone() is None:
+            self._conn.execute("DELETE FROM plans WHERE name = ?", (name,))
 
-    # ----------------------------------------------------------------- shards
-    def add_shard(self, entry: dict) -> None:
-        """List a finished shard (replacing any entry of the same path)."""
-        self.index["shards"] = [s for s in self.index["shards"] if s["path"] != entry["path"]]
-        self.index["shards"].append(entry)
-        self.index["shards"].sort(key=lambda s: s["path"])
-
+    # ----------------------------------------------------------------- failures
     def record_failure(self, uid: str, stage: str, error: str, key: str, *,
                        cls: str = "input", attempts: int = 1, tried_key: str = "") -> None:
         """Remember that ``uid`` failed at ``stage``. ``key`` is the input's stage key while
         the failure is remembered (skipped until the input changes or ``--retry-failed``),
         "" while a later run should try again. ``cls``: "input" (the object's own fault) or
         "transient" (a crash, a hang, a lost worker); ``attempts``: tries so far of the input
-        whose stage key is ``tried_key``."""
+        whose stage key is ``tried_key``. The failure is appended to ``failures.jsonl`` by
+        the next ``save()``."""
         if cls not in ("input", "transient"):
             raise ValueError(f"failure class must be input or transient, not {cls!r}")
-        self.index["failures"].setdefault(uid, {})[stage] = {
+        self._failures.setdefault(uid, {})[stage] = {
             "error": error, "key": key, "class": cls, "attempts": int(attempts),
             "tried_key": tried_key}
+        self._failures_dirty.add((uid, stage))
+        self._log.append(json.dumps({"uid": uid, "stage": stage, "error": error,
+                                     "class": cls, "attempts": int(attempts)},
+                                    sort_keys=True))
 
     def clear_failure(self, uid: str, stage: str) -> None:
-        f = self.index["failures"].get(uid)
+        f = self._failures.get(uid)
         if f and stage in f:
             del f[stage]
             if not f:
-                del self.index["failures"][uid]
+                del self._failures[uid]
+            self._failures_dirty.add((uid, stage))
 
     def failure(self, uid: str, stage: str) -> dict | None:
-        return self.index["failures"].get(uid, {}).get(stage)
+        return self._failures.get(uid, {}).get(stage)
 
+    def failures(self) -> dict[str, dict[str, dict]]:
+        """uid -> stage -> failure record, of every failure still remembered."""
+        return self._failures
+
+    # ----------------------------------------------------------------- garbage
     def collect_garbage(self) -> list[str]:
         """Unlist and delete shards no object points to any more; -> their paths."""
-        used = set()
-        for o in self.objects.values():
-            if o.get("geometry"):
-                used.add(o["geometry"])
-            used.update(o.get("renders", {}).values())
-        dead = [s["path"] for s in self.index["shards"] if s["path"] not in used]
+        self.save()
+        dead = [p for (p,) in self._conn.execute(
+            "SELECT path FROM shards WHERE NOT EXISTS "
+            "(SELECT 1 FROM object_shards WHERE object_shards.shard = shards.path)")]
         if dead:
-            self.index["shards"] = [s for s in self.index["shards"] if s["path"] in used]
+            self._begin()
+            self._conn.executemany("DELETE FROM shards WHERE path = ?", [(p,) for p in dead])
             self.save()
             for p in dead:
                 (self.out / p).unlink(missing_ok=True)
         return dead
 
     # ----------------------------------------------------------------- persistence
+    def _flush_meta(self) -> None:
+        for k, v in self.index.items():
+            if k == "renders":
+                continue
+            text = db.dumps(v)
+            if self._saved_meta.get(k) != text:
+                self._begin()
+                self._conn.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (k, text))
+                self._saved_meta[k] = text
+        renders = self.index.get("renders", {})
+        for name, e in renders.items():
+            text = db.dumps(e)
+            if self._saved_renders.get(name) != text:
+                self._begin()
+                self._conn.execute("INSERT OR REPLACE INTO render_sets VALUES (?, ?)",
+                                   (name, text))
+                self._saved_renders[name] = text
+        for name in [n for n in self._saved_renders if n not in renders]:
+            self._begin()
+            self._conn.execute("DELETE FROM render_sets WHERE name = ?", (name,))
+            del self._saved_renders[name]
+
     def save(self) -> None:
-        """Rewrite index.json and failures.jsonl atomically."""
-        write_json_atomic(self.out / INDEX, self.index)
-        lines = []
-        for uid in sorted(self.index["failures"]):
-            for stage, f in sorted(self.index["failures"][uid].items()):
-                lines.append(json.dumps({"uid": uid, "stage": stage, "error": f["error"],
-                                         "class": f.get("class", "input"),
-                                         "attempts": int(f.get("attempts", 1))},
-                                        sort_keys=True))
-        write_text_atomic(self.out / FAILURES, "".join(line + "\n" for line in lines))
+        """Commit every change since the last save as one fully synced transaction, after
+        appending the failures recorded since to ``failures.jsonl`` (synced first: a failure
+        in the index is always in the log)."""
+        try:
+            self._flush_meta()
+            self.objects.flush()
+            for uid, stage in sorted(self._failures_dirty):
+                self._begin()
+                rec = self._failures.get(uid, {}).get(stage)
+                if rec is None:
+                    self._conn.execute("DELETE FROM failures WHERE uid = ? AND stage = ?",
+                                       (uid, stage))
+                else:
+                    self._conn.execute("INSERT OR REPLACE INTO failures VALUES (?, ?, ?)",
+                                       (uid, stage, db.dumps(rec)))
+            self._failures_dirty.clear()
+            if self._log:
+                with open(self.out / FAILURES, "a") as f:
+                    f.write("".join(line + "\n" for line in self._log))
+                    f.flush()
+                    os.fsync(f.fileno())
+                self._log.clear()
+            elif not (self.out / FAILURES).exists():
+                (self.out / FAILURES).touch()
+            if self._in_tx:
+                self._conn.execute("COMMIT")
+                self._in_tx = False
+        except sqlite3.Error as e:
+            raise ShardError(f"{self.out / INDEX}: cannot write the index ({e})") from e
+        except OSError as e:
+            raise ShardError(f"{self.out / FAILURES}: cannot append ({e})") from e
 
     def close(self) -> None:
+        """Release the lock; changes not saved are dropped (rolled back)."""
+        conn = getattr(self, "_conn", None)
+        if conn is not None:
+            if self._in_tx:
+                conn.execute("ROLLBACK")
+                self._in_tx = False
+            conn.close()
+            self._conn = None
         if not self._lock.closed:
             fcntl.flock(self._lock, fcntl.LOCK_UN)
             self._lock.close()
@@ -177,3 +436,6 @@ def _alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+__all__ = ["DatasetState", "ObjectTable", "migrate", "write_index"]

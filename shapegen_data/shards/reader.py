@@ -13,33 +13,71 @@ from __future__ import annotations
 
 import json
 import os
+import sqlite3
 from collections import OrderedDict
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import h5py
 import numpy as np
 
-from ..errors import ShardError
-from .schema import INDEX, RENDER_LIGHTS, SCHEMA, object_group
+from ..errors import InputError, ShardError
+from . import db
+from .schema import INDEX, INDEX_V1, RENDER_LIGHTS, SCHEMA_V1, object_group
 
 #: Raw chunk cache per file: a few views' worth (HDF5's default is 1 MiB).
 CHUNK_CACHE_BYTES = 16 << 20
 MAX_OPEN_FILES = 64
 
 
+def _connect(root: Path) -> sqlite3.Connection:
+    """A read-only connection to ``root``'s index: the database, or a schema-1 index.json
+    copied into memory (such datasets open read-only as they are)."""
+    if (root / INDEX).is_file():
+        return db.connect_reader(root / INDEX)
+    v1 = root / INDEX_V1
+    if v1.is_file():
+        try:
+            index = json.loads(v1.read_text())
+        except (OSError, ValueError) as e:
+            raise ShardError(f"{v1}: unreadable index ({e})") from e
+        if index.get("schema") != SCHEMA_V1:
+            raise ShardError(f"{v1}: schema {index.get('schema')!r}, expected {SCHEMA_V1!r}")
+        return db.memory_copy(index)
+    raise ShardError(f"{root / INDEX}: not found (is {root} a shapegen dataset?)")
+
+
+def is_dataset(out: str | Path) -> bool:
+    """Whether ``out`` holds a shapegen index (schema 2, or schema 1 read as it is)."""
+    return (Path(out) / INDEX).is_file() or (Path(out) / INDEX_V1).is_file()
+
+
+def require_dataset(out: str | Path) -> None:
+    """InputError naming the folder unless ``out`` holds a shapegen index."""
+    if not is_dataset(out):
+        raise InputError(f"{out}: not a shapegen dataset (no {INDEX})")
+
+
+def index_path(out: str | Path) -> Path:
+    """The index file of dataset ``out`` (for messages): index.sqlite, or a schema-1
+    dataset's index.json."""
+    out = Path(out)
+    return out / INDEX_V1 if not (out / INDEX).is_file() and (out / INDEX_V1).is_file() \
+        else out / INDEX
+
+
 def read_index(out: str | Path) -> dict:
-    """The parsed index.json of dataset ``out``; ShardError naming the file if unreadable."""
-    path = Path(out) / INDEX
+    """The whole index of dataset ``out`` in the schema-1 ``index.json`` form (objects,
+    shards, renders, failures, plans, config, ...); ShardError naming the file if unreadable.
+    Reads every row: for people and scripts, not for a training loop."""
+    conn = _connect(Path(out))
     try:
-        index = json.loads(path.read_text())
-    except FileNotFoundError as e:
-        raise ShardError(f"{path}: not found (is {out} a shapegen dataset?)") from e
-    except (OSError, ValueError) as e:
-        raise ShardError(f"{path}: unreadable index ({e})") from e
-    if index.get("schema") != SCHEMA:
-        raise ShardError(f"{path}: schema {index.get('schema')!r}, expected {SCHEMA!r}")
-    return index
+        return db.dump(conn)
+    except sqlite3.Error as e:
+        raise ShardError(f"{index_path(out)}: unreadable index ({e})") from e
+    finally:
+        conn.close()
 
 
 def _attrs(obj: h5py.HLObject) -> dict[str, Any]:
@@ -60,50 +98,187 @@ def _attrs(obj: h5py.HLObject) -> dict[str, Any]:
     return out
 
 
+#: Object entries a reader keeps (a DataLoader worker asks for the same few objects often).
+ENTRY_CACHE = 4096
+
+
+class Objects(Mapping):
+    """uid -> index entry of every object (those that failed every stage included), read
+    row by row from the index: ``len`` and ``in`` are one query, iteration streams."""
+
+    def __init__(self, ds: "Dataset"):
+        self._ds = ds
+
+    def __getitem__(self, uid: str) -> dict:
+        entry = self._ds._entry(uid)
+        if entry is None:
+            raise KeyError(uid)
+        return entry
+
+    def __contains__(self, uid: object) -> bool:
+        return isinstance(uid, str) and self._ds._entry(uid) is not None
+
+    def __iter__(self) -> Iterator[str]:
+        for (uid,) in self._ds._query("SELECT uid FROM objects ORDER BY uid"):
+            yield uid
+
+    def __len__(self) -> int:
+        return int(self._ds._query("SELECT COUNT(*) FROM objects")[0][0])
+
+    def items(self) -> Iterator[tuple[str, dict]]:  # type: ignore[override]
+        """(uid, entry) of every object, by uid, one row at a time."""
+        for uid, e in self._ds._cursor("SELECT uid, entry FROM objects ORDER BY uid"):
+            yield uid, json.loads(e)
+
+    def values(self) -> Iterator[dict]:  # type: ignore[override]
+        for _, e in self.items():
+            yield e
+
+
 class Dataset:
-    """A shapegen dataset on disk, read through ``index.json``."""
+    """A shapegen dataset on disk, read through its index (``index.sqlite``; a schema-1
+    dataset's ``index.json`` is read as it is).
+
+    Opening reads nothing but the index's small top-level records; each process (every
+    DataLoader worker) opens its own read-only connection on first use and reads only the
+    rows it asks for, so readers work while a build writes (they see its committed units).
+    """
 
     def __init__(self, out: str | Path):
         self.root = Path(out)
-        self.index = read_index(self.root)
-        self.objects: dict[str, dict] = self.index.get("objects", {})
-        self._files: OrderedDict[str, h5py.File] = OrderedDict()
         self._pid = os.getpid()
+        self._conn: sqlite3.Connection | None = None
+        self._files: OrderedDict[str, h5py.File] = OrderedDict()
+        self._entries: OrderedDict[str, dict | None] = OrderedDict()
+        self._uids: list[str] | None = None
+        try:
+            meta = db.read_meta(self._connection())
+            render_sets = db.read_render_sets(self._connection())
+        except sqlite3.Error as e:
+            raise ShardError(f"{index_path(self.root)}: unreadable index ({e})") from e
+        self.config: dict = meta.get("config", {})
+        self.meta: dict = meta   # the top-level records: config, root, source, versions, ...
+        self.render_sets: dict[str, dict] = render_sets
+        self.objects = Objects(self)
+
+    # ----------------------------------------------------------------- the index
+    def _connection(self) -> sqlite3.Connection:
+        self._check_pid()
+        if self._conn is None:
+            self._conn = _connect(self.root)
+        return self._conn
+
+    def _check_pid(self) -> None:
+        if os.getpid() != self._pid:  # inherited across a fork: never reuse those handles
+            self._files, self._entries, self._conn = OrderedDict(), OrderedDict(), None
+            self._pid = os.getpid()
+
+    def _cursor(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
+        try:
+            return self._connection().execute(sql, args)
+        except sqlite3.Error as e:
+            raise ShardError(f"{index_path(self.root)}: unreadable index ({e})") from e
+
+    def _query(self, sql: str, args: tuple = ()) -> list[tuple]:
+        try:
+            return self._cursor(sql, args).fetchall()
+        except sqlite3.Error as e:
+            raise ShardError(f"{index_path(self.root)}: unreadable index ({e})") from e
+
+    def _entry(self, uid: str) -> dict | None:
+        if uid in self._entries:
+            self._entries.move_to_end(uid)
+            return self._entries[uid]
+        rows = self._query("SELECT entry FROM objects WHERE uid = ?", (uid,))
+        entry = json.loads(rows[0][0]) if rows else None
+        self._entries[uid] = entry
+        while len(self._entries) > ENTRY_CACHE:
+            self._entries.popitem(last=False)
+        return entry
 
     # ----------------------------------------------------------------- metadata
     @property
     def uids(self) -> list[str]:
         """Every object with geometry or renders, sorted (objects that failed every stage are
-        in index.json and failures.jsonl, not here)."""
-        return sorted(u for u, o in self.objects.items()
-                      if o.get("geometry") or o.get("renders"))
+        in the index and failures.jsonl, not here). Read once per Dataset."""
+        if self._uids is None:
+            self._uids = [u for (u,) in self._query(
+                "SELECT uid FROM objects WHERE live = 1 ORDER BY uid")]
+        return self._uids
 
     @property
     def scenes(self) -> list[str]:
         """Names of the render sets."""
-        return sorted(self.index.get("renders", {}))
+        return sorted(self.render_sets)
 
     def info(self, uid: str) -> dict:
         """The object's index entry (dataset, category, split, shard paths)."""
-        try:
-            return self.objects[uid]
-        except KeyError:
-            raise KeyError(f"{uid}: no such object in {self.root / INDEX}") from None
+        entry = self._entry(uid)
+        if entry is None:
+            raise KeyError(f"{uid}: no such object in {index_path(self.root)}")
+        return entry
 
     def subset(self, name: str) -> list[str]:
         """uids of split ``name`` ('train', 'val', 'test', or 'all')."""
         if name == "all":
             return self.uids
-        return [u for u in self.uids if self.objects[u].get("split") == name]
+        return [u for (u,) in self._query(
+            "SELECT uid FROM objects WHERE live = 1 AND split = ? ORDER BY uid", (name,))]
+
+    def select(self, subset: str = "all", renders: str | None = None,
+               geometry: bool = True) -> list[str]:
+        """Sorted uids of ``subset`` ('all': any split) with geometry (if ``geometry``) and
+        the render set ``renders`` (if given): one indexed query, no entry parsed."""
+        sql = "SELECT o.uid FROM objects o"
+        args: list = []
+        if renders is not None:
+            sql += " JOIN object_shards r ON r.uid = o.uid AND r.stage = ?"
+            args.append(f"render:{renders}")
+        sql += " WHERE o.live = 1"
+        if geometry:
+            sql += " AND o.geometry IS NOT NULL"
+        if subset != "all":
+            sql += " AND o.split = ?"
+            args.append(subset)
+        return [u for (u,) in self._query(sql + " ORDER BY o.uid", tuple(args))]
+
+    def count(self, stage: str | None = None) -> int:
+        """Objects in the index (``stage`` None), or objects with output of ``stage``
+        ("geometry" or "render:<name>")."""
+        if stage is None:
+            return len(self.objects)
+        return int(self._query("SELECT COUNT(*) FROM object_shards WHERE stage = ?",
+                               (stage,))[0][0])
+
+    def shards(self) -> list[dict]:
+        """Every listed shard's entry (path, sha256, bytes, objects, kind, ...), by path."""
+        return [json.loads(e) for (e,) in self._query(
+            "SELECT entry FROM shards ORDER BY path")]
+
+    def shard_objects(self, path: str) -> list[str]:
+        """uids of the objects the index places in shard ``path``, sorted."""
+        return [u for (u,) in self._query(
+            "SELECT uid FROM object_shards WHERE shard = ? ORDER BY uid", (path,))]
+
+    def failures(self) -> dict[str, dict[str, dict]]:
+        """uid -> stage -> failure record (error, class, attempts, ...) still remembered."""
+        conn = self._connection()
+        try:
+            return db.read_failures(conn)
+        except sqlite3.Error as e:
+            raise ShardError(f"{index_path(self.root)}: unreadable index ({e})") from e
+
+    def failures_of(self, uid: str) -> dict[str, dict]:
+        """stage -> failure record of one object."""
+        return {st: json.loads(r) for st, r in self._query(
+            "SELECT stage, record FROM failures WHERE uid = ? ORDER BY stage", (uid,))}
 
     def num_views(self, uid: str, scene: str) -> int:
         return int(self._render_group(uid, scene)["rgb"].shape[0])
 
     # ----------------------------------------------------------------- files
     def _file(self, rel: str) -> h5py.File:
-        if os.getpid() != self._pid:  # inherited across a fork: never reuse those handles
-            self._files = OrderedDict()
-            self._pid = os.getpid()
+        self._check_pid()
         f = self._files.get(rel)
         if f is not None and f.id.valid:
             self._files.move_to_end(rel)
@@ -121,7 +296,7 @@ class Dataset:
 
     def _group(self, rel: str | None, uid: str, what: str) -> h5py.Group:
         if not rel:
-            raise KeyError(f"{uid}: no {what} in {self.root / INDEX}")
+            raise KeyError(f"{uid}: no {what} in {index_path(self.root)}")
         f = self._file(rel)
         try:
             return f[object_group(uid)]
@@ -140,10 +315,15 @@ class Dataset:
             if f.id.valid:
                 f.close()
         self._files.clear()
+        if self._conn is not None and os.getpid() == self._pid:
+            self._conn.close()
+        self._conn = None
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_files"] = OrderedDict()  # each process opens its own handles
+        # each process opens its own handles and its own index connection
+        state["_files"], state["_conn"], state["_entries"] = OrderedDict(), None, OrderedDict()
+        state["_uids"] = None  # read again where asked for, not shipped to every worker
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -206,8 +386,10 @@ class Dataset:
 
 
 def open_dataset(out: str | Path) -> Dataset:
-    """Open the dataset at ``out`` (reads index.json; shards open lazily, per process)."""
+    """Open the dataset at ``out`` (reads the index's top-level records; objects are read
+    as asked for, shards open lazily, per process)."""
     return Dataset(out)
 
 
-__all__ = ["open_dataset", "Dataset", "read_index"]
+__all__ = ["open_dataset", "Dataset", "read_index", "is_dataset", "index_path",
+           "require_dataset"]

@@ -1,12 +1,20 @@
-"""The shard schema ``shapegen/1`` (CONTRACT.md): the one definition of every dataset's
-shape and dtype, used by the writer, the reader and verify."""
+"""The dataset schema ``shapegen/2`` (CONTRACT.md): the index's file names and the one
+definition of every shard dataset's shape and dtype, used by the writer, the reader and verify.
+
+Schema 2 changed the index only (``index.json`` became the SQLite database ``index.sqlite``);
+the shards' layout is that of schema 1, and their ``schema`` attribute still says so."""
 
 from __future__ import annotations
 
 import numpy as np
 
-SCHEMA = "shapegen/1"
-INDEX = "index.json"
+SCHEMA = "shapegen/2"
+INDEX = "index.sqlite"
+#: The schema-1 index (read-only as it is; `shapegen migrate` or `build` converts it).
+SCHEMA_V1 = "shapegen/1"
+INDEX_V1 = "index.json"
+#: The ``schema`` attribute of every shard file (their layout is unchanged since schema 1).
+SHARD_SCHEMA = "shapegen/1"
 FAILURES = "failures.jsonl"
 GEOMETRY_DIR = "geometry"
 RENDERS_DIR = "renders"

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import ShardError
 from ..fileio import file_sha256
-from .schema import SCHEMA, object_group
+from .schema import SHARD_SCHEMA, object_group
 
 COMPRESSION = "gzip"
 COMPRESSION_LEVEL = 3
@@ -84,7 +84,7 @@ class ShardWriter:
                                   track_order=False)
         except OSError as e:
             raise ShardError(f"{self.tmp}: cannot create shard ({e})") from e
-        self.file.attrs["schema"] = SCHEMA
+        self.file.attrs["schema"] = SHARD_SCHEMA
         self.file.attrs["kind"] = kind
         self.file.attrs["key"] = key
         if scene is not None:
