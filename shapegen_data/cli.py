@@ -171,7 +171,7 @@ def _pop_executor_options(opts: dict) -> dict | None:
               show_default=True, help="Render device.")
 @click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
 @click.option("--merge-only", is_flag=True,
-              help="Only merge the shards of finished SLURM tasks into index.json.")
+              help="Only merge the shards of finished SLURM tasks into the index.")
 @click.option("--retry-failed", is_flag=True,
               help="Try again the objects whose failures are remembered (input failures, "
                    "and crashes that reached 3 attempts).")
@@ -181,7 +181,7 @@ def build(root, out, **opts):
     """Build a dataset from the meshes under ROOT into OUT (geometry, renders, shards).
 
     Sources -> split -> geometry (watertight mesh, SDF, surface and IoU points) -> render
-    (one set per scene) -> HDF5 shards -> index.json. Failures go to OUT/failures.jsonl and
+    (one set per scene) -> HDF5 shards -> OUT/index.sqlite. Failures go to OUT/failures.jsonl and
     the build goes on; a rerun resumes and skips what is done.
     """
     geometry = {"sdf_layout": opts.pop("sdf_layout"), "offset": opts.pop("watertight_offset")}
@@ -217,18 +217,19 @@ def render(out, **opts):
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--pixels", type=int, default=2000, show_default=True,
               help="Depth pixels per view back-projected onto the mesh.")
+@click.option("--workers", type=int, default=0,
+              help="Processes checking shards in parallel (0: one per core).")
 @_run
-def verify(out, pixels):
+def verify(out, pixels, workers):
     """Check a dataset: checksums, schema, shapes, NaNs, mask vs depth, depth vs mesh."""
+    from .shards.verify import print_report, verify_report
     _require_dataset(out)
-    problems = verify_dataset(out, pixels=pixels)
-    for p in problems:
-        click.echo(p)
-    if problems:
-        click.echo(f"verify: {len(problems)} problem(s) in {out}", err=True)
-        return 1
-    click.echo(f"verify: {out} is consistent")
-    return 0
+    if workers < 0:
+        raise InputError(f"--workers {workers}: expected 0 (one per core) or more")
+    if workers == 0:
+        from .pipeline.executors import cpu_count
+        workers = cpu_count()
+    return print_report(out, verify_report(out, pixels=pixels, workers=workers), click.echo)
 
 
 @main.command()
@@ -237,11 +238,32 @@ def verify(out, pixels):
 @click.option("--preview", type=click.Path(path_type=Path), default=None,
               help="Write a contact sheet PNG (RGB, depth, normals, mask).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--index", "as_index", is_flag=True,
+              help="Print the whole index as one JSON object (the form of schema 1's index).")
 @_run
-def inspect(out, uid, preview, as_json):
+def inspect(out, uid, preview, as_json, as_index):
     """Counts per split and category, sizes and failures of a dataset."""
     _require_dataset(out)
-    return inspect_dataset(out, uid=uid, preview=preview, as_json=as_json, echo=click.echo)
+    if as_index and (uid or preview):
+        raise InputError("--index prints the whole index; it takes no --uid or --preview")
+    return inspect_dataset(out, uid=uid, preview=preview, as_json=as_json, as_index=as_index,
+                           echo=click.echo, stream=click.get_text_stream("stdout"))
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@_run
+def migrate(out):
+    """Convert a dataset of schema shapegen/1 (a JSON index) to shapegen/2 (index.sqlite),
+    once, atomically; the old index file is kept beside it, renamed with the suffix
+    .schema1."""
+    from .shards.index import DatasetState
+    _require_dataset(out)
+    with DatasetState(out, create=False) as st:  # under the lock; opening converts
+        converted = st.migrated
+    click.echo(f"migrate: {out} " + ("converted to shapegen/2 (index.sqlite)" if converted
+                                     else "is already shapegen/2"))
+    return 0
 
 
 @main.command()

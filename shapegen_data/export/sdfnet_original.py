@@ -59,7 +59,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from ..errors import InputError, ShapegenError
-from ..shards import open_dataset
+from ..shards import open_dataset, require_dataset
 from ..shards.plain import write_plain_h5
 
 LAYOUT = "sdfnet-original"
@@ -268,12 +268,11 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
     ``dest/excluded.json``. -> exit status (1 if an object that was built could not be
     written)."""
     out, dest = Path(out), Path(dest)
-    if not (out / "index.json").is_file():
-        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    require_dataset(out)
     ds = open_dataset(out)
     if scene not in ds.scenes:
         raise InputError(f"{out}: no render set '{scene}' (have: {', '.join(ds.scenes) or 'none'})")
-    fails = ds.index.get("failures", {})
+    fails = ds.failures()
     chosen, excluded = [], []
     for uid in sorted(ds.objects):
         o = ds.objects[uid]

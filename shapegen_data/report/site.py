@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from ..errors import InputError
 from ..geometry.normalize import load_mesh
-from ..shards import open_dataset
+from ..shards import open_dataset, require_dataset
 from . import images, meshdata
 from .pages import card, esc, light_text, page, pager, table
 
@@ -167,7 +167,7 @@ def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | No
                  "category_name": info.get("category_name"), "split": info.get("split"),
                  "shard": info.get("geometry") or next(iter(info.get("renders", {}).values()),
                                                        None),
-                 "failed_stages": sorted(ds.index.get("failures", {}).get(uid, {})),
+                 "failed_stages": sorted(ds.failures_of(uid)),
                  "listing": listing}
     parts, errors = [], []
     geo_html = '<p class="muted">no geometry (see the failures below)</p>'
@@ -179,7 +179,7 @@ def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | No
             row["attrs"] = {k: attrs[k] for k, *_ in GEOMETRY_HISTOGRAMS if k in attrs
                             and isinstance(attrs[k], (int, float))}
             wt = meshdata.mesh_entry(g["mesh_vertices"], g["mesh_faces"], opts.mesh_faces)
-            src, note = (_source_mesh(ds.index.get("root"), info, attrs) if opts.source
+            src, note = (_source_mesh(ds.meta.get("root"), info, attrs) if opts.source
                          else (None, "source mesh: left out (--no-source)"))
             src_entry = meshdata.mesh_entry(*src, opts.mesh_faces) if src else None
             sp = g["surface_points"]
@@ -219,7 +219,7 @@ def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | No
             parts.append(_scene_section(ds, uid, scene, obj_dir, opts, row))
         except Exception as e:  # noqa: BLE001
             errors.append(f"scene {scene}: {type(e).__name__}: {e}")
-    fails = ds.index.get("failures", {}).get(uid, {})
+    fails = ds.failures_of(uid)
     if fails:
         parts.append("<h2>failures</h2>" + table(
             ["stage", "cause"], [[st, f.get("error", "")] for st, f in sorted(fails.items())]))
@@ -268,21 +268,12 @@ def _one(ds, uid, dest, opts, listing) -> dict:
 
 
 # --------------------------------------------------------------------------- whole site
-def _failures(out: Path, index: dict) -> list[dict]:
-    """Failure records: failures.jsonl (uid, stage, error, class, attempts) where readable,
-    else the index's."""
-    path = out / "failures.jsonl"
-    recs = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                recs.append(json.loads(line))
-            except ValueError:
-                continue
-    if not recs:
-        for uid, stages in index.get("failures", {}).items():
-            for st, f in stages.items():
-                recs.append({"uid": uid, "stage": st, "error": f.get("error", "")})
+def _failures(ds) -> list[dict]:
+    """The failures the index still remembers (uid, stage, error, class, attempts);
+    failures.jsonl is their appended log, with the failures since retried."""
+    recs = [{"uid": uid, "stage": st, "error": f.get("error", ""),
+             "class": f.get("class", "input"), "attempts": int(f.get("attempts", 1))}
+            for uid, stages in ds.failures().items() for st, f in stages.items()]
     return sorted(recs, key=lambda r: (str(r.get("stage")), str(r.get("uid"))))
 
 
@@ -310,8 +301,7 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
     could not be shown, its page says why)."""
     out, dest = Path(out), Path(dest)
     opts = options or ReportOptions()
-    if not (out / "index.json").is_file():
-        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    require_dataset(out)
     t0 = time.perf_counter()
     ds = open_dataset(out)
     earlier = _is_report(dest)  # only then is what this run does not write pruned
@@ -352,15 +342,15 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
             o = ds.objects[uid]
             by_uid[uid] = {"uid": uid, "file": safe_name(uid), "category": o.get("category"),
                            "split": o.get("split"), "shard": None,
-                           "failed_stages": sorted(ds.index.get("failures", {}).get(uid, {})),
+                           "failed_stages": sorted(ds.failures_of(uid)),
                            "listing": listing_of.get(uid), "no_page": True}
-    fails = _failures(out, ds.index)
+    fails = _failures(ds)
     _write_listings(dest, listings, by_uid)
     n_failure_pages = _write_failures(dest, fails, by_uid, opts)
     _write_overview(dest, out, ds, by_uid, listings, fails, time.perf_counter() - t0)
     for uid in by_uid:
         if by_uid[uid].get("no_page"):
-            _write_stub(dest, by_uid[uid], ds.index.get("failures", {}).get(uid, {}))
+            _write_stub(dest, by_uid[uid], ds.failures_of(uid))
     if earlier:
         _prune(dest, {r["file"] for r in by_uid.values()},
                {_listing_name(s, k + 1) for s, pages_ in listings.items()
@@ -466,7 +456,7 @@ def _size(n: float) -> str:
 
 def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
                     fails: list[dict], seconds: float) -> None:
-    idx = ds.index
+    shards = ds.shards()
     objs = ds.objects
     splits = sorted({o.get("split") or "none" for o in objs.values()})
     per_cat: dict[str, Counter] = defaultdict(Counter)
@@ -479,13 +469,12 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
     cat_rows.append(["all", ""] + [sum(per_cat[c].get(s, 0) for c in per_cat) for s in splits]
                     + [len(objs)])
     size = Counter()
-    for s in idx.get("shards", []):
+    for s in shards:
         size[s["path"].rsplit("/", 1)[0]] += int(s.get("bytes", 0))
-    size_rows = [[k, sum(1 for s in idx.get("shards", []) if s["path"].startswith(k + "/")),
+    size_rows = [[k, sum(1 for s in shards if s["path"].startswith(k + "/")),
                   _size(v)] for k, v in sorted(size.items())]
-    size_rows.append(["all", len(idx.get("shards", [])), _size(sum(size.values()))])
-    rendered = {sc: sum(1 for o in objs.values() if sc in o.get("renders", {}))
-                for sc in ds.scenes}
+    size_rows.append(["all", len(shards), _size(sum(size.values()))])
+    rendered = {sc: ds.count(f"render:{sc}") for sc in ds.scenes}
 
     stage_counts = Counter((f.get("stage"), f.get("class", "")) for f in fails)
     fail_rows = [[st, cl, n] for (st, cl), n in sorted(stage_counts.items(),
@@ -520,6 +509,7 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
                                     f"{vals.sum() / 3600:.2f}"])
     shard_rows = [[("raw", f'<a href="{_listing_name(s, 1)}">{esc(s)}</a>'),
                    sum(len(p) for p in pages_), len(pages_)] for s, pages_ in listings.items()]
+    idx = ds.meta  # config, config_hash, source, root, versions
     cfg = idx.get("config", {})
     body = (
         f"<h1>dataset {esc(str(out))}</h1>"

@@ -197,9 +197,10 @@ class DatasetState:
         except BlockingIOError:
             self._lock.close()
             raise InputError(f"{self.out}: another shapegen process is writing this dataset")
+        self.migrated = False  # whether opening converted a schema-1 index
         try:
             if (self.out / INDEX_V1).exists():
-                migrate(self.out)
+                self.migrated = migrate(self.out)
             self._conn = db.connect_writer(self.out / INDEX)
         except BaseException:
             self.close()

@@ -4,52 +4,65 @@ contact sheet (RGB, depth as a colour map, normals, mask) a person can look at."
 from __future__ import annotations
 
 import json
+import sys
 from collections import Counter, defaultdict
 from pathlib import Path
-from typing import Callable
+from typing import Callable, TextIO
 
 import numpy as np
 from matplotlib import colormaps
 from PIL import Image, ImageDraw
 
 from ..errors import InputError
-from .reader import open_dataset
+from . import db
+from .reader import index_path, open_dataset
 
 
 def summary(out: str | Path) -> dict:
-    """Counts per split and category, bytes per kind of shard, failures per stage."""
+    """Counts per split and category, bytes per kind of shard, failures per stage: grouped
+    queries on the index (no object's entry is loaded into Python)."""
     ds = open_dataset(out)
-    idx = ds.index
     per_split: Counter = Counter()
     per_cat: dict[str, Counter] = defaultdict(Counter)
-    for uid, o in ds.objects.items():
-        per_split[o.get("split") or "none"] += 1
-        per_cat[o.get("category", "?")][o.get("split") or "none"] += 1
+    for cat, split, n in ds._query(
+            "SELECT COALESCE(json_extract(entry, '$.category'), '?'), split, COUNT(*) "
+            "FROM objects GROUP BY 1, 2"):
+        per_split[split or "none"] += n
+        per_cat[str(cat)][split or "none"] += n
     bytes_by: Counter = Counter()
-    for s in idx.get("shards", []):
-        bytes_by[s["path"].rsplit("/", 1)[0]] += s["bytes"]
-    fails: Counter = Counter()
-    for uid, stages in idx.get("failures", {}).items():
-        for st in stages:
-            fails[st] += 1
+    n_shards = 0
+    for path, b in ds._query("SELECT path, bytes FROM shards"):
+        bytes_by[path.rsplit("/", 1)[0]] += b
+        n_shards += 1
+    fails = Counter({st: n for st, n in ds._query(
+        "SELECT stage, COUNT(*) FROM failures GROUP BY stage")})
+    with_set = {st: n for st, n in ds._query(
+        "SELECT stage, COUNT(*) FROM object_shards WHERE stage LIKE 'render:%' GROUP BY stage")}
     return {
-        "objects": len(ds.objects),
+        "objects": sum(per_split.values()),
         "splits": dict(per_split),
         "categories": {c: dict(v) for c, v in sorted(per_cat.items())},
-        "render_sets": {n: sum(1 for o in ds.objects.values() if n in o.get("renders", {}))
-                        for n in ds.scenes},
-        "shards": len(idx.get("shards", [])),
+        "render_sets": {n: with_set.get(f"render:{n}", 0) for n in ds.scenes},
+        "shards": n_shards,
         "bytes": dict(bytes_by),
         "failures": dict(fails),
-        "config_hash": idx.get("config_hash"),
-        "versions": idx.get("versions", {}),
+        "config_hash": ds.meta.get("config_hash"),
+        "versions": ds.meta.get("versions", {}),
     }
+
+
+def write_index_json(out: str | Path, fp: TextIO) -> None:
+    """The whole index as one JSON object on ``fp``, in the schema-1 ``index.json`` form
+    (objects, shards, renders, failures, plans, config, ...), streamed row by row."""
+    ds = open_dataset(out)
+    with ds:
+        db.write_dump(ds._connection(), fp)
 
 
 def object_detail(out: str | Path, uid: str) -> dict:
     ds = open_dataset(out)
     if uid not in ds.objects:
-        raise InputError(f"{out}: no object '{uid}' in index.json")
+        raise InputError(f"{out}: no object '{uid}' in {index_path(out)}")
     info = dict(ds.info(uid))
     g = ds.geometry(uid) if info.get("geometry") else None
     detail = {"uid": uid, "index": info}
@@ -60,7 +73,7 @@ def object_detail(out: str | Path, uid: str) -> dict:
     for scene in info.get("renders", {}):
         r = ds.renders(uid, scene)
         detail["renders"][scene] = {k: list(v.shape) for k, v in r.items() if k != "attrs"}
-    detail["failures"] = ds.index.get("failures", {}).get(uid, {})
+    detail["failures"] = ds.failures_of(uid)
     return detail
 
 
@@ -110,8 +123,11 @@ def write_preview(out: str | Path, path: str | Path, objects: int = 4, views: in
     return path
 
 
-def inspect_dataset(out, *, uid=None, preview=None, as_json=False,
-                    echo: Callable[[str], None] = print) -> int:
+def inspect_dataset(out, *, uid=None, preview=None, as_json=False, as_index=False,
+                    echo: Callable[[str], None] = print, stream: TextIO | None = None) -> int:
+    if as_index:  # the whole index, for people and scripts that read index.json's form
+        write_index_json(out, stream or sys.stdout)
+        return 0
     result = object_detail(out, uid) if uid else summary(out)
     if preview:
         result["preview"] = str(write_preview(out, preview))

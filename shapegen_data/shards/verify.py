@@ -2,13 +2,22 @@
 
 Checksums and sizes of every listed shard, the schema (datasets, shapes, dtypes), NaNs,
 unit normals, the mask against the depth, and depth back-projected onto the watertight mesh
-for a sample of pixels. Each problem is one line naming the shard and the object.
+for a sample of pixels, shard by shard over a pool of processes. Each problem is one line
+naming the shard and the object. The report also gives each render set's views, resolution
+and scene, warns when render sets differ in view count or poses, and counts what it
+checked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import multiprocessing as mp
+import zlib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import h5py
 import numpy as np
@@ -17,9 +26,9 @@ from ..camera import back_project
 from ..errors import ShardError
 from ..fileio import file_sha256
 from ..geometry.sdf import unsigned_distance
-from .reader import read_index
-from .schema import (GEOMETRY, GEOMETRY_ATTRS, RENDER_OTHER, RENDER_REQUIRED, RENDER_VIEWS,
-                     SCHEMA, check_shape, object_group)
+from .reader import open_dataset
+from .schema import (GEOMETRY, GEOMETRY_ATTRS, GEOMETRY_DIR, RENDER_OTHER, RENDER_REQUIRED, RENDER_VIEWS,
+                     SHARD_SCHEMA, check_shape, object_group)
 
 #: Back-projected depth may sit this far from the watertight surface (normalized units), on
 #: top of the surface's own offset and grid spacing (it is an offset surface of the source,
@@ -104,79 +113,206 @@ def _check_render(g: h5py.Group, where: str, mesh: tuple | None, pixels: int,
     return problems
 
 
-def verify_dataset(out: str | Path, pixels: int = 2000, seed: int = 0) -> list[str]:
-    """Every problem found in dataset ``out``, one line each (empty when consistent)."""
-    out = Path(out)
+@dataclass
+class VerifyReport:
+    """What ``verify`` found: ``problems`` (each one line naming the shard and the object;
+    empty when consistent), ``warnings`` (render sets of the dataset that differ in view
+    count or poses), per render set its ``render_sets[name]`` = {"scene", "views",
+    "resolution", "objects"} (views and resolutions as found in the shards: sorted lists of
+    the distinct values), and the counts checked: ``objects``, ``shards``, ``bytes``."""
+
+    problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    render_sets: dict[str, dict] = field(default_factory=dict)
+    objects: int = 0
+    shards: int = 0
+    bytes: int = 0
+
+
+def _check_shard(out: str, rel: str, entry: dict, uids: list[str], pixels: int, seed: int,
+                 meshes_from: dict[str, str] | None) -> dict:
+    """Check one listed shard: its size and checksum against the index, its schema, and
+    each object the index places there. ``meshes_from``: for a render shard, uid -> the
+    geometry shard of the objects whose geometry passed (their meshes check the depth).
+    -> {"problems", "bytes", "good" (uids whose group passed), "views": uid -> (V, H, W,
+    pose digest)}. Runs in a worker process; its random pixels depend on (seed, shard)."""
+    root = Path(out)
+    path = root / rel
+    res: dict = {"problems": [], "bytes": 0, "good": [], "views": {}}
+    problems = res["problems"]
+    if not path.is_file():
+        problems.append(f"{rel}: shard missing")
+        return res
+    size = path.stat().st_size
+    res["bytes"] = size
+    if size != entry.get("bytes"):
+        problems.append(f"{rel}: {size} bytes, the index says {entry.get('bytes')}")
+    if file_sha256(path) != entry.get("sha256"):
+        problems.append(f"{rel}: sha256 does not match the index (corrupted or changed)")
+        return res
+    rng = np.random.default_rng([seed, zlib.crc32(rel.encode())])
     try:
-        index = read_index(out)
+        f = h5py.File(path, "r")
+    except OSError as e:
+        problems.append(f"{rel}: cannot open ({e})")
+        return res
+    geometry_files: dict[str, h5py.File] = {}
+    try:
+        if f.attrs.get("schema") != SHARD_SCHEMA:
+            problems.append(f"{rel}: schema attribute {f.attrs.get('schema')!r}")
+        in_file = set(json.loads(f.attrs.get("uids", "[]")))
+        n_listed = entry.get("objects")
+        if n_listed is not None and n_listed != len(in_file):
+            problems.append(f"{rel}: holds {len(in_file)} objects, the index says {n_listed}")
+        is_geometry = f.attrs.get("kind") == "geometry"
+        for uid in sorted(uids):
+            where = f"{rel}: object {uid}"
+            grp = object_group(uid)
+            if grp not in f:
+                problems.append(f"{where}: missing from the shard")
+                continue
+            g = f[grp]
+            if is_geometry:
+                ps = _check_geometry(g, where)
+                missing = [a for a in ("watertight_offset", "grid_spacing") if a not in g.attrs]
+                if missing:  # the depth check's tolerance comes from the object itself
+                    ps.append(f"{where}: attribute '{missing[0]}' missing (written by the "
+                              f"geometry stage; rebuild the object's geometry)")
+            else:
+                mesh = None
+                geo = (meshes_from or {}).get(uid)
+                if geo is not None:
+                    if geo not in geometry_files:
+                        geometry_files[geo] = h5py.File(root / geo, "r")
+                    gg = geometry_files[geo][grp]
+                    tol = DEPTH_TOLERANCE + float(gg.attrs["watertight_offset"]) \
+                        + float(gg.attrs["grid_spacing"])
+                    mesh = (gg["mesh_vertices"][()], gg["mesh_faces"][()], tol)
+                ps = _check_render(g, where, mesh, pixels, rng)
+                if "rgb" in g and "world_to_camera" in g:
+                    v, h, w = g["rgb"].shape[:3]
+                    digest = hashlib.sha1(np.ascontiguousarray(
+                        g["world_to_camera"][()], np.float32).tobytes()).hexdigest()
+                    res["views"][uid] = (int(v), int(h), int(w), digest)
+            if not ps:
+                res["good"].append(uid)
+            problems.extend(ps)
+    finally:
+        f.close()
+        for gf in geometry_files.values():
+            gf.close()
+    return res
+
+
+def _run_checks(tasks: list[tuple], workers: int) -> list[dict]:
+    if workers <= 1 or len(tasks) <= 1:
+        return [_check_shard(*t) for t in tasks]
+    with ProcessPoolExecutor(min(workers, len(tasks)),
+                             mp_context=mp.get_context("spawn")) as pool:
+        return list(pool.map(_check_shard, *zip(*tasks), chunksize=1))
+
+
+def verify_report(out: str | Path, pixels: int = 2000, seed: int = 0, workers: int = 1
+                  ) -> VerifyReport:
+    """Check dataset ``out``: every listed shard (size, sha256, schema, each object's
+    arrays; depth back-projected onto the watertight mesh), spread over ``workers``
+    processes (geometry shards first, then render shards against their meshes), and the
+    render sets against each other. The index is read through the database: objects per
+    shard by an indexed query, never the whole index at once."""
+    out = Path(out)
+    rep = VerifyReport()
+    try:
+        ds = open_dataset(out)
     except ShardError as e:
-        return [str(e)]
-    problems: list[str] = []
-    rng = np.random.default_rng(seed)
-    if index.get("schema") != SCHEMA:
-        problems.append(f"{out / 'index.json'}: schema {index.get('schema')!r}")
-    listed = {s["path"]: s for s in index.get("shards", [])}
-    by_shard: dict[str, list[str]] = {}
-    for uid, o in index.get("objects", {}).items():
-        for rel in [o.get("geometry")] + list(o.get("renders", {}).values()):
-            if rel:
-                by_shard.setdefault(rel, []).append(uid)
-                if rel not in listed:
-                    problems.append(f"{rel}: object {uid} points to a shard not listed in "
-                                    f"index.json")
-    good: set[str] = set()
-    for rel, entry in sorted(listed.items()):
-        path = out / rel
-        if not path.is_file():
-            problems.append(f"{rel}: shard missing")
-            continue
-        size = path.stat().st_size
-        if size != entry.get("bytes"):
-            problems.append(f"{rel}: {size} bytes, index.json says {entry.get('bytes')}")
-        if file_sha256(path) != entry.get("sha256"):
-            problems.append(f"{rel}: sha256 does not match index.json (corrupted or changed)")
-            continue
-        good.add(rel)
-    meshes: dict[str, tuple] = {}
-    # Geometry first, so renders can be checked against the watertight meshes.
-    order = sorted(good, key=lambda r: (not r.startswith("geometry/"), r))
-    for rel in order:
-        try:
-            f = h5py.File(out / rel, "r")
-        except OSError as e:
-            problems.append(f"{rel}: cannot open ({e})")
-            continue
-        with f:
-            if f.attrs.get("schema") != SCHEMA:
-                problems.append(f"{rel}: schema attribute {f.attrs.get('schema')!r}")
-            in_file = set(json.loads(f.attrs.get("uids", "[]")))
-            n_listed = listed[rel].get("objects")
-            if n_listed is not None and n_listed != len(in_file):
-                problems.append(f"{rel}: holds {len(in_file)} objects, index.json says "
-                                f"{n_listed}")
-            is_geometry = f.attrs.get("kind") == "geometry"
-            for uid in sorted(by_shard.get(rel, [])):
-                where = f"{rel}: object {uid}"
-                grp = object_group(uid)
-                if grp not in f:
-                    problems.append(f"{where}: missing from the shard")
-                    continue
-                g = f[grp]
-                if is_geometry:
-                    ps = _check_geometry(g, where)
-                    missing = [a for a in ("watertight_offset", "grid_spacing")
-                               if a not in g.attrs]
-                    if missing:  # the depth check's tolerance comes from the object itself
-                        ps.append(f"{where}: attribute '{missing[0]}' missing (written by "
-                                  f"the geometry stage; rebuild the object's geometry)")
-                    if not ps:
-                        tol = DEPTH_TOLERANCE + float(g.attrs["watertight_offset"]) \
-                            + float(g.attrs["grid_spacing"])
-                        meshes[uid] = (g["mesh_vertices"][()], g["mesh_faces"][()], tol)
-                else:
-                    ps = _check_render(g, where, meshes.get(uid), pixels, rng)
-                problems.extend(ps)
-    return problems
+        rep.problems.append(str(e))
+        return rep
+    with ds:
+        listed = {s["path"]: s for s in ds.shards()}
+        for uid, rel in ds._query(
+                "SELECT o.uid, o.shard FROM object_shards o LEFT JOIN shards s "
+                "ON s.path = o.shard WHERE s.path IS NULL ORDER BY o.uid, o.shard"):
+            rep.problems.append(f"{rel}: object {uid} points to a shard not listed in the "
+                                f"index")
+        rep.objects = len(ds.objects)
+        geo = sorted(r for r in listed if r.startswith(f"{GEOMETRY_DIR}/"))
+        ren = sorted(r for r in listed if not r.startswith(f"{GEOMETRY_DIR}/"))
+        members = {r: ds.shard_objects(r) for r in listed}
+        results = _run_checks([(str(out), r, listed[r], members[r], pixels, seed, None)
+                               for r in geo], workers)
+        good_geometry: dict[str, str] = {}
+        for r, res in zip(geo, results):
+            good_geometry.update({u: r for u in res["good"]})
+        tasks = [(str(out), r, listed[r], members[r], pixels, seed,
+                  {u: good_geometry[u] for u in members[r] if u in good_geometry})
+                 for r in ren]
+        results += _run_checks(tasks, workers)
+        views_by_set: dict[str, dict[str, tuple]] = {}
+        for r, res in zip(geo + ren, results):
+            rep.problems.extend(res["problems"])
+            rep.bytes += res["bytes"]
+            rep.shards += 1
+            if res["views"]:
+                name = listed[r].get("scene") or r.split("/")[1]
+                views_by_set.setdefault(name, {}).update(res["views"])
+        for name in ds.scenes:
+            got = views_by_set.get(name, {})
+            scene = ds.render_sets.get(name, {}).get("scene", {}).get("name", name)
+            rep.render_sets[name] = {
+                "scene": scene, "objects": len(got),
+                "views": sorted({v[0] for v in got.values()}),
+                "resolution": sorted({f"{v[2]}x{v[1]}" for v in got.values()})}
+        rep.warnings = _compare_sets(views_by_set)
+    return rep
 
 
-__all__ = ["verify_dataset", "DEPTH_TOLERANCE"]
+def _compare_sets(views_by_set: dict[str, dict[str, tuple]]) -> list[str]:
+    """One warning per pair of render sets whose shared objects differ in view count, and
+    one per pair whose views were taken from other poses (paired sets share their poses)."""
+    warnings = []
+    names = sorted(views_by_set)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            shared = sorted(set(views_by_set[a]) & set(views_by_set[b]))
+            va, vb = views_by_set[a], views_by_set[b]
+            count = [u for u in shared if va[u][0] != vb[u][0]]
+            poses = [u for u in shared if va[u][0] == vb[u][0] and va[u][3] != vb[u][3]]
+            if count:
+                u = count[0]
+                warnings.append(f"render sets {a} and {b} differ in view count for "
+                                f"{len(count)} of {len(shared)} objects (e.g. {u}: "
+                                f"{va[u][0]} vs {vb[u][0]} views)")
+            if poses:
+                warnings.append(f"render sets {a} and {b} differ in poses for {len(poses)} "
+                                f"of {len(shared)} objects (e.g. {poses[0]})")
+    return warnings
+
+
+def print_report(out: str | Path, rep: VerifyReport, echo: Callable[[str], None]) -> int:
+    """Print ``rep`` (problems, then each render set, warnings and the counts); -> the
+    exit status (1 if a problem was found)."""
+    for p in rep.problems:
+        echo(p)
+    for name, r in sorted(rep.render_sets.items()):
+        views = "/".join(map(str, r["views"])) or "no"
+        res = "/".join(r["resolution"]) or "-"
+        echo(f"render set {name}: scene {r['scene']}, {views} views, {res} px, "
+             f"{r['objects']} objects")
+    for w in rep.warnings:
+        echo(f"warning: {w}")
+    counts = (f"{rep.objects} objects, {rep.shards} shards, {rep.bytes / 1e6:.1f} MB "
+              f"checked")
+    if rep.problems:
+        echo(f"verify: {len(rep.problems)} problem(s) in {out}; {counts}")
+        return 1
+    echo(f"verify: {out} is consistent; {counts}")
+    return 0
+
+
+def verify_dataset(out: str | Path, pixels: int = 2000, seed: int = 0, workers: int = 1
+                   ) -> list[str]:
+    """Every problem found in dataset ``out``, one line each (empty when consistent)."""
+    return verify_report(out, pixels=pixels, seed=seed, workers=workers).problems
+
+
+__all__ = ["verify_dataset", "verify_report", "print_report", "VerifyReport",
+           "DEPTH_TOLERANCE"]
