@@ -247,7 +247,7 @@ def inspect(out, uid, preview, as_json, as_index):
     if as_index and (uid or preview):
         raise InputError("--index prints the whole index; it takes no --uid or --preview")
     return inspect_dataset(out, uid=uid, preview=preview, as_json=as_json, as_index=as_index,
-                           echo=click.echo, stream=click.get_text_stream("stdout"))
+                           echo=click.echo)
 
 
 @main.command()

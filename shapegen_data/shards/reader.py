@@ -149,7 +149,7 @@ class Dataset:
         self._pid = os.getpid()
         self._conn: sqlite3.Connection | None = None
         self._files: OrderedDict[str, h5py.File] = OrderedDict()
-        self._entries: OrderedDict[str, dict | None] = OrderedDict()
+        self._entries: OrderedDict[str, dict] = OrderedDict()
         self._uids: list[str] | None = None
         try:
             meta = db.read_meta(self._connection())
@@ -190,7 +190,9 @@ class Dataset:
             self._entries.move_to_end(uid)
             return self._entries[uid]
         rows = self._query("SELECT entry FROM objects WHERE uid = ?", (uid,))
-        entry = json.loads(rows[0][0]) if rows else None
+        if not rows:  # not remembered: a build may list it by the next question
+            return None
+        entry = json.loads(rows[0][0])
         self._entries[uid] = entry
         while len(self._entries) > ENTRY_CACHE:
             self._entries.popitem(last=False)
