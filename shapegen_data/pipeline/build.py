@@ -109,6 +109,7 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
                          reasons=Counter())
     t0 = time.perf_counter()
     pending: list[ObjectSpec] = []
+    geo_key = geometry_key(cfg)  # once, not per object: the plan scans every record
     for rec in records:
         entry = state.objects[rec.uid]
         key = stage.object_key(entry["source_sha256"])
@@ -124,7 +125,7 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
             continue
         norm = (None, None)
         if entry.get("norm_center") is not None and entry.get("geometry_key") == \
-                stable_hash(geometry_key(cfg), entry["source_sha256"]):
+                stable_hash(geo_key, entry["source_sha256"]):
             norm = (tuple(entry["norm_center"]), entry["norm_scale"])
         pending.append(ObjectSpec(uid=rec.uid, dataset=rec.dataset, category=rec.category,
                                   path=str(rec.path), rel_path=rec.rel_path,

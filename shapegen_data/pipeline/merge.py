@@ -54,7 +54,9 @@ def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec],
 
 
 def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
-    """Record a finished unit in the index (the same merge for every executor) and save."""
+    """Record a finished unit in the index (the same merge for every executor) and save:
+    one transaction, whose work is proportional to the unit, not to the dataset."""
+    state.objects.prefetch(list(res.done) + list(res.failed))
     for uid, summary in res.done.items():
         entry = state.objects[uid]
         if stage.kind == "geometry":

@@ -41,7 +41,7 @@ TABLES = """
 CREATE TABLE IF NOT EXISTS meta(key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS render_sets(name TEXT PRIMARY KEY, entry TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS objects(uid TEXT PRIMARY KEY, split TEXT NOT NULL DEFAULT '',
-    geometry TEXT, live INTEGER NOT NULL, entry TEXT NOT NULL);
+    geometry TEXT, live INTEGER NOT NULL, entry TEXT NOT NULL) WITHOUT ROWID;
 CREATE INDEX IF NOT EXISTS objects_live ON objects(live, split, uid);
 CREATE TABLE IF NOT EXISTS object_shards(uid TEXT NOT NULL, stage TEXT NOT NULL,
     shard TEXT NOT NULL, PRIMARY KEY(uid, stage)) WITHOUT ROWID;
@@ -105,10 +105,12 @@ def connect_reader(path: Path) -> sqlite3.Connection:
     return conn
 
 
-def object_row(uid: str, entry: dict) -> tuple:
-    """(uid, split, geometry, live, entry JSON) of one object's row."""
+def object_row(uid: str, entry: dict, text: str | None = None) -> tuple:
+    """(uid, split, geometry, live, entry JSON) of one object's row (``text``: the entry's
+    JSON where the caller has it already)."""
     live = 1 if entry.get("geometry") or entry.get("renders") else 0
-    return uid, entry.get("split") or "", entry.get("geometry") or None, live, dumps(entry)
+    return (uid, entry.get("split") or "", entry.get("geometry") or None, live,
+            dumps(entry) if text is None else text)
 
 
 def object_shard_rows(uid: str, entry: dict) -> list[tuple[str, str, str]]:
@@ -118,18 +120,18 @@ def object_shard_rows(uid: str, entry: dict) -> list[tuple[str, str, str]]:
     return rows
 
 
-def write_object(conn: sqlite3.Connection, uid: str, entry: dict, text: str | None = None
-                 ) -> None:
-    """Insert or replace one object's row and its shard rows (inside the caller's
-    transaction)."""
-    row = object_row(uid, entry)
-    if text is not None:
-        row = row[:4] + (text,)
-    conn.execute("INSERT OR REPLACE INTO objects(uid, split, geometry, live, entry) "
-                 "VALUES (?, ?, ?, ?, ?)", row)
-    conn.execute("DELETE FROM object_shards WHERE uid = ?", (uid,))
+UPSERT_OBJECT = ("INSERT INTO objects(uid, split, geometry, live, entry) VALUES (?, ?, ?, ?, ?) "
+                 "ON CONFLICT(uid) DO UPDATE SET split = excluded.split, "
+                 "geometry = excluded.geometry, live = excluded.live, entry = excluded.entry")
+
+
+def write_objects(conn: sqlite3.Connection, entries: list[tuple[str, dict, str]]) -> None:
+    """Insert or update the rows of (uid, entry, entry JSON) and their shard rows, inside
+    the caller's transaction: three batched statements, whatever their number."""
+    conn.executemany(UPSERT_OBJECT, [object_row(u, e, t) for u, e, t in entries])
+    conn.executemany("DELETE FROM object_shards WHERE uid = ?", [(u,) for u, _, _ in entries])
     conn.executemany("INSERT INTO object_shards(uid, stage, shard) VALUES (?, ?, ?)",
-                     object_shard_rows(uid, entry))
+                     [r for u, e, _ in entries for r in object_shard_rows(u, e)])
 
 
 def shard_row(entry: dict) -> tuple:
@@ -250,4 +252,4 @@ def fsync_dir(path: Path) -> None:
 
 
 __all__ = ["SCHEMA_V2", "DB_NAME", "connect_writer", "connect_reader", "import_v1",
-           "memory_copy", "dump", "write_dump", "dumps"]
+           "memory_copy", "dump", "write_dump", "dumps", "write_objects"]

@@ -109,6 +109,18 @@ class ObjectTable(MutableMapping):
         self._cache[uid], self._stored[uid] = entry, row[0]
         return entry
 
+    def prefetch(self, uids: list[str]) -> None:
+        """Read the entries of ``uids`` not in hand in batched queries (a merge reads its
+        unit's objects so: one query, not one per object)."""
+        want = [u for u in uids if u not in self._cache]
+        conn = self._state._conn
+        for i in range(0, len(want), 500):
+            part = want[i:i + 500]
+            rows = conn.execute("SELECT uid, entry FROM objects WHERE uid IN "
+                                f"({','.join('?' * len(part))})", part).fetchall()
+            for uid, text in rows:
+                self._cache[uid], self._stored[uid] = json.loads(text), text
+
     def __getitem__(self, uid: str) -> dict:
         entry = self._load(uid)
         if entry is None:
@@ -162,16 +174,17 @@ class ObjectTable(MutableMapping):
     def flush(self) -> int:
         """Write the entries that changed since read (inside the open transaction) and
         forget the cache; -> rows written."""
-        conn, n = self._state._conn, 0
+        changed = []
         for uid, entry in self._cache.items():
             text = db.dumps(entry)
             if text != self._stored.get(uid):
-                self._state._begin()
-                db.write_object(conn, uid, entry, text)
-                n += 1
+                changed.append((uid, entry, text))
+        if changed:
+            self._state._begin()
+            db.write_objects(self._state._conn, changed)
         self._cache.clear()
         self._stored.clear()
-        return n
+        return len(changed)
 
 
 class DatasetState:
@@ -368,8 +381,7 @@ class DatasetState:
 
     def save(self) -> None:
         """Commit every change since the last save as one fully synced transaction, after
-        appending the failures recorded since to ``failures.jsonl`` (synced first: a failure
-        in the index is always in the log)."""
+        appending the failures recorded since to ``failures.jsonl``."""
         try:
             self._flush_meta()
             self.objects.flush()
@@ -384,10 +396,10 @@ class DatasetState:
                                        (uid, stage, db.dumps(rec)))
             self._failures_dirty.clear()
             if self._log:
+                # Appended before the commit, so a failure the index holds is in the log
+                # after any kill; not fsynced (the index, fully synced, is the record).
                 with open(self.out / FAILURES, "a") as f:
                     f.write("".join(line + "\n" for line in self._log))
-                    f.flush()
-                    os.fsync(f.fileno())
                 self._log.clear()
             elif not (self.out / FAILURES).exists():
                 (self.out / FAILURES).touch()
