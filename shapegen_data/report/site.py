@@ -39,9 +39,8 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from ..errors import InputError
 from ..geometry.normalize import load_mesh
-from ..shards import open_dataset
+from ..shards import open_dataset, require_dataset
 from . import images, meshdata
 from .pages import card, esc, light_text, page, pager, table
 from .sample import DEFAULT_OBJECTS, stratified_sample
@@ -177,7 +176,7 @@ def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | No
                  "category_name": info.get("category_name"), "split": info.get("split"),
                  "shard": info.get("geometry") or next(iter(info.get("renders", {}).values()),
                                                        None),
-                 "failed_stages": sorted(ds.index.get("failures", {}).get(uid, {})),
+                 "failed_stages": sorted(ds.failures_of(uid)),
                  "listing": listing}
     parts, errors = [], []
     geo_html = '<p class="muted">no geometry (see the failures below)</p>'
@@ -189,7 +188,7 @@ def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | No
             row["attrs"] = {k: attrs[k] for k, *_ in GEOMETRY_HISTOGRAMS if k in attrs
                             and isinstance(attrs[k], (int, float))}
             wt = meshdata.mesh_entry(g["mesh_vertices"], g["mesh_faces"], opts.mesh_faces)
-            src, note = (_source_mesh(ds.index.get("root"), info, attrs) if opts.source
+            src, note = (_source_mesh(ds.meta.get("root"), info, attrs) if opts.source
                          else (None, "source mesh: left out (--no-source)"))
             src_entry = meshdata.mesh_entry(*src, opts.mesh_faces) if src else None
             sp = g["surface_points"]
@@ -229,7 +228,7 @@ def object_page(ds, uid: str, dest: Path, opts: ReportOptions, listing: str | No
             parts.append(_scene_section(ds, uid, scene, obj_dir, opts, row))
         except Exception as e:  # noqa: BLE001
             errors.append(f"scene {scene}: {type(e).__name__}: {e}")
-    fails = ds.index.get("failures", {}).get(uid, {})
+    fails = ds.failures_of(uid)
     if fails:
         parts.append("<h2>failures</h2>" + table(
             ["stage", "cause"], [[st, f.get("error", "")] for st, f in sorted(fails.items())]))
@@ -309,22 +308,49 @@ def _one(ds, uid, dest, opts, listing) -> dict:
 
 
 # --------------------------------------------------------------------------- whole site
-def _failures(out: Path, index: dict) -> list[dict]:
-    """Failure records: failures.jsonl (uid, stage, error, class, attempts) where readable,
-    else the index's."""
-    path = out / "failures.jsonl"
-    recs = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                recs.append(json.loads(line))
-            except ValueError:
-                continue
-    if not recs:
-        for uid, stages in index.get("failures", {}).items():
-            for st, f in stages.items():
-                recs.append({"uid": uid, "stage": st, "error": f.get("error", "")})
+def _failures(ds) -> list[dict]:
+    """The failures the index still remembers (uid, stage, error, class, attempts);
+    failures.jsonl is their appended log, with the failures since retried."""
+    recs = [{"uid": uid, "stage": st, "error": f.get("error", ""),
+             "class": f.get("class", "input"), "attempts": int(f.get("attempts", 1))}
+            for uid, stages in ds.failures().items() for st, f in stages.items()]
     return sorted(recs, key=lambda r: (str(r.get("stage")), str(r.get("uid"))))
+
+
+@dataclass
+class _Survey:
+    """What the overview counts of every object, from one pass over the index's entries.
+
+    strata: uid -> (category, split, failed at some stage); names: category -> its name;
+    by_geometry: geometry shard -> its objects' uids; in_shard: objects per listing shard
+    (geometry, else the first render shard, else "no shard"); timing: scene -> step ->
+    seconds of every object whose render the index timed."""
+
+    strata: dict[str, tuple[str, str, bool]]
+    names: dict[str, str]
+    by_geometry: dict[str, list[str]]
+    in_shard: Counter
+    timing: dict[str, dict[str, list[float]]]
+
+
+def _survey(ds, failed: set[str]) -> _Survey:
+    """One streamed pass over the index's entries (a million objects are read once, and
+    no entry is kept)."""
+    sv = _Survey({}, {}, defaultdict(list), Counter(),
+                 defaultdict(lambda: defaultdict(list)))
+    for uid, o in ds.objects.items():
+        cat = str(o.get("category") or "?")
+        sv.strata[uid] = (cat, str(o.get("split") or "none"), uid in failed)
+        sv.names.setdefault(cat, o.get("category_name") or "")
+        if o.get("geometry"):
+            sv.by_geometry[o["geometry"]].append(uid)
+        sv.in_shard[o.get("geometry") or next(iter(sorted(o.get("renders", {}).values())),
+                                              None) or "no shard"] += 1
+        for scene, steps in (o.get("render_timing") or {}).items():
+            for k, v in (steps or {}).items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    sv.timing[scene][k].append(float(v))
+    return sv
 
 
 def _listing_pages(ds, opts: ReportOptions, sample: set[str]) -> dict[str, list[list[str]]]:
@@ -351,8 +377,7 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
     could not be shown, its page says why)."""
     out, dest = Path(out), Path(dest)
     opts = options or ReportOptions()
-    if not (out / "index.json").is_file():
-        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    require_dataset(out)
     t0 = time.perf_counter()
     ds = open_dataset(out)
     earlier = _is_report(dest)  # only then is what this run does not write pruned
@@ -363,21 +388,15 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
     for name in ASSET_FILES:
         shutil.copyfile(ASSETS / name, dest / "assets" / name)
 
-    fails = _failures(out, ds.index)
-    failed = {str(f.get("uid")) for f in fails}
-    strata = {u: (str(o.get("category") or "?"), str(o.get("split") or "none"), u in failed)
-              for u, o in ds.objects.items()}
-    sample = stratified_sample(strata, opts.objects)
+    fails = _failures(ds)
+    survey = _survey(ds, {str(f.get("uid")) for f in fails})
+    sample = stratified_sample(survey.strata, opts.objects)
     listings = _listing_pages(ds, opts, sample)
     listing_of = {u: _listing_name(s, k + 1) for s, pages_ in listings.items()
                   for k, p in enumerate(pages_) for u in p}
     uids = [u for u in sorted(sample) if ds.objects[u].get("geometry")
             or ds.objects[u].get("renders")]
-    by_geometry: dict[str, list[str]] = defaultdict(list)
-    for u, o in ds.objects.items():
-        if o.get("geometry"):
-            by_geometry[o["geometry"]].append(u)
-    scan = sorted(by_geometry.items())
+    scan = sorted(survey.by_geometry.items())
     n_workers = workers or min(os.cpu_count() or 1, 8)
     chunk = max(1, min(16, math.ceil(len(uids) / max(n_workers * 4, 1))))
     chunks = [uids[i:i + chunk] for i in range(0, len(uids), chunk)]
@@ -419,15 +438,15 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
             o = ds.objects[uid]
             by_uid[uid] = {"uid": uid, "file": safe_name(uid), "category": o.get("category"),
                            "split": o.get("split"), "shard": None,
-                           "failed_stages": sorted(ds.index.get("failures", {}).get(uid, {})),
+                           "failed_stages": sorted(ds.failures_of(uid)),
                            "listing": listing_of.get(uid), "no_page": True}
     _write_listings(dest, listings, by_uid)
     n_failure_pages = _write_failures(dest, fails, by_uid, opts)
-    _write_overview(dest, out, ds, by_uid, listings, fails, values, strata,
+    _write_overview(dest, out, ds, by_uid, listings, fails, values, survey,
                     time.perf_counter() - t0)
     for uid in by_uid:
         if by_uid[uid].get("no_page"):
-            _write_stub(dest, by_uid[uid], ds.index.get("failures", {}).get(uid, {}))
+            _write_stub(dest, by_uid[uid], ds.failures_of(uid))
     if earlier:
         _prune(dest, {r["file"] for r in by_uid.values()},
                {_listing_name(s, k + 1) for s, pages_ in listings.items()
@@ -437,7 +456,8 @@ def write_report(out: str | Path, dest: str | Path, *, workers: int = 0,
         echo(f"report: {r['uid']}: {'; '.join(r['report_errors'])}")
     for rel, cause in values["unreadable"][:10]:
         echo(f"report: {out / rel}: attributes unreadable ({cause})")
-    echo(f"report: {len(uids)} object pages (of {len(strata)} objects), {len(fails)} failures, "
+    echo(f"report: {len(uids)} object pages (of {len(survey.strata)} objects), "
+         f"{len(fails)} failures, "
          f"{sum(len(p) for p in listings.values())} listing pages in "
          f"{time.perf_counter() - t0:.1f} s -> {dest / 'index.html'}")
     return 1 if broken or values["unreadable"] else 0
@@ -533,10 +553,9 @@ def _size(n: float) -> str:
     return str(n)
 
 
-def _views_of(idx: dict, scene: str) -> int | None:
+def _views_of(ds, scene: str) -> int | None:
     """Views per object of render set ``scene``, as the index records its poses."""
-    poses = idx.get("renders", {}).get(scene, {}).get("poses") or \
-        idx.get("config", {}).get("poses") or {}
+    poses = (ds.render_sets.get(scene) or {}).get("poses") or ds.config.get("poses") or {}
     v = poses.get("views")
     return int(v) if isinstance(v, (int, float)) and v > 0 else None
 
@@ -549,29 +568,29 @@ def _sample_rows(strata: dict, by_uid: dict) -> list[list]:
 
 
 def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
-                    fails: list[dict], values: dict, strata: dict, seconds: float) -> None:
-    """The overview: counts from the index and histograms of ``values`` (every object's
-    geometry attributes) and the index's render timings, whatever the sample (``by_uid``)."""
-    idx = ds.index
-    objs = ds.objects
-    splits = sorted({o.get("split") or "none" for o in objs.values()})
+                    fails: list[dict], values: dict, survey: "_Survey", seconds: float
+                    ) -> None:
+    """The overview: counts from the index (``survey``, every object) and histograms of
+    ``values`` (every object's geometry attributes) and of the index's render timings,
+    whatever the sample (``by_uid``)."""
+    shards = ds.shards()
+    n_objects = len(survey.strata)
+    splits = sorted({sp for _, sp, _ in survey.strata.values()})
     per_cat: dict[str, Counter] = defaultdict(Counter)
-    names = {}
-    for o in objs.values():
-        per_cat[o.get("category", "?")][o.get("split") or "none"] += 1
-        names.setdefault(o.get("category", "?"), o.get("category_name") or "")
+    for cat, sp, _ in survey.strata.values():
+        per_cat[cat][sp] += 1
+    names = survey.names
     cat_rows = [[c, names.get(c, "")] + [per_cat[c].get(s, 0) for s in splits]
                 + [sum(per_cat[c].values())] for c in sorted(per_cat)]
     cat_rows.append(["all", ""] + [sum(per_cat[c].get(s, 0) for c in per_cat) for s in splits]
-                    + [len(objs)])
+                    + [n_objects])
     size = Counter()
-    for s in idx.get("shards", []):
+    for s in shards:
         size[s["path"].rsplit("/", 1)[0]] += int(s.get("bytes", 0))
-    size_rows = [[k, sum(1 for s in idx.get("shards", []) if s["path"].startswith(k + "/")),
+    size_rows = [[k, sum(1 for s in shards if s["path"].startswith(k + "/")),
                   _size(v)] for k, v in sorted(size.items())]
-    size_rows.append(["all", len(idx.get("shards", [])), _size(sum(size.values()))])
-    rendered = {sc: sum(1 for o in objs.values() if sc in o.get("renders", {}))
-                for sc in ds.scenes}
+    size_rows.append(["all", len(shards), _size(sum(size.values()))])
+    rendered = {sc: ds.count(f"render:{sc}") for sc in ds.scenes}
 
     stage_counts = Counter((f.get("stage"), f.get("class", "")) for f in fails)
     fail_rows = [[st, cl, n] for (st, cl), n in sorted(stage_counts.items(),
@@ -590,12 +609,8 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
     for sc in ds.scenes:
         # Render seconds per step, as the build recorded them in the index (run-specific,
         # so not in the shards); every rendered object, not only the sampled ones.
-        steps: dict[str, list[float]] = defaultdict(list)
-        for o in objs.values():
-            for k, v in (o.get("render_timing", {}).get(sc) or {}).items():
-                if isinstance(v, (int, float)):
-                    steps[k].append(float(v))
-        views = _views_of(idx, sc)
+        steps = survey.timing.get(sc, {})
+        views = _views_of(ds, sc)
         if steps.get("total_s"):
             hists.append(images.histogram_svg(steps["total_s"],
                                               f"render time per object, {sc} (s)", log=True))
@@ -609,15 +624,14 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
                 timing_rows.append([sc, k, vals.size, f"{vals.mean():.3f}",
                                     f"{np.median(vals):.3f}", f"{np.percentile(vals, 95):.3f}",
                                     f"{vals.sum() / 3600:.2f}"])
-    in_shard = Counter(o.get("geometry") or next(iter(sorted(o.get("renders", {}).values())),
-                                                  None) or "no shard" for o in objs.values())
     shard_rows = [[("raw", f'<a href="{_listing_name(s, 1)}">{esc(s)}</a>') if s in listings
                    else s, n, sum(len(p) for p in listings.get(s, [])), len(listings.get(s, []))]
-                  for s, n in sorted(in_shard.items())]
+                  for s, n in sorted(survey.in_shard.items())]
+    idx = ds.meta  # config, config_hash, source, root, versions
     cfg = idx.get("config", {})
     body = (
         f"<h1>dataset {esc(str(out))}</h1>"
-        f"<p>{len(objs)} objects ({len(ds.uids)} with data), source "
+        f"<p>{n_objects} objects ({len(ds.uids)} with data), source "
         f"{esc(str(idx.get('source', '')))}, root {esc(str(idx.get('root', '')))}, config "
         f"{esc(str(idx.get('config_hash', '')))}; render sets: "
         + esc(", ".join(f"{k} ({v} objects)" for k, v in rendered.items()) or "none")
@@ -637,11 +651,11 @@ def _write_overview(dest: Path, out: Path, ds, by_uid: dict, listings: dict,
             num_cols=range(2, 7)) if timing_rows else
            "<p class=muted>render timings: not recorded in this dataset (no index entry "
            "has a <code>render_timing</code>)</p>")
-        + f"<h2>object pages</h2><p>{len(by_uid)} of {len(objs)} objects have a page: a "
+        + f"<h2>object pages</h2><p>{len(by_uid)} of {n_objects} objects have a page: a "
           f"sample stratified by category, split and failure (counts and histograms above "
           f"cover every object).</p>"
         + table(["category", "split", "failed", "objects", "pages"],
-                _sample_rows(strata, by_uid), num_cols=(3, 4))
+                _sample_rows(survey.strata, by_uid), num_cols=(3, 4))
         + "<h2>shards</h2>" + table(["shard", "objects", "sampled", "pages"], shard_rows,
                                     num_cols=(1, 2, 3))
         + "<h2>build configuration</h2><pre>"
