@@ -90,11 +90,11 @@ def test_four_nodes_two_removed_partway_build_every_object_once(tmp_path, caplog
     ds = open_dataset(out)
     assert len(ds.uids) == N_OBJECTS and ds.uids == open_dataset(ref).uids
     seen: dict[str, int] = {}
-    for s in ds.index["shards"]:
+    for s in ds.shards():
         with h5py.File(out / s["path"], "r") as f:
             for uid in f["objects"]:
                 seen[uid] = seen.get(uid, 0) + 1
     assert sorted(seen) == ds.uids and set(seen.values()) == {1}  # each object once
-    assert {ds.info(u)["geometry"] for u in ds.uids} == {s["path"] for s in ds.index["shards"]}
+    assert {ds.info(u)["geometry"] for u in ds.uids} == {s["path"] for s in ds.shards()}
     _assert_same_arrays(ref, out)
     assert verify_dataset(out) == []

@@ -114,34 +114,6 @@ def test_max_array_size_from_scontrol_and_arrays_cut_at_it(monkeypatch):
     assert env_max_array_size() == 64
 
 
-def test_ray_driver_merges_off_its_dispatch_loop():
-    """The Ray driver's committer: handing over a unit never waits for a merge in progress
-    (the loop goes on feeding the cluster), merges happen in arrival order, everything handed
-    over is merged at close, and a failed merge is raised in the driver."""
-    from shapegen_data.pipeline.ray_executor import _Committer
-    from shapegen_data.pipeline.units import UnitResult, UnitSpec
-    release, merged = threading.Event(), []
-
-    def on_unit(spec, res):
-        release.wait(60)  # a slow commit (a big index); a driver that waited would hang here
-        merged.append(res.shard_path)
-
-    specs = [UnitSpec(stage=None, out="", shard_path=f"geometry/shard-{i:05d}.h5",
-                      objects=(), config=None, root="") for i in range(3)]
-    c = _Committer(lambda uid, ok: None, on_unit)
-    for spec in specs:
-        c.put(spec, UnitResult(spec.shard_path, None))  # returns though none merged
-    assert merged == []
-    release.set()
-    c.close()
-    assert merged == [s.shard_path for s in specs]
-    c = _Committer(lambda uid, ok: None, lambda spec, res: 1 / 0)
-    c.put(specs[0], UnitResult(specs[0].shard_path, None))
-    c.close()
-    with pytest.raises(ZeroDivisionError):
-        c.check()
-
-
 def _ray_build_cmd(tree: Path, out: Path) -> list[str]:
     return [sys.executable, "-m", "shapegen_data.cli", "build", str(tree), "--out", str(out),
             "--executor", "ray", "--scene", "basic", "--views", "2", "--resolution", "32",

@@ -8,9 +8,9 @@ exactly as the local executor does.
 
 The driver never holds the cluster up: geometry units are submitted in a bounded window (a
 few per CPU of the live cluster, ``window`` to fix it), not all at once (a unit pickles to
-about 47 KB, every plan to gigabytes at a million objects), and the merges run in a thread of
-their own (`_Committer`), so the loop that hands out units keeps the window full while the
-index commits.
+about 47 KB, every plan to gigabytes at a million objects), and the merges run on a thread of
+their own (`executors.Committer`, as the local executor's do), so the loop that hands out
+units keeps the window full while the index commits.
 
 A CPU cluster gets one render actor per node (sized to that node's cores, or one per
 ``render_cpus`` cores), pinned to it. A cluster that dies does not hang the build: a
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import os
-import queue
 import sys
 import threading
 import time
@@ -125,47 +124,6 @@ class _Heartbeat:
 
     def close(self) -> None:
         self._stop.set()
-
-
-class _Committer:
-    """Merges finished units (``on_object`` for each object, then ``on_unit``) in a thread of
-    its own, in the order they arrive, so the driver's loop goes on handing out units while
-    the index commits. A failed merge stops the merging: `check` (called by the loop at each
-    arrival) and `close` raise it in the driver."""
-
-    def __init__(self, on_object: Callable[[str, bool], None],
-                 on_unit: Callable[[UnitSpec, UnitResult], None]):
-        self.on_object, self.on_unit = on_object, on_unit
-        self.error: BaseException | None = None
-        self._queue: queue.Queue = queue.Queue()
-        self._thread = threading.Thread(target=self._loop, daemon=True, name="ray-commit")
-        self._thread.start()
-
-    def _loop(self) -> None:
-        while (item := self._queue.get()) is not None:
-            if self.error is not None:
-                continue  # the index is in doubt after a failed merge: merge no more
-            spec, res = item
-            try:
-                for o in spec.objects:
-                    self.on_object(o.uid, o.uid in res.done)
-                self.on_unit(spec, res)
-            except BaseException as e:  # noqa: BLE001 - handed to the driver's thread
-                self.error = e
-
-    def put(self, spec: UnitSpec, res: UnitResult) -> None:
-        self.check()
-        self._queue.put((spec, res))
-
-    def check(self) -> None:
-        if self.error is not None:
-            raise self.error
-
-    def close(self) -> None:
-        """Merge everything handed over so far (finished shards are kept even when the
-        cluster is lost), then stop the thread."""
-        self._queue.put(None)
-        self._thread.join()
 
 
 def _import_ray():
@@ -304,20 +262,25 @@ class RayExecutor:
     def run(self, stage: Stage, units: list[UnitSpec],
             on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
+        from .executors import Committer  # executors imports this module
         self._check()
         self.peak_in_flight = 0
-        committer = _Committer(on_object, on_unit)
-        try:
-            if stage.kind == "geometry":
-                self._run_geometry(stage, units, committer)
-            else:
-                self._run_render(stage, units, committer)
-        finally:
-            committer.close()  # what finished is merged, whatever stopped the loop
-        committer.check()
 
-    def _run_geometry(self, stage: Stage, units: list[UnitSpec], committer: _Committer
-                      ) -> None:
+        def merge(spec: UnitSpec, res: UnitResult) -> None:
+            for o in spec.objects:
+                on_object(o.uid, o.uid in res.done)
+            on_unit(spec, res)
+
+        # Leaving the block merges what finished, whatever stopped the loop (a lost cluster
+        # too: its finished shards are kept).
+        with Committer(merge) as commit:
+            if stage.kind == "geometry":
+                self._run_geometry(stage, units, commit)
+            else:
+                self._run_render(stage, units, commit)
+
+    def _run_geometry(self, stage: Stage, units: list[UnitSpec],
+                      commit: Callable[[UnitSpec, UnitResult], None]) -> None:
         task = self.ray.remote(num_cpus=1, max_retries=TASK_RETRIES,
                                retry_exceptions=False)(geometry_unit_task)
         todo, pending = deque(units), {}
@@ -330,12 +293,12 @@ class RayExecutor:
             self.peak_in_flight = max(self.peak_in_flight, len(pending))
             ref = self._wait_one(pending, progress)
             spec = pending.pop(ref)
-            committer.put(spec, self._fetch(ref, spec))
+            commit(spec, self._fetch(ref, spec))
         log.info("ray: %s: %d units, at most %d in flight (window %d)", stage.plan_name,
                  len(units), self.peak_in_flight, self._window())
 
-    def _run_render(self, stage: Stage, units: list[UnitSpec], committer: _Committer
-                    ) -> None:
+    def _run_render(self, stage: Stage, units: list[UnitSpec],
+                    commit: Callable[[UnitSpec, UnitResult], None]) -> None:
         ray = self.ray
         actors = self._render_actors(stage, units)
         try:
@@ -351,7 +314,7 @@ class RayExecutor:
                 res = self._fetch(ref, spec, requeue_if_actor_died=True)
                 if res is not None:
                     idle.append(actor)  # its next unit goes out before this one is merged
-                    committer.put(spec, res)
+                    commit(spec, res)
                     continue
                 todo.appendleft(spec)  # its actor is gone for good: another one takes it
                 if not idle and not pending:
