@@ -29,6 +29,7 @@ from shapegen_data.camera import sample_views
 from shapegen_data.config import CameraConfig, PoseConfig
 from shapegen_data.report import ReportOptions, write_report
 from shapegen_data.sdfnet.synthetic import ray_cast_box
+from shapegen_data.shards.index import write_index
 from shapegen_data.shards.schema import SCHEMA, shard_name
 from shapegen_data.shards.writer import ShardWriter
 
@@ -134,12 +135,13 @@ def build(dest: Path, n: int, views: int, resolution: int, surface: int, failed:
         u = f"failed{i:05d}"
         objects[u] = {"dataset": "synthetic", "category": CATEGORIES[i % 13], "model_id": u,
                       "split": "train"}
-        failures[u] = {"geometry": {"error": f"{u}.obj: no faces", "key": "bench"}}
+        failures[u] = {"geometry": {"error": f"{u}.obj: no faces", "key": "bench",
+                                    "class": "input", "attempts": 1}}
     index = {"schema": SCHEMA, "config": {}, "config_hash": "bench", "objects": objects,
              "shards": shards, "failures": failures, "root": str(dest / "no-root"),
              "renders": {s: {"scene": {"name": s}, "scene_hash": "bench",
                              "poses": {"views": views}} for s in SCENES}}
-    (dest / "index.json").write_text(json.dumps(index))
+    write_index(dest, index)  # the index database, as a build leaves it
     (dest / "failures.jsonl").write_text("".join(
         json.dumps({"uid": u, "stage": "geometry", "error": f["geometry"]["error"],
                     "class": "input", "attempts": 1}) + "\n" for u, f in failures.items()))
