@@ -15,10 +15,11 @@ import hashlib
 from collections import defaultdict
 from typing import Hashable, Mapping
 
-#: Object pages by default. A page costs about 45 CPU ms and 180 kB (benchmarks/report.py at
-#: 6 views of 128 px, two scenes), so 5,000 pages are about 4 CPU minutes and 0.9 GB, which
-#: with the overview's pass over every object of a 1M-object dataset stays under 10 minutes
-#: and 2 GB on 8 cores.
+#: Object pages by default. A page costs about 40 CPU ms and 170 kB (benchmarks/report.py at
+#: 6 views of 128 px, two scenes), so 5,000 pages are about 3.3 CPU minutes and 0.84 GB;
+#: with the overview's pass over every object (0.72 CPU ms each, 12 CPU minutes at 1M
+#: objects) a 1M-object report stays under 10 minutes even on 2 idle cores, and its pages
+#: under 2 GB. 10,000 pages would still fit the time on 8 cores but not 2 GB of disk.
 DEFAULT_OBJECTS = 5000
 
 
