@@ -25,6 +25,7 @@ from shapegen_data.camera import sample_views
 from shapegen_data.config import CameraConfig, PoseConfig
 from shapegen_data.report import ReportOptions, write_report
 from shapegen_data.sdfnet.synthetic import ray_cast_box
+from shapegen_data.shards.index import write_index
 from shapegen_data.shards.schema import SCHEMA, shard_name
 from shapegen_data.shards.writer import ShardWriter
 
@@ -131,7 +132,7 @@ def build(dest: Path, n: int, views: int, resolution: int, surface: int, failed:
     index = {"schema": SCHEMA, "config": {}, "config_hash": "bench", "objects": objects,
              "shards": shards, "failures": failures, "root": str(dest / "no-root"),
              "renders": {s: {"scene": {"name": s}, "scene_hash": "bench"} for s in SCENES}}
-    (dest / "index.json").write_text(json.dumps(index))
+    write_index(dest, index)
     (dest / "failures.jsonl").write_text("".join(
         json.dumps({"uid": u, "stage": "geometry", "error": f["geometry"]["error"],
                     "class": "input", "attempts": 1}) + "\n" for u, f in failures.items()))

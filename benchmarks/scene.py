@@ -16,7 +16,6 @@ datasets built alike (before and after a change).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -60,11 +59,10 @@ def light_direction(rgb: np.ndarray, normal: np.ndarray, mask: np.ndarray,
 
 def check(out: Path, scenes: list[str]) -> None:
     ds = open_dataset(out)
-    index = json.loads((out / "index.json").read_text())
     for scene in scenes:
         if scene not in ds.scenes:
             continue
-        sc = index["renders"][scene]["scene"]
+        sc = ds.render_sets[scene]["scene"]
         ambient = float(sc["lights"]["ambient"])
         flat = None
         if sc["material"]["mode"] == "lambertian":
