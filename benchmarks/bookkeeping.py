@@ -145,6 +145,8 @@ def build(out: Path, n: int, shard_size: int) -> dict:
                 "source_path": rec.rel_path, "renders": {},
                 "source_sha256": hashlib.sha256(rec.uid.encode()).hexdigest(),
                 "source_stat": [123456 + i, 1797563833767259171 + i]}
+            if i % 20000 == 19999:  # the synthetic set-up's own memory stays bounded
+                state.save()
         for name in SCENES:
             state.index["renders"][name] = {"scene": {"name": name}, "scene_hash": name}
         state.save()

@@ -110,8 +110,10 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
     t0 = time.perf_counter()
     pending: list[ObjectSpec] = []
     geo_key = geometry_key(cfg)  # once, not per object: the plan scans every record
-    for rec in records:
-        entry = state.objects[rec.uid]
+    # one batched read of every entry, none kept: the scan only reads
+    for rec, entry in zip(records, state.objects.read_many([r.uid for r in records])):
+        if entry is None:
+            raise KeyError(rec.uid)
         key = stage.object_key(entry["source_sha256"])
         if stage.is_done(entry, key):
             report.skipped += 1

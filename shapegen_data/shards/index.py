@@ -121,6 +121,21 @@ class ObjectTable(MutableMapping):
             for uid, text in rows:
                 self._cache[uid], self._stored[uid] = json.loads(text), text
 
+    def read_many(self, uids: list[str]) -> Iterator[dict | None]:
+        """The entries of ``uids`` in order (None where absent), read in batched queries and
+        not kept: for a scan that only reads (the plan's pass over every object). An entry
+        changed and not yet saved is given as changed."""
+        conn = self._state._conn
+        for i in range(0, len(uids), 500):
+            part = uids[i:i + 500]
+            rows = dict(conn.execute("SELECT uid, entry FROM objects WHERE uid IN "
+                                     f"({','.join('?' * len(part))})", part).fetchall())
+            for uid in part:
+                got = self._cache.get(uid)
+                if got is None and uid in rows:
+                    got = json.loads(rows[uid])
+                yield got
+
     def __getitem__(self, uid: str) -> dict:
         entry = self._load(uid)
         if entry is None:
