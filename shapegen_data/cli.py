@@ -104,7 +104,8 @@ def _executor_options(fn):
         click.option("--slurm-time-min", type=click.IntRange(min=1), default=240,
                      show_default=True, help="Time limit per SLURM array task (minutes)."),
         click.option("--slurm-array-parallelism", type=click.IntRange(min=1), default=256,
-                     show_default=True, help="At most this many array tasks run at once."),
+                     show_default=True, help="At most this many array tasks run at once (per "
+                                             "array, where a stage needs several)."),
         click.option("--slurm-max-array-size", type=click.IntRange(min=1), default=None,
                      help="Tasks per SLURM array at most (default: "
                           "SHAPEGEN_SLURM_MAX_ARRAY_SIZE, else the cluster's MaxArraySize "
