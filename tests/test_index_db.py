@@ -279,3 +279,22 @@ def test_the_local_pool_writes_the_next_shard_while_the_last_one_commits(tmp_pat
     assert len(open_dataset(out).uids) == 2
     with h5py.File(out / "geometry" / "shard-00001.h5") as f:
         assert len(f["objects"]) == 1
+
+
+def test_a_failed_commit_stops_the_commits_and_is_raised_in_the_executors_thread():
+    from shapegen_data.pipeline.executors import Committer
+    done = []
+
+    def on_unit(spec, res):
+        if spec == "bad":
+            raise OSError("disk gone")
+        done.append(spec)
+
+    with pytest.raises(OSError, match="disk gone"):
+        with Committer(on_unit) as commit:
+            for spec in ("a", "b", "bad", "c", "d"):
+                try:
+                    commit(spec, None)
+                except OSError:
+                    raise
+    assert done == ["a", "b"]  # in order, and nothing after the failed one
