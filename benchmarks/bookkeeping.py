@@ -9,8 +9,9 @@ build's bookkeeping in minutes). Measured, per size:
 
 - plan: seconds from ``run_stage``'s start to the first unit dispatched (the pending scan
   and the unit plan), per stage;
-- commit: seconds of one unit's ``merge_unit`` (median, 95th percentile, max), and the
-  units per second the driver sustains over a whole stage;
+- commit: seconds of one unit's ``merge_unit`` (median, 95th percentile, max; wall clock,
+  and the driver's CPU time, which a loaded machine does not inflate), and the units per
+  second the driver sustains over a whole stage;
 - in fresh processes: ``open_dataset`` (seconds, MB of memory it adds) and its ``uids``;
   the trainer's dataset construction (``select_uids`` + ``ViewDataset``); a DataLoader
   worker's start (the dataset unpickled and its first object's entry read);
@@ -255,6 +256,10 @@ def measure(n: int, shard_size: int, keep: Path | None) -> dict:
     return fig
 
 
+def _num(x: float) -> str:
+    return f"{x:.0f}" if x >= 10 else f"{x:.2g}"
+
+
 def table(rows: list[dict]) -> str:
     def worst(f: dict, key: str) -> float:
         return max(s[key] for s in f["stages"].values())
@@ -269,7 +274,7 @@ def table(rows: list[dict]) -> str:
                 1e3 * worst(f, "commit_max_s"))),
             ("commit CPU ms median", lambda f: "{:.1f}".format(
                 1e3 * worst(f, "commit_cpu_median_s"))),
-            ("units/s (slowest stage)", lambda f: f"{least(f, 'units_per_s'):.0f}"),
+            ("units/s (slowest stage)", lambda f: _num(least(f, "units_per_s"))),
             ("open_dataset s / MB", lambda f: f"{f['open_s']:.3f} / {f['open_mb']:.0f}"),
             ("uids s / MB", lambda f: f"{f['uids_s']:.2f} / {f['uids_mb']:.0f}"),
             ("trainer dataset s / MB", lambda f: f"{f['trainer_s']:.2f} / {f['trainer_mb']:.0f}"),
@@ -322,7 +327,7 @@ def main() -> None:
     ups = min(s["units_per_s"] for s in f["stages"].values())
     cpu = max(s["commit_cpu_median_s"] for s in f["stages"].values())
     print(f"BENCH bookkeeping: {f['objects']:,} objects | commit {1e3 * commit:.1f} ms "
-          f"({1e3 * cpu:.1f} ms CPU; goal at 1M <= 20) | driver {ups:.0f} units/s (>= 50) | open_dataset "
+          f"({1e3 * cpu:.1f} ms CPU; goal at 1M <= 20) | driver {_num(ups)} units/s (>= 50) | open_dataset "
           f"{f['open_s']:.3f} s (<= 1), +{f['open_mb']:.0f} MB (<= 500) | worker start "
           f"{f['worker_start_s']:.3f} s (<= 2) | trainer dataset {f['trainer_s']:.2f} s")
 
