@@ -122,7 +122,7 @@ class InstantExecutor:
         pass
 
 
-def build(out: Path, n: int, shard_size: int) -> dict:
+def build(out: Path, n: int, shard_size: int, scenes: tuple[str, ...] = SCENES) -> dict:
     """The synthetic build of ``n`` objects through run_stage; -> the driver's figures."""
     from shapegen_data.config import BuildConfig, replace
     from shapegen_data.pipeline.build import make_stage_geometry, run_stage
@@ -148,13 +148,13 @@ def build(out: Path, n: int, shard_size: int) -> dict:
                 "source_stat": [123456 + i, 1797563833767259171 + i]}
             if i % 20000 == 19999:  # the synthetic set-up's own memory stays bounded
                 state.save()
-        for name in SCENES:
+        for name in scenes:
             state.index["renders"][name] = {"scene": {"name": name}, "scene_hash": name}
         state.save()
     prepare = time.perf_counter() - t0
     stages = [make_stage_geometry(cfg)] + [
         Stage("render", name, f"renders/{name}", hashlib.sha1(name.encode()).hexdigest()[:16])
-        for name in SCENES]
+        for name in scenes]
     figures = {"objects": n, "prepare_s": prepare, "stages": {}}
     with DatasetState(out) as state:
         for st in stages:
@@ -241,11 +241,11 @@ def run_probe(out: Path, what: str) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def measure(n: int, shard_size: int, keep: Path | None) -> dict:
+def measure(n: int, shard_size: int, keep: Path | None, scenes: tuple[str, ...]) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"bookkeeping-{n}-", dir=keep))
     out = tmp / "ds"
     try:
-        fig = build(out, n, shard_size)
+        fig = build(out, n, shard_size, scenes)
         for what in ("open", "trainer", "worker", "inspect", "verify"):
             fig.update(run_probe(out, what))
         fig["index_bytes"] = sum(p.stat().st_size for p in out.iterdir()
@@ -297,6 +297,9 @@ def main() -> None:
     ap.add_argument("--objects", default="10000,100000,1000000",
                     help="comma-separated dataset sizes")
     ap.add_argument("--shard-size", type=int, default=128)
+    ap.add_argument("--scenes", default=",".join(SCENES),
+                    help="render sets after the geometry stage (comma-separated; '' none; "
+                         "the trainer and worker probes need 'basic')")
     ap.add_argument("--code", default=str(REPO),
                     help="checkout whose shapegen_data is measured (default: this one)")
     ap.add_argument("--keep", type=Path, default=None,
@@ -316,7 +319,8 @@ def main() -> None:
     rows = []
     for n in sizes:
         t0 = time.perf_counter()
-        rows.append(measure(n, args.shard_size, args.keep))
+        rows.append(measure(n, args.shard_size, args.keep,
+                            tuple(x for x in args.scenes.split(",") if x)))
         print(f"{n:,} objects measured in {time.perf_counter() - t0:.0f} s "
               f"(code: {CODE})", file=sys.stderr, flush=True)
     print(table(rows))
