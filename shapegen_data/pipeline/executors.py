@@ -24,7 +24,7 @@ from .ray_executor import RayExecutor
 from .slurm_executor import SlurmExecutor
 from .stage import Stage
 from .units import (ObjectResult, Transient, UnitResult, UnitSpec, geometry_object,
-                    geometry_results, make_render_workers, render_unit_results, run_unit)
+                    make_render_workers, render_unit_results, run_unit)
 
 log = logging.getLogger(__name__)
 

@@ -32,7 +32,6 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from ..errors import InputError
 from ..geometry.normalize import load_mesh
 from ..shards import open_dataset, require_dataset
 from . import images, meshdata
