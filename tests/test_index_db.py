@@ -282,7 +282,7 @@ def test_the_local_pool_writes_the_next_shard_while_the_last_one_commits(tmp_pat
 
 
 def test_a_failed_commit_stops_the_commits_and_is_raised_in_the_executors_thread():
-    from shapegen_data.pipeline.executors import Committer
+    from shapegen_data.pipeline.merge import Committer
     done = []
 
     def on_unit(spec, res):

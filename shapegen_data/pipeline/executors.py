@@ -11,8 +11,6 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
-import queue
-import threading
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -20,6 +18,7 @@ from typing import Any, Callable, Iterator
 
 from ..config import BuildConfig
 from ..errors import InputError
+from .merge import Committer
 from .ray_executor import RayExecutor
 from .slurm_executor import SlurmExecutor
 from .stage import Stage
@@ -38,56 +37,6 @@ def cpu_count() -> int:
 
 def _set_geometry_threads(threads: str) -> None:
     os.environ["SHAPEGEN_GEOMETRY_THREADS"] = threads
-
-
-class Committer:
-    """Runs the driver's merge of each finished unit (``on_unit``) on one thread of its own,
-    in the order handed over, so the executor goes on dispatching while the index commits.
-
-    ``commit(spec, res)`` hands a unit over (waiting only when ``depth`` units are already
-    queued); leaving the ``with`` block waits until every unit handed over is committed. A
-    merge that raises stops the merges; the error is raised in the executor's thread (at
-    the next hand-over, or on leaving the block)."""
-
-    _DONE = object()
-
-    def __init__(self, on_unit: Callable[[UnitSpec, UnitResult], None], depth: int = 64):
-        self._on_unit = on_unit
-        self._queue: queue.Queue = queue.Queue(maxsize=depth)
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._loop, name="shapegen-commit",
-                                        daemon=True)
-        self._thread.start()
-
-    def _loop(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is self._DONE:
-                return
-            if self._error is None:
-                try:
-                    self._on_unit(*item)
-                except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
-                    self._error = e
-
-    def __call__(self, spec: UnitSpec, res: UnitResult) -> None:
-        if self._error is not None:
-            raise self._error
-        self._queue.put((spec, res))
-
-    def close(self) -> None:
-        if self._thread.is_alive():
-            self._queue.put(self._DONE)
-            self._thread.join()
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
-
-    def __enter__(self) -> "Committer":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
 
 
 class LocalExecutor:
@@ -202,4 +151,4 @@ def make_executor(name: str, cfg: BuildConfig, ray_address: str | None = None,
     raise InputError(f"unknown executor '{name}' (expected local, ray or slurm)")
 
 
-__all__ = ["LocalExecutor", "Committer", "make_executor", "cpu_count"]
+__all__ = ["LocalExecutor", "make_executor", "cpu_count"]

@@ -3,11 +3,17 @@
 `plan_units` cuts a stage's pending objects into units of one shard each (reusing the plan a
 killed run left, so a resumed build has the same shards); `merge_unit` records a finished
 unit in the index; `merge_pending` merges the saved results of units that finished while no
-driver was there (SLURM array tasks). The index itself (plans, failures, shards) belongs to
-`shards.index.DatasetState`; this file only says what to record.
+driver was there (SLURM array tasks); `Committer` runs the merges on a thread of their own,
+so an executor goes on dispatching while the index commits. The index itself (plans,
+failures, shards) belongs to `shards.index.DatasetState`; this file only says what to
+record.
 """
 
 from __future__ import annotations
+
+import queue
+import threading
+from typing import Any, Callable
 
 from ..config import BuildConfig
 from ..shards.index import DatasetState
@@ -98,6 +104,56 @@ def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
     state.save()
 
 
+class Committer:
+    """Runs the driver's merge of each finished unit (``on_unit``) on one thread of its own,
+    in the order handed over, so the executor goes on dispatching while the index commits.
+
+    ``commit(spec, res)`` hands a unit over (waiting only when ``depth`` units are already
+    queued); leaving the ``with`` block waits until every unit handed over is committed. A
+    merge that raises stops the merges; the error is raised in the executor's thread (at
+    the next hand-over, or on leaving the block)."""
+
+    _DONE = object()
+
+    def __init__(self, on_unit: Callable[[UnitSpec, UnitResult], None], depth: int = 64):
+        self._on_unit = on_unit
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._loop, name="shapegen-commit",
+                                        daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is self._DONE:
+                return
+            if self._error is None:
+                try:
+                    self._on_unit(*item)
+                except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
+                    self._error = e
+
+    def __call__(self, spec: UnitSpec, res: UnitResult) -> None:
+        if self._error is not None:
+            raise self._error
+        self._queue.put((spec, res))
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._queue.put(self._DONE)
+            self._thread.join()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def __enter__(self) -> "Committer":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 def merge_pending(state: DatasetState) -> int:
     """Merge the saved results of planned units whose tasks finished; -> units merged."""
     merged = 0
@@ -116,4 +172,4 @@ def merge_pending(state: DatasetState) -> int:
     return merged
 
 
-__all__ = ["MAX_ATTEMPTS", "plan_units", "merge_unit", "merge_pending"]
+__all__ = ["MAX_ATTEMPTS", "plan_units", "merge_unit", "merge_pending", "Committer"]
