@@ -9,8 +9,9 @@ build's bookkeeping in minutes). Measured, per size:
 
 - plan: seconds from ``run_stage``'s start to the first unit dispatched (the pending scan
   and the unit plan), per stage;
-- commit: seconds of one unit's ``merge_unit`` (median, 95th percentile, max), and the
-  units per second the driver sustains over a whole stage;
+- commit: seconds of one unit's ``merge_unit`` (median, 95th percentile, max; wall clock,
+  and the driver's CPU time, which a loaded machine does not inflate), and the units per
+  second the driver sustains over a whole stage;
 - in fresh processes: ``open_dataset`` (seconds, MB of memory it adds) and its ``uids``;
   the trainer's dataset construction (``select_uids`` + ``ViewDataset``); a DataLoader
   worker's start (the dataset unpickled and its first object's entry read);
@@ -121,7 +122,7 @@ class InstantExecutor:
         pass
 
 
-def build(out: Path, n: int, shard_size: int) -> dict:
+def build(out: Path, n: int, shard_size: int, scenes: tuple[str, ...] = SCENES) -> dict:
     """The synthetic build of ``n`` objects through run_stage; -> the driver's figures."""
     from shapegen_data.config import BuildConfig, replace
     from shapegen_data.pipeline.build import make_stage_geometry, run_stage
@@ -147,13 +148,13 @@ def build(out: Path, n: int, shard_size: int) -> dict:
                 "source_stat": [123456 + i, 1797563833767259171 + i]}
             if i % 20000 == 19999:  # the synthetic set-up's own memory stays bounded
                 state.save()
-        for name in SCENES:
+        for name in scenes:
             state.index["renders"][name] = {"scene": {"name": name}, "scene_hash": name}
         state.save()
     prepare = time.perf_counter() - t0
     stages = [make_stage_geometry(cfg)] + [
         Stage("render", name, f"renders/{name}", hashlib.sha1(name.encode()).hexdigest()[:16])
-        for name in SCENES]
+        for name in scenes]
     figures = {"objects": n, "prepare_s": prepare, "stages": {}}
     with DatasetState(out) as state:
         for st in stages:
@@ -240,11 +241,11 @@ def run_probe(out: Path, what: str) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def measure(n: int, shard_size: int, keep: Path | None) -> dict:
+def measure(n: int, shard_size: int, keep: Path | None, scenes: tuple[str, ...]) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"bookkeeping-{n}-", dir=keep))
     out = tmp / "ds"
     try:
-        fig = build(out, n, shard_size)
+        fig = build(out, n, shard_size, scenes)
         for what in ("open", "trainer", "worker", "inspect", "verify"):
             fig.update(run_probe(out, what))
         fig["index_bytes"] = sum(p.stat().st_size for p in out.iterdir()
@@ -253,6 +254,10 @@ def measure(n: int, shard_size: int, keep: Path | None) -> dict:
         if keep is None:
             shutil.rmtree(tmp, ignore_errors=True)
     return fig
+
+
+def _num(x: float) -> str:
+    return f"{x:.0f}" if x >= 10 else f"{x:.2g}"
 
 
 def table(rows: list[dict]) -> str:
@@ -269,7 +274,7 @@ def table(rows: list[dict]) -> str:
                 1e3 * worst(f, "commit_max_s"))),
             ("commit CPU ms median", lambda f: "{:.1f}".format(
                 1e3 * worst(f, "commit_cpu_median_s"))),
-            ("units/s (slowest stage)", lambda f: f"{least(f, 'units_per_s'):.0f}"),
+            ("units/s (slowest stage)", lambda f: _num(least(f, "units_per_s"))),
             ("open_dataset s / MB", lambda f: f"{f['open_s']:.3f} / {f['open_mb']:.0f}"),
             ("uids s / MB", lambda f: f"{f['uids_s']:.2f} / {f['uids_mb']:.0f}"),
             ("trainer dataset s / MB", lambda f: f"{f['trainer_s']:.2f} / {f['trainer_mb']:.0f}"),
@@ -292,6 +297,9 @@ def main() -> None:
     ap.add_argument("--objects", default="10000,100000,1000000",
                     help="comma-separated dataset sizes")
     ap.add_argument("--shard-size", type=int, default=128)
+    ap.add_argument("--scenes", default=",".join(SCENES),
+                    help="render sets after the geometry stage (comma-separated; '' none; "
+                         "the trainer and worker probes need 'basic')")
     ap.add_argument("--code", default=str(REPO),
                     help="checkout whose shapegen_data is measured (default: this one)")
     ap.add_argument("--keep", type=Path, default=None,
@@ -311,7 +319,8 @@ def main() -> None:
     rows = []
     for n in sizes:
         t0 = time.perf_counter()
-        rows.append(measure(n, args.shard_size, args.keep))
+        rows.append(measure(n, args.shard_size, args.keep,
+                            tuple(x for x in args.scenes.split(",") if x)))
         print(f"{n:,} objects measured in {time.perf_counter() - t0:.0f} s "
               f"(code: {CODE})", file=sys.stderr, flush=True)
     print(table(rows))
@@ -322,7 +331,7 @@ def main() -> None:
     ups = min(s["units_per_s"] for s in f["stages"].values())
     cpu = max(s["commit_cpu_median_s"] for s in f["stages"].values())
     print(f"BENCH bookkeeping: {f['objects']:,} objects | commit {1e3 * commit:.1f} ms "
-          f"({1e3 * cpu:.1f} ms CPU; goal at 1M <= 20) | driver {ups:.0f} units/s (>= 50) | open_dataset "
+          f"({1e3 * cpu:.1f} ms CPU; goal at 1M <= 20) | driver {_num(ups)} units/s (>= 50) | open_dataset "
           f"{f['open_s']:.3f} s (<= 1), +{f['open_mb']:.0f} MB (<= 500) | worker start "
           f"{f['worker_start_s']:.3f} s (<= 2) | trainer dataset {f['trainer_s']:.2f} s")
 
