@@ -9,7 +9,7 @@ exactly as the local executor does.
 The driver never holds the cluster up: geometry units are submitted in a bounded window (a
 few per CPU of the live cluster, ``window`` to fix it), not all at once (a unit pickles to
 about 47 KB, every plan to gigabytes at a million objects), and the merges run on a thread of
-their own (`executors.Committer`, as the local executor's do), so the loop that hands out
+their own (`merge.Committer`, as the local executor's do), so the loop that hands out
 units keeps the window full while the index commits.
 
 A CPU cluster gets one render actor per node (sized to that node's cores, or one per
@@ -32,6 +32,7 @@ from typing import Any, Callable
 
 from ..config import BuildConfig, replace
 from ..errors import InputError, ShapegenError
+from .merge import Committer
 from .stage import Stage
 from .units import (UnitResult, UnitSpec, geometry_results, make_render_workers,
                     render_unit_results, run_unit, with_cpu_threads)
@@ -262,7 +263,6 @@ class RayExecutor:
     def run(self, stage: Stage, units: list[UnitSpec],
             on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
-        from .executors import Committer  # executors imports this module
         self._check()
         self.peak_in_flight = 0
 
