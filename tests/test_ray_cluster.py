@@ -3,8 +3,8 @@ machine) build 200 objects while two of them are removed partway; every object e
 exactly one listed shard, the arrays equal a local build's and the dataset verifies.
 
 Geometry only, at tiny settings (boxes made here, 200 SDF points, a 32-cell grid): what is
-tested is the scheduling, not the geometry, and the whole test takes about a minute on two
-cores.
+tested is the scheduling, not the geometry; the whole test took 95-130 s on two shared
+cores (about a quarter of it the local build it is compared with).
 """
 
 from __future__ import annotations
