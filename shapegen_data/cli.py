@@ -58,8 +58,8 @@ def _run(fn):
 
 
 def _require_dataset(out: Path) -> None:
-    if not (Path(out) / "index.json").is_file():
-        raise InputError(f"{out}: not a shapegen dataset (no index.json)")
+    from .shards.reader import require_dataset
+    require_dataset(out)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -83,6 +83,9 @@ def _executor_options(fn):
         click.option("--ray-render-cpus", type=click.IntRange(min=1), default=None,
                      help="Cores per render actor on a CPU Ray cluster (default: one actor "
                           "per node using all its cores)."),
+        click.option("--ray-window", type=click.IntRange(min=1), default=None,
+                     help="Geometry units in flight on the Ray cluster at most (default: 2 "
+                          "per CPU of the live cluster)."),
         click.option("--slurm-partition", default=None,
                      help="SLURM partition (--executor slurm)."),
         click.option("--slurm-gpus", type=click.IntRange(min=0), default=0, show_default=True,
@@ -94,7 +97,12 @@ def _executor_options(fn):
         click.option("--slurm-time-min", type=click.IntRange(min=1), default=240,
                      show_default=True, help="Time limit per SLURM array task (minutes)."),
         click.option("--slurm-array-parallelism", type=click.IntRange(min=1), default=256,
-                     show_default=True, help="At most this many array tasks run at once."),
+                     show_default=True, help="At most this many array tasks run at once (per "
+                                             "array, where a stage needs several)."),
+        click.option("--slurm-max-array-size", type=click.IntRange(min=1), default=None,
+                     help="Tasks per SLURM array at most (default: "
+                          "SHAPEGEN_SLURM_MAX_ARRAY_SIZE, else the cluster's MaxArraySize "
+                          "from `scontrol show config`, else 1001)."),
         click.option("--slurm-cluster", type=click.Choice(["auto", "slurm", "local"]),
                      default="auto", show_default=True,
                      help="local: run the array tasks as processes on this machine (to try "
@@ -110,7 +118,7 @@ def _pop_executor_options(opts: dict) -> dict | None:
     slurm = {k: opts.pop(k) for k in list(opts) if k.startswith("slurm_")}
     cluster = slurm.pop("slurm_cluster")
     slurm["cluster"] = None if cluster == "auto" else cluster
-    ray = {"render_cpus": opts.pop("ray_render_cpus")}
+    ray = {"render_cpus": opts.pop("ray_render_cpus"), "window": opts.pop("ray_window")}
     return {"slurm": slurm, "ray": ray}.get(opts["executor"])
 
 
@@ -171,7 +179,7 @@ def _pop_executor_options(opts: dict) -> dict | None:
               show_default=True, help="Render device.")
 @click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
 @click.option("--merge-only", is_flag=True,
-              help="Only merge the shards of finished SLURM tasks into index.json.")
+              help="Only merge the shards of finished SLURM tasks into the index.")
 @click.option("--retry-failed", is_flag=True,
               help="Try again the objects whose failures are remembered (input failures, "
                    "and crashes that reached 3 attempts).")
@@ -181,7 +189,7 @@ def build(root, out, **opts):
     """Build a dataset from the meshes under ROOT into OUT (geometry, renders, shards).
 
     Sources -> split -> geometry (watertight mesh, SDF, surface and IoU points) -> render
-    (one set per scene) -> HDF5 shards -> index.json. Failures go to OUT/failures.jsonl and
+    (one set per scene) -> HDF5 shards -> OUT/index.sqlite. Failures go to OUT/failures.jsonl and
     the build goes on; a rerun resumes and skips what is done.
     """
     from .pipeline import build_dataset
@@ -225,20 +233,20 @@ def render(out, **opts):
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--pixels", type=int, default=2000, show_default=True,
               help="Depth pixels per view back-projected onto the mesh.")
+@click.option("--workers", type=int, default=0,
+              help="Processes checking shards in parallel (0: one per core).")
 @_run
-def verify(out, pixels):
+def verify(out, pixels, workers):
     """Check a dataset: checksums, schema, shapes, NaNs, mask vs depth, depth vs mesh."""
-    from .shards.verify import verify_dataset
+    from .shards.verify import print_report, verify_report
 
     _require_dataset(out)
-    problems = verify_dataset(out, pixels=pixels)
-    for p in problems:
-        click.echo(p)
-    if problems:
-        click.echo(f"verify: {len(problems)} problem(s) in {out}", err=True)
-        return 1
-    click.echo(f"verify: {out} is consistent")
-    return 0
+    if workers < 0:
+        raise InputError(f"--workers {workers}: expected 0 (one per core) or more")
+    if workers == 0:
+        from .pipeline.executors import cpu_count
+        workers = cpu_count()
+    return print_report(out, verify_report(out, pixels=pixels, workers=workers), click.echo)
 
 
 @main.command()
@@ -247,13 +255,34 @@ def verify(out, pixels):
 @click.option("--preview", type=click.Path(path_type=Path), default=None,
               help="Write a contact sheet PNG (RGB, depth, normals, mask).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--index", "as_index", is_flag=True,
+              help="Print the whole index as one JSON object (the form of schema 1's index).")
 @_run
-def inspect(out, uid, preview, as_json):
+def inspect(out, uid, preview, as_json, as_index):
     """Counts per split and category, sizes and failures of a dataset."""
     from .shards.inspect import inspect_dataset
 
     _require_dataset(out)
-    return inspect_dataset(out, uid=uid, preview=preview, as_json=as_json, echo=click.echo)
+    if as_index and (uid or preview):
+        raise InputError("--index prints the whole index; it takes no --uid or --preview")
+    return inspect_dataset(out, uid=uid, preview=preview, as_json=as_json, as_index=as_index,
+                           echo=click.echo)
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@_run
+def migrate(out):
+    """Convert a dataset of schema shapegen/1 (a JSON index) to shapegen/2 (index.sqlite),
+    once, atomically; the old index file is kept beside it, renamed with the suffix
+    .schema1."""
+    from .shards.index import DatasetState
+    _require_dataset(out)
+    with DatasetState(out, create=False) as st:  # under the lock; opening converts
+        converted = st.migrated
+    click.echo(f"migrate: {out} " + ("converted to shapegen/2 (index.sqlite)" if converted
+                                     else "is already shapegen/2"))
+    return 0
 
 
 @main.command()
@@ -475,15 +504,20 @@ def eval_(out, as_json, **opts):
 @click.option("--page-size", type=int, default=200, show_default=True,
               help="Objects per listing page.")
 @click.option("--no-source", is_flag=True, help="Leave the source meshes out of the 3D view.")
+@click.option("--objects", type=click.IntRange(min=0), default=None,
+              help="Object pages: a sample stratified by category, split and failure "
+                   "(default 5000; 0: every object). Counts, histograms and failures "
+                   "cover every object whatever it is.")
 @_run
-def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source):
+def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source, objects):
     """Write a static HTML site of dataset OUT: overview, failures, shard listings and a page
     per object (every view of each scene, a 3D view of the watertight and source meshes)."""
     from .report import ReportOptions, write_report
 
     _require_dataset(out)
     opts = ReportOptions(tile=tile, mesh_faces=mesh_faces, points=points, page_size=page_size,
-                         source=not no_source)
+                         source=not no_source,
+                         **({} if objects is None else {"objects": objects}))
     return write_report(out, dest, workers=workers, options=opts, echo=click.echo)
 
 

@@ -31,7 +31,7 @@ from ..fileio import file_sha256
 from ..geometry.distance import default_threads as geometry_threads
 from ..render.backgrounds import bundled_backgrounds, resolve_backgrounds
 from ..shards.index import DatasetState
-from ..shards.schema import GEOMETRY_DIR, RENDERS_DIR
+from ..shards.schema import GEOMETRY_DIR, INDEX, RENDERS_DIR
 from ..sources import Record, discover, safe_name
 from ..splits import resolve_split, select
 from .executors import make_executor
@@ -139,8 +139,11 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
                          reasons=Counter())
     t0 = time.perf_counter()
     pending: list[ObjectSpec] = []
-    for rec in records:
-        entry = state.objects[rec.uid]
+    geo_key = geometry_key(cfg)  # once, not per object: the plan scans every record
+    # one batched read of every entry, none kept: the scan only reads
+    for rec, entry in zip(records, state.objects.read_many([r.uid for r in records])):
+        if entry is None:
+            raise KeyError(rec.uid)
         key = stage.object_key(entry["source_sha256"])
         if stage.is_done(entry, key):
             report.skipped += 1
@@ -154,7 +157,7 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
             continue
         norm = (None, None)
         if entry.get("norm_center") is not None and entry.get("geometry_key") == \
-                stable_hash(geometry_key(cfg), entry["source_sha256"]):
+                stable_hash(geo_key, entry["source_sha256"]):
             norm = (tuple(entry["norm_center"]), entry["norm_scale"])
         pending.append(ObjectSpec(uid=rec.uid, dataset=rec.dataset, category=rec.category,
                                   path=str(rec.path), rel_path=rec.rel_path,
@@ -215,7 +218,7 @@ def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[s
 
 def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
                echo: Callable[[str], None], warnings: tuple[str, ...] | list[str] = ()) -> int:
-    total_bytes = sum(s["bytes"] for s in state.index["shards"])
+    n_shards, total_bytes = state.shard_totals()
     failed_any = False
     for r in reports:
         line = (f"{r.name}: {r.done} built, {r.skipped} already done, {r.failed} failed "
@@ -225,8 +228,8 @@ def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
             failed_any = True
             for reason, n in (r.reasons or Counter()).most_common(5):
                 echo(f"  {n} x {reason}")
-    failures = _failures_listed(state.out / "failures.jsonl")
-    echo(f"dataset: {len(state.objects)} objects, {len(state.index['shards'])} shards, "
+    failures = sum(len(stages) for stages in state.failures().values())
+    echo(f"dataset: {len(state.objects)} objects, {n_shards} shards, "
          f"{total_bytes / 1e6:.1f} MB, {seconds:.1f} s"
          + (f"; {failures} failure(s) listed in {state.out / 'failures.jsonl'}"
             if failures else ""))
@@ -235,19 +238,9 @@ def _summarize(reports: list[StageReport], state: DatasetState, seconds: float,
     return 1 if failed_any else 0
 
 
-def _failures_listed(path: Path) -> int:
-    """Lines of failures.jsonl (0 when it is absent or empty): the summary names the file
-    only when there is something in it to read."""
-    try:
-        with open(path, encoding="utf-8") as f:
-            return sum(1 for line in f if line.strip())
-    except FileNotFoundError:
-        return 0
-
-
 def _render_entry(cfg: BuildConfig, scene: SceneConfig, stage: Stage,
                   profile: str | None = None, bundled: bool = False) -> dict:
-    """index.json's record of a render set: its scene, and the poses it was rendered with;
+    """The index's record of a render set: its scene, and the poses it was rendered with;
     ``profile``: the --profile it was made under (None: none); ``bundled_backgrounds``: its
     photos are the bundled ones (a fallback; never under --profile paper)."""
     # "camera" is the build's (what `shapegen render` starts from); "render_camera" the one
@@ -332,7 +325,7 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
     with DatasetState(out) as state:
         if merge_only:  # SLURM tasks may still be writing: leave their temporaries alone
             n = merge_pending(state)
-            echo(f"merged {n} finished unit(s) into {state.out / 'index.json'}; "
+            echo(f"merged {n} finished unit(s) into {state.out / INDEX}; "
                  f"{state.pending_units()} still pending")
             return 0
         if merge_pending(state):  # finished SLURM tasks of a driver that is gone
@@ -388,7 +381,7 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
     with DatasetState(out, create=False) as state:
         state.remove_stale_temporaries()
         index = state.index
-        where = f"{Path(out) / 'index.json'}"
+        where = f"{Path(out) / INDEX}"
         cfg = replace(from_dict(BuildConfig, index["config"], where), workers=workers,
                       device=device, render_worker=render_worker or RenderWorkerConfig())
         # Poses come from the render sets already there (a later `build --stages geometry`

@@ -11,17 +11,19 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
-from concurrent.futures import ProcessPoolExecutor
+from collections import deque
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator
 
 from ..config import BuildConfig
 from ..errors import InputError
+from .merge import Committer
 from .ray_executor import RayExecutor
 from .slurm_executor import SlurmExecutor
 from .stage import Stage
 from .units import (ObjectResult, Transient, UnitResult, UnitSpec, geometry_object,
-                    geometry_results, make_render_workers, render_unit_results, run_unit)
+                    make_render_workers, render_unit_results, run_unit)
 
 log = logging.getLogger(__name__)
 
@@ -70,34 +72,59 @@ class LocalExecutor:
                 self._reset_pool()
                 yield o.uid, None, Transient(f"{o.path}: the geometry worker process crashed")
 
+    def _submit(self, spec: UnitSpec) -> list[Future]:
+        pool = self._geometry_pool()
+        return [pool.submit(geometry_object, o, spec.config) for o in spec.objects]
+
     def run(self, stage: Stage, units: list[UnitSpec], on_object: Callable[[str, bool], None],
             on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
-        if stage.kind == "geometry":
-            for spec in units:
-                seen: set[str] = set()
+        # The driver's commits run on a thread of their own, in order, so the next unit's
+        # shard is written (and, for geometry, its objects computed) while the last commits.
+        with Committer(on_unit) as commit:
+            if stage.kind == "geometry":
+                self._run_geometry(units, on_object, commit)
+                return
+            workers = make_render_workers(stage, self.cfg, units[0].out, stage.name)
+            try:
+                for spec in units:
+                    commit(spec, run_unit(spec, render_unit_results(spec, workers), on_object))
+            finally:
+                for w in workers:
+                    w.close()
 
-                def once(uid: str, ok: bool) -> None:  # a retried unit reports each once
-                    if uid not in seen:
-                        seen.add(uid)
-                        on_object(uid, ok)
+    def _run_geometry(self, units: list[UnitSpec], on_object: Callable[[str, bool], None],
+                      commit: Callable[[UnitSpec, UnitResult], None]) -> None:
+        """The units' objects go to the pool ahead of the unit being written (at least two
+        objects per worker queued), so the pool never drains while a shard is written or
+        committed; shards are still written, and committed, in the units' order."""
+        ahead = max(2 * self.workers, 1)
+        inflight: deque[tuple[UnitSpec, list[Future]]] = deque()
+        todo = deque(units)
+        queued = 0
+        while todo or inflight:
+            while todo and (not inflight or queued < ahead):
+                spec = todo.popleft()
+                inflight.append((spec, self._submit(spec)))
+                queued += len(spec.objects)
+            spec, futures = inflight.popleft()
+            queued -= len(spec.objects)
+            seen: set[str] = set()
 
-                try:
-                    res = run_unit(spec, geometry_results(spec.objects, spec.config,
-                                                          self._geometry_pool()), once)
-                except BrokenProcessPool:
-                    log.warning("a geometry worker crashed in %s; retrying its objects one "
-                                "by one", spec.shard_path)
-                    self._reset_pool()
-                    res = run_unit(spec, self._isolated(spec), once)
-                on_unit(spec, res)
-            return
-        workers = make_render_workers(stage, self.cfg, units[0].out, stage.name)
-        try:
-            for spec in units:
-                on_unit(spec, run_unit(spec, render_unit_results(spec, workers), on_object))
-        finally:
-            for w in workers:
-                w.close()
+            def once(uid: str, ok: bool) -> None:  # a retried unit reports each once
+                if uid not in seen:
+                    seen.add(uid)
+                    on_object(uid, ok)
+
+            try:
+                res = run_unit(spec, (f.result() for f in futures), once)
+            except BrokenProcessPool:
+                log.warning("a geometry worker crashed in %s; retrying its objects one "
+                            "by one", spec.shard_path)
+                self._reset_pool()
+                res = run_unit(spec, self._isolated(spec), once)
+                # the units queued behind it died with the pool: queue them again
+                inflight = deque((s, self._submit(s)) for s, _ in inflight)
+            commit(spec, res)
 
     def close(self) -> None:
         if self._pool is not None:
