@@ -14,6 +14,10 @@ distances, scores taken in Morton order). "Simple" (timed once) is an independen
 computation with scipy's cKDTree on one thread; ours must equal it to 1e-9 (NC to 1e-6: float32 normals are made unit
 in float32) and the original to its float32 precision (checked). Times are the best of --repeats interleaved rounds (other processes on a shared
 machine slow every variant alike); CPU seconds (all threads) are given beside wall seconds.
+End to end ("BENCH metrics_sampled"): score_meshes, surface sampling included on both sides
+(300K predicted, 100K GT points, the metrics' sampler: points grouped by face, float32), against
+eval_mesh with its own sampling (trimesh's ``mesh.sample`` on both meshes), interleaved rounds;
+the values agree to sampling noise (checked to 2 %).
 The last line ("BENCH ...") is the figure beside its baseline, for ``make bench``.
 """
 
@@ -39,7 +43,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from shapegen_data.eval import (DEFAULT_THRESHOLDS, sampling_floor,  # noqa: E402
                                 score_meshes, score_point_clouds, threshold_key)
 from shapegen_data.geometry.normalize import load_normalized  # noqa: E402
-from shapegen_data.geometry.surface import sample_surface  # noqa: E402
+from shapegen_data.geometry.surface import (sample_surface,  # noqa: E402
+                                            sample_surface_unordered)
 
 SHAPENET = "shapenet/ShapeNetCore.v2"
 CAR = f"{SHAPENET}/02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
@@ -142,6 +147,29 @@ def original_scores(pointcloud, normals, pointcloud_gt, normals_gt):
     return out
 
 
+def original_eval_mesh(pred_vertices, pred_faces, gt_vertices, gt_faces, pred_points,
+                       gt_points):
+    """eval_mesh with its sampling: the mesh loaded into trimesh, ``mesh.sample(n,
+    return_index=True)`` and the faces' normals, as the original does for the prediction (the
+    ground truth sampled the same way, as score_meshes samples both), then its metrics."""
+    import trimesh
+    mesh = trimesh.Trimesh(pred_vertices, pred_faces, process=False)
+    pointcloud, idx = mesh.sample(pred_points, return_index=True)
+    normals = mesh.face_normals[idx]
+    gt = trimesh.Trimesh(gt_vertices, gt_faces, process=False)
+    pointcloud_gt, idx_gt = gt.sample(gt_points, return_index=True)
+    normals_gt = gt.face_normals[idx_gt].astype(np.float32)  # stored as float32, as ours
+    return original_scores(pointcloud, normals, pointcloud_gt.astype(np.float32), normals_gt)
+
+
+def original_sample(vertices, faces, n):
+    """The original's sampling alone: trimesh's mesh.sample and the faces' normals."""
+    import trimesh
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    points, idx = mesh.sample(n, return_index=True)
+    return points, mesh.face_normals[idx]
+
+
 ROUNDS: dict = {}  # name -> [wall seconds of each round], of the last interleaved() call
 
 
@@ -208,9 +236,25 @@ def main(argv=None) -> int:
             tol = dict(rtol=1e-5, atol=1e-7) if k in ("cd", "nc") else dict(rtol=0, atol=1e-4)
             if not np.isclose(val["ours"][k], ref, **tol):
                 raise SystemExit(f"mismatch on {k}: ours {val['ours'][k]} vs original {ref}")
-    t_full, _, _ = interleaved(args.repeats, {"score_meshes": lambda: score_meshes(
+    # end to end, surface sampling included on both sides (300K predicted, 100K GT points)
+    full = {"score_meshes": lambda: score_meshes(
         pv, f, v, f, pred_points=args.pred_points, gt_points=args.gt_points,
-        compute_iou=False)})
+        compute_iou=False)}
+    if PyKDTree is not None:
+        full["original_eval_mesh_sampled"] = lambda: original_eval_mesh(
+            pv, f, v, f, args.pred_points, args.gt_points)
+    t_full, val_full, _ = interleaved(args.repeats, full)
+    full_rounds = {k: list(r) for k, r in ROUNDS.items()}
+    if "original_eval_mesh_sampled" in val_full:  # other draws: sampling noise only
+        for k in ("cd", "nc", "fs@1"):
+            ref = val_full["original_eval_mesh_sampled"][k]
+            if not np.isclose(val_full["score_meshes"][k], ref, rtol=0.02):
+                raise SystemExit(f"mismatch on {k}: score_meshes {val_full['score_meshes'][k]}"
+                                 f" vs original eval_mesh {ref}")
+    t_samp, _, _ = interleaved(args.repeats, {
+        "ours": lambda: sample_surface_unordered(pv, f, args.pred_points, rng),
+        "original_trimesh": lambda: original_sample(pv, f, args.pred_points)})
+    samp_rounds = {k: list(r) for k, r in ROUNDS.items()}
 
     import trimesh
     ico = trimesh.creation.icosphere(subdivisions=6, radius=0.5)
@@ -233,6 +277,12 @@ def main(argv=None) -> int:
                              "speedup_vs_original_median_round": round_ratio,
                              "sampling_both_clouds": t_sample,
                              "score_meshes_without_iou": t_full["score_meshes"],
+                             "original_eval_mesh_sampled": t_full.get(
+                                 "original_eval_mesh_sampled"),
+                             "end_to_end_rounds": full_rounds,
+                             "sampling_300K_ours": t_samp["ours"],
+                             "sampling_300K_original_trimesh": t_samp["original_trimesh"],
+                             "sampling_rounds": samp_rounds,
                              "iou_2x100K_points_icosphere_81920_faces": t_iou["iou"]},
         "floor_seconds_per_object": floor_per_object,
         "floor_objects": next(iter(floors.values())).uids,
@@ -262,11 +312,26 @@ def main(argv=None) -> int:
     print(f"  sampling 300K + 100K points                  : {s['sampling_both_clouds']:.3f} s")
     print(f"  score_meshes end to end, no IoU              : "
           f"{s['score_meshes_without_iou']:.3f} s/pair")
+    if s["original_eval_mesh_sampled"] is not None:
+        print(f"  end to end with sampling, original eval_mesh : "
+              f"{s['original_eval_mesh_sampled']:.3f} s/pair (trimesh mesh.sample, both "
+              "clouds)")
+    print(f"  sampling 300K points, ours (unordered, f32)  : {s['sampling_300K_ours']:.3f} s"
+          f" | original (trimesh) {s['sampling_300K_original_trimesh']:.3f} s")
     print(f"  IoU, 100K uniform + 100K near points, 2 meshes of 81920 faces: "
           f"{s['iou_2x100K_points_icosphere_81920_faces']:.3f} s/pair")
     objs = report["floor_objects"]
     print(f"  sampling floor ({len(objs)} objects: {', '.join(objs)}): "
           + ", ".join(f"{k}: {sec:.3f} s/object" for k, sec in floor_per_object.items()))
+    if s["original_eval_mesh_sampled"] is not None:
+        e2e = s["end_to_end_rounds"]
+        ratios = (np.asarray(e2e["original_eval_mesh_sampled"])
+                  / np.asarray(e2e["score_meshes"]))
+        print(f"BENCH metrics_sampled: score_meshes {s['score_meshes_without_iou']:.3f} s/pair"
+              f" | original eval_mesh with its sampling {s['original_eval_mesh_sampled']:.3f}"
+              f" s/pair | {s['original_eval_mesh_sampled'] / s['score_meshes_without_iou']:.2f}x"
+              f" best vs best, round ratios min {ratios.min():.2f}x median "
+              f"{np.median(ratios):.2f}x, load {load:.1f}")
     if s["speedup_vs_original"] is not None:
         print(f"BENCH metrics: ours {s['ours']:.3f} s/pair | original eval_mesh "
               f"{s['original_eval_mesh']:.3f} s/pair | {s['speedup_vs_original']:.2f}x best vs "

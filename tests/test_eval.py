@@ -23,7 +23,7 @@ from shapegen_data.eval import (DEFAULT_THRESHOLDS, EmptyPredictionWarning, floo
                                 threshold_key, visible_mask)
 from shapegen_data.geometry.normalize import load_normalized
 from shapegen_data.geometry.sdf import signed_distance
-from shapegen_data.geometry.surface import sample_surface
+from shapegen_data.geometry.surface import sample_surface, sample_surface_unordered
 
 SQRT3 = math.sqrt(3.0)
 FS_KEYS = ["fs@0.5", "fs@1", "fs@2", "fs@5", "fs@10", "fs@20"]
@@ -72,6 +72,39 @@ def test_threshold_keys_and_parsing():
     assert parse_thresholds(None) == DEFAULT_THRESHOLDS
     with pytest.raises(ValueError):
         parse_thresholds("1,-2")
+
+
+def test_unordered_sampler_draws_area_uniform_points_on_the_faces():
+    """The metrics' sampler: float32 points on their faces with unit face normals, each
+    face's count as its area's share (a chi-square test), zero-area faces never drawn."""
+    v, f = sphere(0.5, 2)
+    v = v * [1.0, 0.6, 1.3]  # faces of unequal areas
+    f = np.concatenate([f, [[0, 0, 1], [2, 2, 2]]])  # two zero-area faces, last one too
+    n = 200_000
+    p, pn = sample_surface_unordered(v, f, n, np.random.default_rng(3))
+    assert p.shape == pn.shape == (n, 3) and p.dtype == pn.dtype == np.float32
+    tri = trimesh.Trimesh(v, f, process=False)
+    np.testing.assert_allclose(np.linalg.norm(pn, axis=1), 1.0, atol=1e-6)
+    # on an ellipsoid every face has its own normal: the normal names the point's face
+    from scipy.spatial import cKDTree
+    live = tri.area_faces > 0
+    ids = np.flatnonzero(live)
+    gap, k = cKDTree(tri.face_normals[live]).query(pn)
+    assert gap.max() < 1e-5
+    face = ids[k]
+    bary = trimesh.triangles.points_to_barycentric(tri.triangles[face], p.astype(np.float64))
+    assert bary.min() > -1e-5  # inside its face
+    plane = np.einsum("ij,ij->i", p - tri.triangles[face][:, 0], tri.face_normals[face])
+    assert np.abs(plane).max() < 1e-6  # on its plane (float32 rounding)
+    counts = np.bincount(face, minlength=len(f))
+    assert counts[~live].sum() == 0
+    expected = n * tri.area_faces[live] / tri.area_faces.sum()
+    chi2 = ((counts[live] - expected) ** 2 / expected).sum()
+    dof = live.sum() - 1
+    assert chi2 < dof + 5 * np.sqrt(2 * dof)  # far inside the tail of chi-square(dof)
+    same = sample_surface_unordered(v, f, n, np.random.default_rng(3))
+    assert np.array_equal(same[0], p)  # seeded: the same draws
+    assert sample_surface_unordered(v, f, 0, np.random.default_rng(0))[0].shape == (0, 3)
 
 
 def test_identical_meshes_fs1_at_paper_sampling(abc_part):

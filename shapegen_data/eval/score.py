@@ -25,7 +25,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..errors import MeshError
-from ..geometry.surface import sample_surface
+from ..geometry.surface import sample_surface_unordered
 from ..seeding import rng_for
 from .metrics import (DEFAULT_THRESHOLDS, _check_convention, empty_scores, iou,
                       match_point_clouds, scores_from_matching, warn_empty)
@@ -94,9 +94,9 @@ def score_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray,
         warn_empty("predicted mesh has no surface (no faces, NaN vertices or zero area)")
         return _empty(thresholds, convention, compute_iou)
 
-    p, pn = sample_surface(pred_vertices, pred_faces, pred_points,
+    p, pn = sample_surface_unordered(pred_vertices, pred_faces, pred_points,
                            rng_for(seed, uid, "metrics", "pred_surface"))
-    g, gn = sample_surface(gt_vertices, gt_faces, gt_points,
+    g, gn = sample_surface_unordered(gt_vertices, gt_faces, gt_points,
                            rng_for(seed, uid, "metrics", "gt_surface"))
     out = scores_from_matching(match_point_clouds(p, g, pn, gn, workers, caller_order=False),
                                thresholds,
@@ -158,7 +158,7 @@ def score_against_object(pred_vertices: np.ndarray, pred_faces: np.ndarray,
         warn_empty(f"object {uid!r}: predicted mesh has no surface")
         return _empty(thresholds, convention, compute_iou)
 
-    p, pn = sample_surface(pred_vertices, pred_faces, pred_points,
+    p, pn = sample_surface_unordered(pred_vertices, pred_faces, pred_points,
                            rng_for(seed, uid, "metrics", "pred_surface"))
     out = scores_from_matching(match_point_clouds(p, g, pn, gn, workers, caller_order=False),
                                thresholds,

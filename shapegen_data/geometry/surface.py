@@ -19,6 +19,47 @@ class SurfaceSampler:
         total = self.area2.sum()
         self.empty = not np.isfinite(total) or total <= 0
         self.cdf = None if self.empty else np.cumsum(self.area2)
+        self._packed: np.ndarray | None = None  # (12, F) float32 for sample_unordered
+        self._last = 0 if self.empty else int(np.flatnonzero(self.area2 > 0)[-1])
+
+    def sample_unordered(self, n: int, rng: np.random.Generator
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """n area-uniform points (n, 3) float32 and their faces' unit normals (n, 3) float32,
+        grouped by face (the points come in face order, not at random): for order-free uses
+        such as the metrics. The same distribution as :meth:`sample` (other draws):
+
+        - the faces: n sorted uniforms made directly as order statistics (normalized
+          cumulative sums of n + 1 exponential draws, no sort), cut by each face's end on
+          the area CDF (F binary searches into the sorted draws instead of n into the CDF),
+          so each face's count is one slice and the gathers below are sequential repeats;
+        - the barycentrics: float32 draws (the point moves by float32 rounding, about 6e-8
+          in the unit frame, as storing it in float32 does); the corners, edges and unit
+          normals packed per face in one float32 array.
+        """
+        if self.empty or n <= 0:
+            z = np.zeros((max(n, 0), 3), dtype=np.float32)
+            return z, z.copy()
+        if self._packed is None:  # rows: corner a, edges b - a and c - a, unit normal
+            normals = self.cross / np.where(self.area2 > 0, self.area2, 1.0)[:, None]
+            self._packed = np.ascontiguousarray(np.concatenate(
+                [self.a, self.b - self.a, self.c - self.a, normals], axis=1).T,
+                dtype=np.float32)  # (12, F): every pass below runs along contiguous rows
+        s = np.cumsum(rng.standard_exponential(n + 1))
+        u = s[:n]
+        u *= self.cdf[-1] / s[n]  # n sorted uniforms on [0, total area)
+        ends = np.searchsorted(u, self.cdf, side="right")  # points drawn on faces 0..k
+        ends[self._last:] = n  # rounding at the CDF's end: every point lands on a face
+        per_point = np.repeat(self._packed, np.diff(ends, prepend=0), axis=1)  # (12, n)
+        r1 = np.sqrt(rng.random(n, dtype=np.float32))
+        w2 = rng.random(n, dtype=np.float32)
+        w1 = r1 - r1 * w2  # r1 (1 - r2)
+        w2 *= r1           # r1 r2
+        points = np.empty((3, n), dtype=np.float32)
+        for k in range(3):
+            np.multiply(per_point[3 + k], w1, out=points[k])
+            points[k] += per_point[k]
+            points[k] += per_point[6 + k] * w2
+        return np.ascontiguousarray(points.T), np.ascontiguousarray(per_point[9:].T)
 
     def sample(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """n area-uniform points and their faces' unit normals (see :func:`sample_surface`)."""
@@ -45,4 +86,13 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
     return SurfaceSampler(vertices, faces).sample(n, rng)
 
 
-__all__ = ["SurfaceSampler", "sample_surface"]
+def sample_surface_unordered(vertices: np.ndarray, faces: np.ndarray, n: int,
+                             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n area-uniform points (n, 3) float32 on the triangles and their faces' unit normals
+    (n, 3) float32, grouped by face: the distribution of :func:`sample_surface`, several
+    times faster (see :meth:`SurfaceSampler.sample_unordered`), for uses that do not depend
+    on the points' order (the metrics)."""
+    return SurfaceSampler(vertices, faces).sample_unordered(n, rng)
+
+
+__all__ = ["SurfaceSampler", "sample_surface", "sample_surface_unordered"]
