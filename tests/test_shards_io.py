@@ -83,6 +83,71 @@ def test_round_trip(dataset):
         ds.view("zzz", "basic", 0)
 
 
+def _lights(rng, v=4):
+    return {"light_on": rng.random((v, 2)) < 0.5,
+            "light_position": rng.normal(size=(v, 2, 3)).astype(np.float32),
+            "light_power": rng.uniform(100, 500, (v, 2)).astype(np.float32),
+            "light_temperature": rng.uniform(3000, 9000, (v, 2)).astype(np.float32),
+            "light_size": rng.uniform(0, 1, (v, 2)).astype(np.float32)}
+
+
+def _write_render_set(out, ren, old_way: bool):
+    """A one-shard dataset of the render groups ``ren``; ``old_way``: as shards were written
+    before view_meta (the separate datasets only)."""
+    rel = "renders/basic/shard-00000.h5"
+    with DatasetState(out) as st:
+        w = ShardWriter(out / rel, kind="render", key="k", per_view=True)
+        for uid, arrays in ren.items():
+            w.add(uid, arrays, {"dataset": "x", "category": "c"})
+        if old_way:
+            for uid in ren:
+                del w.file[f"objects/{uid}/view_meta"]
+        entry = w.close()
+        entry["path"] = rel
+        st.add_shard(entry)
+        for uid in ren:
+            st.objects[uid] = {"split": "train", "renders": {"basic": rel}}
+        st.index["renders"]["basic"] = {"scene": {}, "scene_hash": ""}
+        st.save()
+    return out
+
+
+def test_a_view_reads_its_images_and_one_packed_metadata_object(tmp_path):
+    """view_meta holds every per-view field (and K, object_rotation) beside the datasets the
+    contract names; a view reads the images asked for; a shard written before view_meta
+    (separate datasets only) reads the same."""
+    rng = np.random.default_rng(4)
+    ren = {u: {**_render(rng), **_lights(rng)} for u in ("a", "b")}
+    ren["b"]["albedo"] = rng.integers(0, 255, (4, 16, 16, 3), dtype=np.uint8)
+    new = open_dataset(_write_render_set(tmp_path / "new", ren, old_way=False))
+    old = open_dataset(_write_render_set(tmp_path / "old", ren, old_way=True))
+    with h5py.File(tmp_path / "new/renders/basic/shard-00000.h5") as f:
+        packed = f["objects/a/view_meta"][()]
+        assert packed.shape == (4,)
+        for k in ("world_to_camera", "azimuth", "light_position", "light_on"):
+            assert np.array_equal(packed[k], ren["a"][k]) and f["objects/a"][k].shape
+        assert np.array_equal(packed["K"][2], ren["a"]["K"])
+    with h5py.File(tmp_path / "old/renders/basic/shard-00000.h5") as f:
+        assert "view_meta" not in f["objects/a"]
+    for uid in ("a", "b"):
+        for i in range(4):
+            a, b = new.view(uid, "basic", i), old.view(uid, "basic", i)
+            assert sorted(a) == sorted(b)
+            for k in a:
+                assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
+                want = ren[uid][k] if k in ("K", "object_rotation") else ren[uid][k][i]
+                assert np.array_equal(a[k], want), k
+        assert new.num_views(uid, "basic") == old.num_views(uid, "basic") == 4
+        assert "view_meta" not in new.renders(uid, "basic")
+    assert "albedo" in new.view("b", "basic", 0) and "albedo" not in new.view("a", "basic", 0)
+    only = new.view("a", "basic", 3, fields=("rgb",))
+    assert np.array_equal(only["rgb"], ren["a"]["rgb"][3])
+    assert "depth" not in only and "normal" not in only and "mask" not in only
+    assert np.array_equal(only["world_to_camera"], ren["a"]["world_to_camera"][3])
+    only["K"][0, 0] = 99.0  # the caller's copy: the cached metadata stays as read
+    assert new.view("a", "basic", 3, fields=())["K"][0, 0] == ren["a"]["K"][0, 0]
+
+
 def test_views_are_chunked_one_per_chunk(dataset):
     out, _, _ = dataset
     with h5py.File(out / "renders/basic/shard-00000.h5") as f:

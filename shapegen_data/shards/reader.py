@@ -24,7 +24,8 @@ import numpy as np
 
 from ..errors import InputError, ShardError
 from . import db
-from .schema import INDEX, INDEX_V1, RENDER_LIGHTS, SCHEMA_V1, object_group
+from .schema import (INDEX, INDEX_V1, RENDER_IMAGES, SCHEMA_V1, VIEW_META,
+                     VIEW_META_PER_OBJECT, VIEW_META_PER_VIEW, object_group)
 
 #: Raw chunk cache per file: a few views' worth (HDF5's default is 1 MiB).
 CHUNK_CACHE_BYTES = 16 << 20
@@ -100,6 +101,40 @@ def _attrs(obj: h5py.HLObject) -> dict[str, Any]:
 
 #: Object entries a reader keeps (a DataLoader worker asks for the same few objects often).
 ENTRY_CACHE = 4096
+#: Render groups whose metadata and dataset handles a reader keeps (a few KB each).
+RENDER_CACHE = 4096
+
+
+class _RenderObject:
+    """One object's render group in an open shard: its per-view metadata read once (the
+    compound ``view_meta`` in one read; a shard written before it, from its separate
+    datasets), and its image datasets opened as asked for."""
+
+    __slots__ = ("group", "meta", "shared", "views", "images", "_datasets")
+
+    def __init__(self, group: h5py.Group):
+        self.group = group
+        self._datasets: dict[str, h5py.Dataset] = {}
+        names = set(group.keys())
+        self.images = tuple(k for k in RENDER_IMAGES if k in names)
+        if VIEW_META in names:
+            packed = group[VIEW_META][()]
+            fields = packed.dtype.names
+            self.meta = {k: np.ascontiguousarray(packed[k]) for k in VIEW_META_PER_VIEW
+                         if k in fields}
+            self.shared = {k: np.array(packed[k][0]) for k in VIEW_META_PER_OBJECT
+                           if k in fields}
+            self.views = len(packed)
+        else:  # written before view_meta: the same arrays from their own datasets
+            self.meta = {k: group[k][()] for k in VIEW_META_PER_VIEW if k in names}
+            self.shared = {k: group[k][()] for k in VIEW_META_PER_OBJECT if k in names}
+            self.views = int(self.dataset("rgb").shape[0])
+
+    def dataset(self, name: str) -> h5py.Dataset:
+        d = self._datasets.get(name)
+        if d is None:
+            d = self._datasets[name] = self.group[name]
+        return d
 
 
 class Objects(Mapping):
@@ -150,6 +185,7 @@ class Dataset:
         self._conn: sqlite3.Connection | None = None
         self._files: OrderedDict[str, h5py.File] = OrderedDict()
         self._entries: OrderedDict[str, dict] = OrderedDict()
+        self._renders: OrderedDict[tuple[str, str], _RenderObject] = OrderedDict()
         self._uids: list[str] | None = None
         try:
             meta = db.read_meta(self._connection())
@@ -171,6 +207,7 @@ class Dataset:
     def _check_pid(self) -> None:
         if os.getpid() != self._pid:  # inherited across a fork: never reuse those handles
             self._files, self._entries, self._conn = OrderedDict(), OrderedDict(), None
+            self._renders = OrderedDict()
             self._pid = os.getpid()
 
     def _cursor(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
@@ -276,7 +313,7 @@ class Dataset:
             "SELECT stage, record FROM failures WHERE uid = ? ORDER BY stage", (uid,))}
 
     def num_views(self, uid: str, scene: str) -> int:
-        return int(self._render_group(uid, scene)["rgb"].shape[0])
+        return self._render_object(uid, scene).views
 
     # ----------------------------------------------------------------- files
     def _file(self, rel: str) -> h5py.File:
@@ -292,8 +329,10 @@ class Dataset:
             raise ShardError(f"{path}: cannot open shard ({e})") from e
         self._files[rel] = f
         while len(self._files) > MAX_OPEN_FILES:
-            _, old = self._files.popitem(last=False)
+            gone, old = self._files.popitem(last=False)
             old.close()
+            for key in [k for k in self._renders if k[0] == gone]:
+                del self._renders[key]  # its handles closed with the file
         return f
 
     def _group(self, rel: str | None, uid: str, what: str) -> h5py.Group:
@@ -312,7 +351,24 @@ class Dataset:
         return self._group(self.info(uid).get("renders", {}).get(scene), uid,
                            f"render set '{scene}'")
 
+    def _render_object(self, uid: str, scene: str) -> _RenderObject:
+        """The cached render group of ``uid`` in set ``scene`` (metadata read once per open
+        shard)."""
+        self._check_pid()
+        rel = self.info(uid).get("renders", {}).get(scene)
+        key = (rel or "", uid)
+        r = self._renders.get(key)
+        if r is not None and r.group.id.valid:
+            self._renders.move_to_end(key)
+            return r
+        r = _RenderObject(self._group(rel, uid, f"render set '{scene}'"))
+        self._renders[key] = r
+        while len(self._renders) > RENDER_CACHE:
+            self._renders.popitem(last=False)
+        return r
+
     def close(self) -> None:
+        self._renders.clear()
         for f in self._files.values():
             if f.id.valid:
                 f.close()
@@ -325,6 +381,7 @@ class Dataset:
         state = self.__dict__.copy()
         # each process opens its own handles and its own index connection
         state["_files"], state["_conn"], state["_entries"] = OrderedDict(), None, OrderedDict()
+        state["_renders"] = OrderedDict()
         state["_uids"] = None  # read again where asked for, not shipped to every worker
         return state
 
@@ -347,31 +404,37 @@ class Dataset:
         return out
 
     def renders(self, uid: str, scene: str) -> dict[str, Any]:
-        """Every array of one object's render group (all views) plus ``"attrs"``."""
+        """Every array of one object's render group (all views) plus ``"attrs"`` (the
+        packed ``view_meta`` left out: its fields are the separate arrays)."""
         g = self._render_group(uid, scene)
-        out: dict[str, Any] = {k: g[k][()] for k in g.keys()}
+        out: dict[str, Any] = {k: g[k][()] for k in g.keys() if k != VIEW_META}
         out["attrs"] = _attrs(g)
         return out
 
-    def view(self, uid: str, scene: str, i: int) -> dict[str, np.ndarray]:
-        """One view: rgb (H,W,3) uint8, depth (H,W) f32, normal (H,W,3), mask (H,W) bool,
-        K (3,3) f32, world_to_camera (4,4) f32, azimuth, elevation (degrees), and the light
-        record where the set has one: light_on (2,), light_position (2,3) camera frame,
-        light_power (2,) W, light_temperature (2,) K, light_size (2,)."""
-        g = self._render_group(uid, scene)
-        n = g["rgb"].shape[0]
+    def view(self, uid: str, scene: str, i: int,
+             fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """One view: rgb (H,W,3) uint8, depth (H,W) f32, normal (H,W,3), mask (H,W) bool
+        (and albedo where the set has it), K (3,3) f32, world_to_camera (4,4) f32,
+        object_rotation (3,3) f32, azimuth, elevation (degrees), and the light record where
+        the set has one: light_on (2,), light_position (2,3) camera frame, light_power (2,) W,
+        light_temperature (2,) K, light_size (2,).
+
+        ``fields`` names the image arrays to read (e.g. ``("rgb",)``; None: every one the set
+        has); the metadata comes with every view, read once per object and open shard (one
+        read of its ``view_meta``), so a view read touches the image datasets asked for and
+        nothing else."""
+        r = self._render_object(uid, scene)
+        n = r.views
         if not -n <= i < n:
             raise IndexError(f"{uid}/{scene}: view {i} out of range (0..{n - 1})")
         i = i % n
-        out = {k: g[k][i] for k in ("rgb", "depth", "normal", "mask", "world_to_camera",
-                                     "azimuth", "elevation")}
-        out["K"] = g["K"][()]
-        out["object_rotation"] = g["object_rotation"][()]
-        if "albedo" in g:
-            out["albedo"] = g["albedo"][i]
-        for k in RENDER_LIGHTS:  # the lamps that were on (slot 0 area, 1 point)
-            if k in g:
-                out[k] = g[k][i]
+        if fields is None:
+            fields = r.images
+        out = {k: r.dataset(k)[i] for k in fields}
+        for k, v in r.meta.items():
+            out[k] = v[i].copy()  # the caller's own: the cache stays as read
+        for k, v in r.shared.items():
+            out[k] = v.copy()
         return out
 
     def sdf(self, uid: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -57,6 +57,14 @@ RENDER_OTHER = {
 #: The light record's datasets (render sets written before it lack them).
 RENDER_LIGHTS = ("light_on", "light_position", "light_power", "light_temperature",
                  "light_size")
+#: The per-view metadata of a render group gathered in one compound dataset of V rows (written
+#: beside the datasets above, which stay: a reader reads one small object instead of ten).
+#: Its fields: the per-view arrays below and the object's K and object_rotation (in each row).
+VIEW_META = "view_meta"
+VIEW_META_PER_VIEW = ("world_to_camera", "azimuth", "elevation") + RENDER_LIGHTS
+VIEW_META_PER_OBJECT = ("K", "object_rotation")
+#: The image datasets of a view (read only when asked for).
+RENDER_IMAGES = ("rgb", "depth", "normal", "mask", "albedo")
 RENDER_REQUIRED = ("rgb", "depth", "normal", "mask", "K", "world_to_camera", "azimuth",
                    "elevation", "object_rotation")
 

@@ -3,7 +3,9 @@ into place when complete, so a shard on disk under its final name is always whol
 
 Views are chunked one per chunk (reading one view reads about one view's bytes) and
 compressed with gzip (shuffled), which every HDF5 reader decodes; float point arrays are
-stored contiguous and uncompressed, so a training sample reads them in one go. Files carry
+stored contiguous and uncompressed, so a training sample reads them in one go. A render
+group also holds its per-view metadata (poses, angles, lights, K) gathered in one compound
+dataset, ``view_meta``, beside the separate datasets the schema names. Files carry
 no timestamps, so the same objects give byte-identical shards.
 """
 
@@ -22,7 +24,8 @@ import numpy as np
 
 from ..errors import ShardError
 from ..fileio import file_sha256
-from .schema import SHARD_SCHEMA, object_group
+from .schema import (SHARD_SCHEMA, VIEW_META, VIEW_META_PER_OBJECT, VIEW_META_PER_VIEW,
+                     object_group)
 
 COMPRESSION = "gzip"
 COMPRESSION_LEVEL = 3
@@ -57,6 +60,30 @@ def _layout(arr: np.ndarray, per_view: bool) -> dict:
     rows = max(1, min(arr.shape[0], (256 << 10) // row))
     return dict(chunks=(rows,) + arr.shape[1:], compression=COMPRESSION,
                 compression_opts=COMPRESSION_LEVEL, shuffle=arr.dtype.itemsize > 1)
+
+
+def view_meta(arrays: dict[str, np.ndarray]) -> np.ndarray | None:
+    """The render group's per-view metadata as one (V,) compound array (schema.VIEW_META):
+    a field per per-view array present (its row shape and dtype) and K and object_rotation
+    repeated in every row; None when the arrays hold no ``world_to_camera``."""
+    if "world_to_camera" not in arrays:
+        return None
+    n = len(arrays["world_to_camera"])
+    fields, values = [], {}
+    for name in VIEW_META_PER_VIEW + VIEW_META_PER_OBJECT:
+        if name not in arrays:
+            continue
+        a = np.asarray(arrays[name])
+        if name in VIEW_META_PER_OBJECT:
+            a = np.broadcast_to(a, (n,) + a.shape)
+        elif len(a) != n:
+            return None  # not one row per view: leave the separate datasets alone
+        fields.append((name, a.dtype, a.shape[1:]))
+        values[name] = a
+    out = np.zeros(n, dtype=np.dtype(fields))
+    for name, a in values.items():
+        out[name] = a
+    return out
 
 
 def temp_name(name: str) -> str:
@@ -107,6 +134,9 @@ class ShardWriter:
                 arr = np.ascontiguousarray(arrays[name])
                 g.create_dataset(name, data=arr, track_times=False,
                                  **_layout(arr, self.per_view))
+            meta = view_meta(arrays) if self.per_view and VIEW_META not in arrays else None
+            if meta is not None:  # one small object a reader reads instead of ten
+                g.create_dataset(VIEW_META, data=meta, track_times=False)
             for k in sorted(attrs):
                 g.attrs[k] = _attr_value(attrs[k])
         except (OSError, RuntimeError) as e:
