@@ -157,3 +157,37 @@ def test_select_uids_by_subset(boxes3):
     class Reader:
         uids, objects = boxes3.uids, table
     assert select_uids(Reader(), "all", "basic") == ["box000"]
+
+
+@pytest.mark.parametrize("task,input_kind", [("sdfnet", "img"), ("sdfnet", "gt"),
+                                             ("estimator", "img")])
+def test_items_read_only_the_image_arrays_their_input_needs(boxes3, tmp_path, task,
+                                                            input_kind):
+    """From shards the trainer reads the arrays its input needs (img: rgb, depth, mask; gt:
+    depth, normal, mask), and its items are those made from whole views."""
+    from shapegen_data.shards import open_dataset
+    ds = open_dataset(boxes3.write(tmp_path / "ds"))
+    whole = open_dataset(tmp_path / "ds")
+
+    class WholeViews:  # a reader whose view() cannot select: every image array
+        def __getattr__(self, name):
+            return getattr(whole, name)
+
+        def view(self, uid, scene, i):
+            return whole.view(uid, scene, i)
+
+    asked = []
+    view = ds.view
+    ds.view = lambda *a, **kw: asked.append(kw.get("fields")) or view(*a, **kw)
+    kw = dict(task=task, input_kind=input_kind, n_points=300, image_size=32)
+    disk, memory = ViewDataset(ds, ds.uids, "basic", **kw), ViewDataset(
+        WholeViews(), ds.uids, "basic", **kw)
+    for key in [(0, 0), (1, 5), (2, 7)]:
+        a, b = disk[key], memory[key]
+        assert sorted(a) == sorted(b)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    want = {("sdfnet", "img"): {"rgb", "depth", "mask"},
+            ("sdfnet", "gt"): {"depth", "normal", "mask"},
+            ("estimator", "img"): {"rgb", "depth", "normal", "mask"}}[(task, input_kind)]
+    assert asked and all(set(f) == want for f in asked)

@@ -23,7 +23,8 @@ from torch.utils.data import Dataset, Sampler
 from ..errors import InputError
 from ..shards import open_dataset
 from .frames import frame_rotation, to_frame
-from .inputs import estimator_target, input_channels, rgb_input, sketch_input
+from .inputs import (depth_range, estimator_target, input_channels, resize_nearest, rgb_input,
+                     sketch_input)
 
 TRAIN_STREAM, VAL_STREAM, EVAL_STREAM = 0, 1, 2
 TASKS = ("sdfnet", "estimator")
@@ -75,6 +76,15 @@ def geometry_arrays(reader, uid: str, names: tuple[str, ...]) -> dict[str, Any]:
         return reader.geometry(uid, names=names)
     except TypeError:
         return reader.geometry(uid)
+
+
+def view_arrays(reader, uid: str, renders: str, v: int, fields: tuple[str, ...]) -> dict:
+    """View ``v`` with the image arrays ``fields`` (and its metadata); a reader that cannot
+    select reads them all."""
+    try:
+        return reader.view(uid, renders, v, fields=fields)
+    except TypeError:
+        return reader.view(uid, renders, v)
 
 
 def num_views(reader, uid: str, renders: str) -> int:
@@ -201,10 +211,22 @@ class ViewDataset(Dataset):
         from the object frame to the frame of ``coords``, ``camera_rotation`` (3, 3), that of
         ``world_to_camera``, ``camera_translation`` (3,), ``K`` (3, 3) and ``rgb``, the view as
         stored."""
-        view = self.reader.view(uid, self.renders, v)
+        rgb_in = self.task == "estimator" or self.input_kind in ("img", "est")
+        # the image arrays this item uses and no others (normals: the estimator's target
+        # and the gt input; rgb: the image inputs and the evaluation's view)
+        normals = self.task == "estimator" or not rgb_in
+        fields = ("depth", "mask") + (("rgb",) if rgb_in or not with_sdf else ()) + (
+            ("normal",) if normals else ())
+        view = view_arrays(self.reader, uid, self.renders, v, fields)
         s = self.image_size
         out: dict[str, np.ndarray] = {"index": np.int64(index), "view": np.int64(v)}
-        target, mask, rng_d = estimator_target(view["depth"], view["normal"], view["mask"], s)
+        if normals:
+            target, mask, rng_d = estimator_target(view["depth"], view["normal"],
+                                                   view["mask"], s)
+        else:  # the same mask and depth range as estimator_target's
+            silhouette = np.asarray(view["mask"], dtype=bool)
+            mask = resize_nearest(silhouette, s)[None].astype(np.float32)
+            rng_d = depth_range(view["depth"], silhouette)
         out["mask"] = mask
         out["depth_range"] = rng_d
         if self.task == "estimator" or self.input_kind in ("img", "est"):
