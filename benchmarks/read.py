@@ -2,9 +2,26 @@
 content in the original per-file layout, read the original way; and bytes per object.
 
 A training sample = one random view's rgb, depth, normal and mask, plus 2,048 random SDF
-samples of the object. The original layout (one folder per object): a PNG per view for the
-image, the normals and the segmentation, an EXR per view for depth, and one NPZ of SDF
-samples, each opened per sample.
+samples of the object (``--fields`` picks the image arrays: ``rgb,depth,mask`` is what the
+trainer reads for its img input). The original layout (one folder per object): a PNG per
+view for the image, the normals and the segmentation, an EXR per view for depth, and one NPZ
+of SDF samples, each opened per sample.
+
+Three layouts, timed in interleaved rounds (each round times every layout once, so load from
+other processes hits them alike; min and median of the rounds are reported):
+
+- ``shards``: this reader on shards with the packed per-view metadata (``view_meta``);
+- ``shards_old``: the same reader on the same shards without ``view_meta`` (as written
+  before it: the metadata read from its ten separate datasets);
+- ``original``: the per-file layout.
+
+Cold cache (the default): before each sample the files that sample reads are dropped from the
+page cache (``posix_fadvise(DONTNEED)``, after a sync), and the reader runs without HDF5's
+chunk cache, so every image and SDF byte comes from the disk, as in an epoch over a dataset
+larger than memory; the reader keeps its files open, as a training worker does (what HDF5
+has read of a file's structure stays). ``--reopen`` also closes the reader's files before
+each sample (the structure read again from the disk too: the worst case, a file per sample).
+``--warm`` reads with every cache warm.
 
     .venv/bin/python benchmarks/read.py                   # builds a small dataset first
     .venv/bin/python benchmarks/read.py --dataset OUT     # an existing dataset
@@ -13,17 +30,22 @@ samples, each opened per sample.
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from shapegen_data.shards import open_dataset  # noqa: E402
+from shapegen_data.shards import open_dataset, reader as shard_reader  # noqa: E402
+from shapegen_data.shards.schema import VIEW_META  # noqa: E402
+from shapegen_data.shards.writer import view_meta  # noqa: E402
 
 
 def build_small(out: Path, views: int, resolution: int) -> Path:
@@ -56,26 +78,70 @@ def write_original_layout(ds, scene: str, dst: Path) -> None:
         np.savez(d / "sdf.npz", points=g["sdf_points"], values=g["sdf_values"])
 
 
-def read_original(dst: Path, uid: str, view: int, rng) -> None:
+def read_original(dst: Path, uid: str, view: int, rng, fields) -> None:
     import OpenEXR
     from PIL import Image
     d = dst / uid
-    np.asarray(Image.open(d / f"{view:02d}.png").convert("RGB"))
-    np.asarray(Image.open(d / f"{view:02d}_normal.png"))
-    np.asarray(Image.open(d / f"{view:02d}_seg.png"))
-    with OpenEXR.File(str(d / f"{view:02d}_depth.exr")) as f:
-        f.channels()["Z"].pixels.copy()
+    if "rgb" in fields:
+        np.asarray(Image.open(d / f"{view:02d}.png").convert("RGB"))
+    if "normal" in fields:
+        np.asarray(Image.open(d / f"{view:02d}_normal.png"))
+    if "mask" in fields:
+        np.asarray(Image.open(d / f"{view:02d}_seg.png"))
+    if "depth" in fields:
+        with OpenEXR.File(str(d / f"{view:02d}_depth.exr")) as f:
+            f.channels()["Z"].pixels.copy()
     z = np.load(d / "sdf.npz")
     p, v = z["points"], z["values"]
     idx = rng.choice(len(p), 2048, replace=False)
     p[idx], v[idx]
 
 
-def bench(fn, n: int) -> float:
-    t0 = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return n / (time.perf_counter() - t0)
+def original_files(dst: Path, uid: str, view: int, fields) -> list[Path]:
+    d = dst / uid
+    names = {"rgb": f"{view:02d}.png", "normal": f"{view:02d}_normal.png",
+             "mask": f"{view:02d}_seg.png", "depth": f"{view:02d}_depth.exr"}
+    return [d / names[k] for k in fields if k in names] + [d / "sdf.npz"]
+
+
+def drop_cached(paths) -> None:
+    """Drop the files' pages from the page cache (their bytes come from the disk next)."""
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def add_view_meta(out: Path) -> None:
+    """Give every render group of dataset ``out`` its packed view_meta (a copy made from a
+    build before view_meta existed gets what the writer now writes)."""
+    for path in sorted((out / "renders").rglob("*.h5")):
+        with h5py.File(path, "a") as f:
+            for uid, g in f["objects"].items():
+                if VIEW_META not in g:
+                    packed = view_meta({k: g[k][()] for k in g.keys()})
+                    if packed is not None:
+                        g.create_dataset(VIEW_META, data=packed, track_times=False)
+
+
+def strip_view_meta(out: Path) -> None:
+    """Remove view_meta from every render group: shards as written before it."""
+    for path in sorted((out / "renders").rglob("*.h5")):
+        with h5py.File(path, "a") as f:
+            for uid, g in f["objects"].items():
+                if VIEW_META in g:
+                    del g[VIEW_META]
+
+
+def reopen_files(ds) -> None:
+    """Close the reader's HDF5 files (page cache aside, HDF5 keeps chunks and metadata)."""
+    for f in ds._files.values():
+        if f.id.valid:
+            f.close()
+    ds._files.clear()
+    ds._renders.clear()
 
 
 def main() -> None:
@@ -84,50 +150,94 @@ def main() -> None:
     ap.add_argument("--scene", default="lrbg")
     ap.add_argument("--views", type=int, default=25)
     ap.add_argument("--resolution", type=int, default=256)
-    ap.add_argument("--samples", type=int, default=300, help="samples to time per layout")
+    ap.add_argument("--samples", type=int, default=100, help="samples per layout per round")
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--fields", default="rgb,depth,normal,mask")
+    ap.add_argument("--warm", action="store_true", help="page cache and HDF5 caches warm")
+    ap.add_argument("--reopen", action="store_true",
+                    help="cold, and the shards reopened before each sample")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
+    fields = tuple(k for k in args.fields.split(",") if k)
+    cold = not args.warm
+    mode = "warm" if args.warm else ("cold, files reopened per sample" if args.reopen
+                                     else "cold")
+    if cold:  # no decompressed chunk is read twice from memory
+        shard_reader.CHUNK_CACHE_BYTES = 0
+    load = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(dir=os.environ.get("READ_BENCH_TMP", "/var/tmp")) as tmp:
         tmp = Path(tmp)
-        out = args.dataset or build_small(tmp / "ds", args.views, args.resolution)
-        ds = open_dataset(out)
+        src = args.dataset or build_small(tmp / "built", args.views, args.resolution)
+        new, old = tmp / "ds", tmp / "ds_old"
+        shutil.copytree(src, new)
+        shutil.copytree(src, old)
+        add_view_meta(new)
+        strip_view_meta(old)
+        ds, ds_old = open_dataset(new), open_dataset(old)
         uids = [u for u in ds.uids if args.scene in ds.info(u).get("renders", {})]
         orig = tmp / "original"
         write_original_layout(ds, args.scene, orig)
+        os.sync()  # written pages must be clean before they can be dropped
         rng = np.random.default_rng(0)
         nviews = {u: ds.num_views(u, args.scene) for u in uids}
 
-        def shard_sample():
+        def shard_sample(reader, root):
             u = uids[rng.integers(len(uids))]
-            ds.view(u, args.scene, int(rng.integers(nviews[u])))
-            ds.sdf(u, 2048, rng)
+            info = reader.info(u)
+            if cold:
+                if args.reopen:
+                    reopen_files(reader)
+                drop_cached([root / info["geometry"], root / info["renders"][args.scene]])
+            reader.view(u, args.scene, int(rng.integers(nviews[u])), fields=fields)
+            reader.sdf(u, 2048, rng)
 
         def orig_sample():
             u = uids[rng.integers(len(uids))]
-            read_original(orig, u, int(rng.integers(nviews[u])), rng)
+            v = int(rng.integers(nviews[u]))
+            if cold:
+                drop_cached(original_files(orig, u, v, fields))
+            read_original(orig, u, v, rng, fields)
 
-        for f in (shard_sample, orig_sample):  # warm the page cache for both
-            bench(f, 20)
-        sps_shard = bench(shard_sample, args.samples)
-        sps_orig = bench(orig_sample, args.samples)
-        idx = ds.index
-        shard_bytes = sum(s["bytes"] for s in idx["shards"]
+        layouts = {"shards": lambda: shard_sample(ds, new),
+                   "shards_old": lambda: shard_sample(ds_old, old),
+                   "original": orig_sample}
+        for fn in layouts.values():  # imports, first opens
+            for _ in range(5):
+                fn()
+        rounds: dict[str, list[float]] = {k: [] for k in layouts}
+        for _ in range(args.rounds):
+            for k, fn in layouts.items():
+                t0 = time.perf_counter()
+                for _ in range(args.samples):
+                    fn()
+                rounds[k].append(args.samples / (time.perf_counter() - t0))
+        sps = {k: float(np.median(v)) for k, v in rounds.items()}
+        ratio = np.asarray(rounds["shards"]) / np.asarray(rounds["original"])
+        ratio_old = np.asarray(rounds["shards_old"]) / np.asarray(rounds["original"])
+        shard_bytes = sum(s["bytes"] for s in ds.shards()
                           if s["path"].startswith("geometry/") or
                           s["path"].startswith(f"renders/{args.scene}/"))
         # The original kept the SDF samples, not the watertight mesh or surface points.
         orig_bytes = sum(p.stat().st_size for p in orig.rglob("*") if p.is_file())
         orig_files = sum(1 for p in orig.rglob("*") if p.is_file())
         n = len(uids)
-        print(f"objects: {n}, views per object: {max(nviews.values())}, "
-              f"resolution: {ds.view(uids[0], args.scene, 0)['rgb'].shape[0]} px")
-        print(f"{'layout':<28}{'samples/s':>12}{'MB/object':>12}{'files/object':>14}")
-        print(f"{'shards (geometry + render)':<28}{sps_shard:>12.1f}"
-              f"{shard_bytes / n / 1e6:>12.2f}{'(shared)':>14}")
-        print(f"{'original per-file':<28}{sps_orig:>12.1f}{orig_bytes / n / 1e6:>12.2f}"
-              f"{orig_files / n:>14.0f}")
-        print(f"speed-up: {sps_shard / sps_orig:.2f}x "
-              "(shard bytes include the watertight mesh, surface and IoU points)")
-        print(f"BENCH read: shards {sps_shard:.1f} samples/s | original per-file layout "
-              f"{sps_orig:.1f} samples/s | {sps_shard / sps_orig:.2f}x")
+        print(f"objects: {n}, views per object: {max(nviews.values())}, resolution: "
+              f"{ds.view(uids[0], args.scene, 0)['rgb'].shape[0]} px, fields: "
+              f"{','.join(fields)} + 2048 SDF samples, {mode} cache, "
+              f"{args.rounds} interleaved rounds of {args.samples} samples, load average "
+              f"{load:.1f} at start, {os.cpu_count()} CPUs")
+        print(f"{'layout':<34}{'samples/s median':>18}{'min':>8}{'max':>8}{'MB/object':>11}")
+        for k, label in (("shards", "shards (view_meta)"),
+                         ("shards_old", "shards written before view_meta"),
+                         ("original", "original per-file")):
+            mb = (orig_bytes if k == "original" else shard_bytes) / n / 1e6
+            print(f"{label:<34}{sps[k]:>18.1f}{min(rounds[k]):>8.1f}{max(rounds[k]):>8.1f}"
+                  f"{mb:>11.2f}")
+        print(f"original files per object: {orig_files / n:.0f}; shard bytes include the "
+              "watertight mesh, surface and IoU points")
+        print(f"BENCH read: shards {sps['shards']:.1f} samples/s | original per-file layout "
+              f"{sps['original']:.1f} samples/s | {np.median(ratio):.2f}x median of rounds "
+              f"(min {ratio.min():.2f}x), old-layout shards {np.median(ratio_old):.2f}x; "
+              f"{mode}, fields {','.join(fields)}, load {load:.1f}")
 
 
 if __name__ == "__main__":
