@@ -20,6 +20,11 @@ Rows, each measured in this run on this machine (a row that cannot run here says
 GPU_BENCH_TINY=1 shrinks everything (32 px, 2 samples, 2 views, batch 4, 64 points, grids
 of 16 and 32 cells, the CPU) so the script's every path runs in a few minutes on a laptop;
 the figures are then only a check that it works, not measurements.
+Offline (``gpu.sh --no-install``, the Python it is given): a section whose packages are
+missing says so in one line and is skipped (Cycles without bpy; see NEEDS); without Cycles the
+trainer, loader and eval rows run on synthetic shards (ray-cast boxes written through the
+shard writer, the same reader and trainer). The package code these rows use runs on numpy 2.
+
 SHAPEGEN_CYCLES_BACKEND (OPTIX or CUDA) is set for each render row; the render worker honours
 it only if render/blender.py reads it (otherwise the CUDA row repeats the first backend found
 and says so).
@@ -55,6 +60,35 @@ S = dict(  # sizes: the issue's, or tiny for the CPU test
     sdf_points=2000 if TINY else 100_000)
 
 
+#: What each section imports beyond numpy, h5py and the standard library (a section whose
+#: packages are missing is skipped with one line; gpu_wheels.sh downloads the small ones).
+NEEDS = {
+    "shards": ("trimesh", "scipy", "skimage", "igl", "manifold3d", "fast_simplification",
+               "tomli_w"),
+    "render": ("bpy",),
+    "geometry": ("trimesh", "scipy", "skimage", "igl", "manifold3d", "fast_simplification",
+                 "tomli_w"),
+    "train": ("torch", "trimesh", "tomli_w"),
+    "loader": ("torch", "trimesh", "tomli_w"),
+    "eval": ("torch", "trimesh", "scipy", "skimage", "pykdtree", "tomli_w"),
+}
+
+
+def missing(name: str) -> list[str]:
+    """The packages section ``name`` needs that this Python cannot import."""
+    import importlib.util  # noqa: PLC0415
+    return [m for m in NEEDS.get(name, ()) if importlib.util.find_spec(m) is None]
+
+
+def skip_if_missing(table: "Table", name: str) -> bool:
+    """True (and one 'skipped' line) when section ``name``'s packages are missing."""
+    gone = missing(name)
+    if gone:
+        table.add(name, "skipped", None, "", f"missing: {', '.join(gone)}")
+        print(f"  ({name}: skipped, missing {', '.join(gone)})", flush=True)
+    return bool(gone)
+
+
 def cuda_available() -> bool:
     try:
         import torch  # noqa: PLC0415
@@ -64,8 +98,15 @@ def cuda_available() -> bool:
 
 
 def gpu_count() -> int:
-    from shapegen_data.render.devices import count_gpus  # noqa: PLC0415
-    return count_gpus()
+    try:
+        from shapegen_data.render.devices import count_gpus  # noqa: PLC0415
+        return count_gpus()
+    except ImportError:  # the render package's imports missing: ask torch
+        try:
+            import torch  # noqa: PLC0415
+            return torch.cuda.device_count()
+        except ImportError:
+            return 0
 
 
 class Table:
@@ -103,6 +144,22 @@ def section(table: Table, name: str, fn, *args):
 
 
 # ------------------------------------------------------------------------------ sections
+def synthetic_shards(table: Table, work: Path) -> tuple[Path, str]:
+    """Real shards without Blender or the geometry stage (an offline GPU node): ray-cast
+    boxes written through the shard writer (sdfnet.synthetic), the trainer's input as a
+    real dataset on disk; the figures are those of the trainer, loader and eval on them."""
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: PLC0415
+
+    t0 = time.perf_counter()
+    n = 4 if TINY else 32
+    out = SyntheticDataset(n, views=S["views"], resolution=S["resolution"], dof=3,
+                           sdf_points=S["sdf_points"], surface_points=S["sdf_points"],
+                           scene="synthetic").write(work / "synthetic")
+    table.add("shards", "synthetic boxes (no Blender or geometry)", time.perf_counter() - t0,
+              "s", f"{n} objects, {S['views']} views, {S['resolution']} px")
+    return out, "synthetic"
+
+
 def build_shards(table: Table, work: Path) -> Path:
     """Geometry of the bundled meshes (the real shards every other row reads)."""
     from shapegen_data.pipeline import build_dataset  # noqa: PLC0415
@@ -297,23 +354,31 @@ def main(argv=None) -> int:
         print("  no GPU here: the render rows run on the CPU, the trainer on the CPU "
               "(figures are not GPU figures)", flush=True)
     try:
-        dataset = section(table, "shards", build_shards, work)
-        lrbg = None
-        if dataset is not None:
+        dataset, lrbg = None, None
+        if not skip_if_missing(table, "shards"):
+            dataset = section(table, "shards", build_shards, work)
+        if dataset is not None and not skip_if_missing(table, "render"):
             src = section(table, "render", render_rows, dataset)
             if src is not None and src.exists():
                 lrbg = src.name
-        section(table, "geometry", geometry_row, work)
+        if not skip_if_missing(table, "geometry"):
+            section(table, "geometry", geometry_row, work)
+        if not lrbg and not missing("train"):  # no Cycles here: the trainer on synthetic shards
+            made = section(table, "shards", synthetic_shards, work)
+            if made:
+                dataset, lrbg = made
         run, step_samples = None, 0.0
         if dataset is not None and lrbg:
-            out = section(table, "train", train_rows, dataset, lrbg, work)
-            if out:
-                run, step_samples = out
-            section(table, "loader", loader_row, dataset, lrbg, step_samples)
-            if run is not None:
+            if not skip_if_missing(table, "train"):
+                out = section(table, "train", train_rows, dataset, lrbg, work)
+                if out:
+                    run, step_samples = out
+            if not skip_if_missing(table, "loader"):
+                section(table, "loader", loader_row, dataset, lrbg, step_samples)
+            if run is not None and not skip_if_missing(table, "eval"):
                 section(table, "eval", eval_rows, run, dataset, lrbg)
         else:
-            table.add("train", "needs the LRBg render", None, "", "render section failed")
+            table.add("train", "needs renders", None, "", "no render set and no synthetic one")
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)
@@ -321,7 +386,7 @@ def main(argv=None) -> int:
     table.print()
     if args.json:
         Path(args.json).write_text(json.dumps(table.rows, indent=1))
-    return 0 if all(r["what"] != "failed" for r in table.rows) else 1
+    return 0 if all(r["what"] != "failed" for r in table.rows) else 1  # skipped is fine
 
 
 if __name__ == "__main__":

@@ -16,8 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from ..geometry.surface import sample_surface
 from ..seeding import rng_for
@@ -156,6 +154,9 @@ def plot_floor(result: FloorResult, path: str | Path) -> Path:
     if len(result.uids) == 0:
         raise ValueError("no object was scored")
     path = Path(path)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415 - plots only
+    from matplotlib.figure import Figure  # noqa: PLC0415
+
     fig = Figure(figsize=(15, 4.5), dpi=100)
     FigureCanvasAgg(fig)
     ax_fs, ax_cd, ax_nc = fig.subplots(1, 3)

@@ -28,8 +28,6 @@ from typing import Any, Callable
 import numpy as np
 import torch
 import trimesh
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 from tqdm import tqdm
 
 from ..errors import InputError
@@ -297,6 +295,9 @@ def write_prediction(out_dir: Path, uid: str, verts: np.ndarray, faces: np.ndarr
         return
     to_cam = item["camera_rotation"] @ rotation.T  # the run's frame -> the camera frame
     h, w = item["rgb"].shape[:2]
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415 - plots only
+    from matplotlib.figure import Figure  # noqa: PLC0415
+
     fig = Figure(figsize=(9, 3))
     FigureCanvasAgg(fig)  # no pyplot: no global figure state, no GUI backend
     axes = fig.subplots(1, 3)
