@@ -85,7 +85,6 @@ def skip_if_missing(table: "Table", name: str) -> bool:
     gone = missing(name)
     if gone:
         table.add(name, "skipped", None, "", f"missing: {', '.join(gone)}")
-        print(f"  ({name}: skipped, missing {', '.join(gone)})", flush=True)
     return bool(gone)
 
 
@@ -378,7 +377,9 @@ def main(argv=None) -> int:
             if run is not None and not skip_if_missing(table, "eval"):
                 section(table, "eval", eval_rows, run, dataset, lrbg)
         else:
-            table.add("train", "needs renders", None, "", "no render set and no synthetic one")
+            for name in ("train", "loader", "eval"):
+                if not skip_if_missing(table, name):
+                    table.add(name, "skipped", None, "", "no render set to read")
     finally:
         if not args.work:
             shutil.rmtree(work, ignore_errors=True)

@@ -144,6 +144,32 @@ def reopen_files(ds) -> None:
     ds._renders.clear()
 
 
+def loader_rate(ds, root: Path, uids, args, cold: bool) -> None:
+    """Items/s of the trainer's ViewDataset in this process (what one DataLoader worker
+    makes: a random view at 224 px, 2,048 SDF points in the 3-DOF frame), for the img input
+    (rgb, depth, mask read) and the gt input (depth, normal, mask), interleaved rounds."""
+    from shapegen_data.sdfnet.data import ViewDataset
+    sets = {kind: ViewDataset(ds, uids, args.scene, input_kind=kind, coords="3dof",
+                              n_points=2048, image_size=224) for kind in ("img", "gt")}
+    rounds: dict[str, list[float]] = {k: [] for k in sets}
+    draw = 0
+    for _ in range(args.rounds):
+        for kind, vd in sets.items():
+            t0 = time.perf_counter()
+            for _ in range(args.samples):
+                draw += 1
+                if cold:
+                    u = uids[draw % len(uids)]
+                    info = ds.info(u)
+                    drop_cached([root / info["geometry"], root / info["renders"][args.scene]])
+                vd[(draw % len(uids), draw)]
+            rounds[kind].append(args.samples / (time.perf_counter() - t0))
+    for kind, r in rounds.items():
+        print(f"one loader worker, {kind} input: {np.median(r):.1f} items/s median "
+              f"(min {min(r):.1f}, max {max(r):.1f}); a step at batch 128 taking T s needs "
+              f"128 / (T x {np.median(r):.1f}) such workers")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, default=None)
@@ -154,6 +180,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--fields", default="rgb,depth,normal,mask")
     ap.add_argument("--warm", action="store_true", help="page cache and HDF5 caches warm")
+    ap.add_argument("--loader", action="store_true",
+                    help="also one DataLoader worker's items/s (the trainer's ViewDataset)")
     ap.add_argument("--reopen", action="store_true",
                     help="cold, and the shards reopened before each sample")
     args = ap.parse_args()
@@ -234,6 +262,8 @@ def main() -> None:
                   f"{mb:>11.2f}")
         print(f"original files per object: {orig_files / n:.0f}; shard bytes include the "
               "watertight mesh, surface and IoU points")
+        if args.loader:
+            loader_rate(ds, new, uids, args, cold)
         print(f"BENCH read: shards {sps['shards']:.1f} samples/s | original per-file layout "
               f"{sps['original']:.1f} samples/s | {np.median(ratio):.2f}x median of rounds "
               f"(min {ratio.min():.2f}x), old-layout shards {np.median(ratio_old):.2f}x; "
