@@ -10,6 +10,13 @@ read through the reader like any built dataset) into a temporary folder. The fir
 --warmup steps are left out. A step's time runs from the end of the previous step to the
 end of its optimizer update; its data time is how long it waited for its batch. On a GPU
 (--device cuda) the trainer uses mixed precision and channels-last, as in training.
+
+``--flops`` also measures what this machine attains (float32, torch's threads): a matmul
+(2,048^3) and a ResNet-18-like convolution (3x3, 64 -> 64 channels at 56 px, the batch's
+size; NCHW and channels-last), each the best of several timed calls, and counts the SDFNet
+step's FLOPs (forward and backward of the network at the batch, image size and points,
+torch.utils.flop_counter), so the step's share of the attainable FLOP/s is
+step FLOPs / step seconds / the better microbenchmark.
 """
 
 from __future__ import annotations
@@ -29,6 +36,64 @@ from shapegen_data.sdfnet.train import (TrainConfig, describe_device,  # noqa: E
                                         resolve_device, train)
 
 
+def _best_seconds(fn, reps: int = 5) -> float:
+    fn()  # warm: allocations, kernels chosen
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def attainable_flops(batch: int, device: str = "cpu") -> dict:
+    """FLOP/s of a float32 matmul and of a ResNet-18-like 3x3 convolution (NCHW and
+    channels-last) on ``device``, best of several calls."""
+    import torch
+    dev = torch.device(device)
+    sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
+    n = 2048
+    a, b = torch.randn(n, n, device=dev), torch.randn(n, n, device=dev)
+
+    def mm():
+        a @ b
+        sync()
+    out = {"matmul_2048": 2 * n ** 3 / _best_seconds(mm)}
+    conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False).to(dev)
+    x = torch.randn(batch, 64, 56, 56, device=dev)
+    flops = 2 * batch * 64 * 56 * 56 * 64 * 9
+    with torch.no_grad():
+        def c():
+            conv(x)
+            sync()
+        out["conv3x3_64_56px"] = flops / _best_seconds(c)
+        conv_cl = conv.to(memory_format=torch.channels_last)
+        x_cl = x.contiguous(memory_format=torch.channels_last)
+
+        def c_cl():
+            conv_cl(x_cl)
+            sync()
+        out["conv3x3_64_56px_channels_last"] = flops / _best_seconds(c_cl)
+    return out
+
+
+def step_flops(batch: int, image_size: int, points: int, input_kind: str) -> int:
+    """FLOPs of one SDFNet training step's forward and backward (torch's flop counter; the
+    optimizer's elementwise update left out)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from shapegen_data.sdfnet.inputs import input_channels
+    from shapegen_data.sdfnet.models import SDFNet
+    model = SDFNet(in_channels=input_channels(input_kind)).train()
+    x = torch.randn(batch, input_channels(input_kind), image_size, image_size)
+    p = torch.rand(batch, points, 3) - 0.5
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model(x, p).abs().mean().backward()
+    return int(counter.get_total_flops())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, default=None)
@@ -44,6 +109,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--flops", action="store_true",
+                    help="also the machine's attainable FLOP/s and the step's share of it")
     args = ap.parse_args(argv)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -77,6 +144,16 @@ def main(argv=None) -> int:
         "data_wait_share": data_time / step_time,
         "seconds_per_step": step_time / len(log),
     }
+    if args.flops:
+        import os
+        dev_type = "cuda" if "cuda" in str(resolve_device(args.device)) else "cpu"
+        result["load_average"] = os.getloadavg()[0]
+        result["attainable_flops"] = attainable_flops(args.batch_size, dev_type)
+        result["step_flops"] = step_flops(args.batch_size, args.image_size, args.points,
+                                          args.input_kind)
+        best = max(result["attainable_flops"].values())
+        result["step_flops_per_s"] = result["step_flops"] / result["seconds_per_step"]
+        result["share_of_attainable"] = result["step_flops_per_s"] / best
     if args.json:
         print(json.dumps(result, sort_keys=True))
     else:
@@ -86,6 +163,13 @@ def main(argv=None) -> int:
         print(f"  {result['steps_per_s']:.3f} steps/s, {result['samples_per_s']:.2f} samples/s "
               f"({result['seconds_per_step']:.2f} s/step over {len(log)} steps)")
         print(f"  waiting on data: {100 * result['data_wait_share']:.1f}% of step time")
+        if args.flops:
+            for k, v in result["attainable_flops"].items():
+                print(f"  attainable, {k}: {v / 1e9:.1f} GFLOP/s")
+            print(f"  SDFNet step: {result['step_flops'] / 1e9:.1f} GFLOP (forward + backward)"
+                  f", {result['step_flops_per_s'] / 1e9:.1f} GFLOP/s, "
+                  f"{100 * result['share_of_attainable']:.1f}% of the best microbenchmark "
+                  f"(load average {result['load_average']:.1f})")
         print(f"BENCH train: {result['samples_per_s']:.2f} samples/s on {result['device']} | "
               f"no baseline of the original's trainer here; {100 * result['data_wait_share']:.1f}"
               "% of each step spent waiting on data")
