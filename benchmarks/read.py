@@ -21,7 +21,8 @@ chunk cache, so every image and SDF byte comes from the disk, as in an epoch ove
 larger than memory; the reader keeps its files open, as a training worker does (what HDF5
 has read of a file's structure stays). ``--reopen`` also closes the reader's files before
 each sample (the structure read again from the disk too: the worst case, a file per sample).
-``--warm`` reads with every cache warm.
+``--warm`` reads with every cache warm. ``--first-touch`` forgets the reader's per-object metadata
+before each sample (each object seen once, as in an epoch over many objects).
 
     .venv/bin/python benchmarks/read.py                   # builds a small dataset first
     .venv/bin/python benchmarks/read.py --dataset OUT     # an existing dataset
@@ -182,6 +183,9 @@ def main() -> None:
     ap.add_argument("--warm", action="store_true", help="page cache and HDF5 caches warm")
     ap.add_argument("--loader", action="store_true",
                     help="also one DataLoader worker's items/s (the trainer's ViewDataset)")
+    ap.add_argument("--first-touch", action="store_true",
+                    help="forget each object's cached metadata before its sample (as in an "
+                         "epoch over many objects, each seen once)")
     ap.add_argument("--reopen", action="store_true",
                     help="cold, and the shards reopened before each sample")
     args = ap.parse_args()
@@ -189,6 +193,8 @@ def main() -> None:
     cold = not args.warm
     mode = "warm" if args.warm else ("cold, files reopened per sample" if args.reopen
                                      else "cold")
+    if args.first_touch:
+        mode += ", each object's metadata read afresh"
     if cold:  # no decompressed chunk is read twice from memory
         shard_reader.CHUNK_CACHE_BYTES = 0
     load = os.getloadavg()[0]
@@ -211,6 +217,8 @@ def main() -> None:
         def shard_sample(reader, root):
             u = uids[rng.integers(len(uids))]
             info = reader.info(u)
+            if args.first_touch:
+                reader._renders.clear()
             if cold:
                 if args.reopen:
                     reopen_files(reader)
