@@ -94,6 +94,47 @@ def step_flops(batch: int, image_size: int, points: int, input_kind: str) -> int
     return int(counter.get_total_flops())
 
 
+def interleaved_share(batch: int, image_size: int, points: int, input_kind: str,
+                      rounds: int = 3) -> dict:
+    """The SDFNet forward + backward (no optimizer, no data) timed in rounds alternating with
+    the matmul and the channels-last convolution in this process (a load spike hits all
+    alike): best seconds of each, the step's GFLOP/s and its share of the better one."""
+    import torch
+
+    from shapegen_data.sdfnet.inputs import input_channels
+    from shapegen_data.sdfnet.models import SDFNet
+    model = SDFNet(in_channels=input_channels(input_kind)).train()
+    x = torch.randn(batch, input_channels(input_kind), image_size, image_size)
+    p = torch.rand(batch, points, 3) - 0.5
+    n = 2048
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False).to(
+        memory_format=torch.channels_last)
+    xc = torch.randn(batch, 64, 56, 56).contiguous(memory_format=torch.channels_last)
+
+    def step():
+        model.zero_grad(set_to_none=True)
+        model(x, p).abs().mean().backward()
+
+    def cv():
+        with torch.no_grad():
+            conv(xc)
+    fns = {"step": step, "matmul": lambda: a @ b, "conv": cv}
+    for fn in fns.values():
+        fn()
+    best = {k: float("inf") for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    flops = step_flops(batch, image_size, points, input_kind)
+    rate = {"step": flops / best["step"], "matmul": 2 * n ** 3 / best["matmul"],
+            "conv": 2 * batch * 64 * 56 * 56 * 64 * 9 / best["conv"]}
+    return {"best_seconds": best, "flops_per_s": rate,
+            "share": rate["step"] / max(rate["matmul"], rate["conv"])}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, default=None)
@@ -154,6 +195,8 @@ def main(argv=None) -> int:
         best = max(result["attainable_flops"].values())
         result["step_flops_per_s"] = result["step_flops"] / result["seconds_per_step"]
         result["share_of_attainable"] = result["step_flops_per_s"] / best
+        result["interleaved"] = interleaved_share(args.batch_size, args.image_size,
+                                                  args.points, args.input_kind)
     if args.json:
         print(json.dumps(result, sort_keys=True))
     else:
@@ -169,7 +212,15 @@ def main(argv=None) -> int:
             print(f"  SDFNet step: {result['step_flops'] / 1e9:.1f} GFLOP (forward + backward)"
                   f", {result['step_flops_per_s'] / 1e9:.1f} GFLOP/s, "
                   f"{100 * result['share_of_attainable']:.1f}% of the best microbenchmark "
-                  f"(load average {result['load_average']:.1f})")
+                  f"(load average {result['load_average']:.1f}; the step from the run "
+                  "above, the microbenchmarks after it)")
+            il = result["interleaved"]
+            print(f"  interleaved in this process (forward + backward alone, best of rounds): "
+                  f"step {il['best_seconds']['step']:.2f} s, "
+                  f"{il['flops_per_s']['step'] / 1e9:.1f} GFLOP/s vs matmul "
+                  f"{il['flops_per_s']['matmul'] / 1e9:.1f}, conv (channels-last) "
+                  f"{il['flops_per_s']['conv'] / 1e9:.1f}: {100 * il['share']:.1f}% of the "
+                  "better")
         print(f"BENCH train: {result['samples_per_s']:.2f} samples/s on {result['device']} | "
               f"no baseline of the original's trainer here; {100 * result['data_wait_share']:.1f}"
               "% of each step spent waiting on data")
