@@ -25,11 +25,11 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..errors import MeshError
-from ..geometry.surface import sample_surface_unordered
+from ..geometry.surface import SurfaceSampler
 from ..seeding import rng_for
 from .metrics import (DEFAULT_THRESHOLDS, _check_convention, empty_scores, iou,
                       match_point_clouds, scores_from_matching, warn_empty)
-from .volume import (OCCNET_CUBE_SIDE, PAPER_CUBE_SIDE, has_surface, is_watertight,
+from .volume import (OCCNET_CUBE_SIDE, PAPER_CUBE_SIDE, is_watertight,
                      occupancy, original_strata, sample_near_surface, sample_uniform_cube)
 
 PRED_POINTS = 300_000
@@ -52,6 +52,19 @@ def cube_side(convention: str) -> float:
     """Side of the cube the uniform IoU points fill: 1.2 (paper) or 1.1 (occnet)."""
     _check_convention(convention)
     return PAPER_CUBE_SIDE if convention == "paper" else OCCNET_CUBE_SIDE
+
+
+def _sampler(vertices: np.ndarray, faces: np.ndarray) -> SurfaceSampler | None:
+    """The mesh's surface sampler, or None when it has no surface (no faces, an index out
+    of range, a non-finite vertex in a face or zero area: volume.has_surface's test, made on
+    the sampler's own areas, which a non-finite corner makes non-finite)."""
+    v = np.asarray(vertices).reshape(-1, 3)
+    f = np.asarray(faces).reshape(-1, 3)
+    if len(f) == 0 or len(v) == 0 or f.min() < 0 or f.max() >= len(v):
+        return None
+    with np.errstate(invalid="ignore", over="ignore"):
+        sampler = SurfaceSampler(v, f)
+    return None if sampler.empty else sampler
 
 
 def _iou_keys(out: dict, convention: str, uniform: float, near: float) -> None:
@@ -84,9 +97,11 @@ def score_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray,
     Returns a dict of floats (see :func:`.metrics.scores_from_matching` and the module doc).
     """
     pred_points = pred_points_for(convention, pred_points)
-    if not has_surface(gt_vertices, gt_faces):
+    gt_sampler = _sampler(gt_vertices, gt_faces)
+    if gt_sampler is None:
         raise MeshError("ground-truth mesh has no surface (no faces, NaN vertices or zero area)")
-    pred_ok = has_surface(pred_vertices, pred_faces)
+    pred_sampler = _sampler(pred_vertices, pred_faces)
+    pred_ok = pred_sampler is not None
     if compute_iou is None:
         compute_iou = is_watertight(gt_vertices, gt_faces) and (
             not pred_ok or is_watertight(pred_vertices, pred_faces))
@@ -94,10 +109,9 @@ def score_meshes(pred_vertices: np.ndarray, pred_faces: np.ndarray,
         warn_empty("predicted mesh has no surface (no faces, NaN vertices or zero area)")
         return _empty(thresholds, convention, compute_iou)
 
-    p, pn = sample_surface_unordered(pred_vertices, pred_faces, pred_points,
-                           rng_for(seed, uid, "metrics", "pred_surface"))
-    g, gn = sample_surface_unordered(gt_vertices, gt_faces, gt_points,
-                           rng_for(seed, uid, "metrics", "gt_surface"))
+    p, pn = pred_sampler.sample_unordered(pred_points,
+                                          rng_for(seed, uid, "metrics", "pred_surface"))
+    g, gn = gt_sampler.sample_unordered(gt_points, rng_for(seed, uid, "metrics", "gt_surface"))
     out = scores_from_matching(match_point_clouds(p, g, pn, gn, workers, caller_order=False),
                                thresholds,
                                convention)
@@ -151,15 +165,16 @@ def score_against_object(pred_vertices: np.ndarray, pred_faces: np.ndarray,
         g, gn = g[pick], gn[pick]
     if len(g) == 0 or not np.isfinite(g).all():
         raise MeshError(f"object {uid!r}: stored surface points are empty or not finite")
-    pred_ok = has_surface(pred_vertices, pred_faces)
+    pred_sampler = _sampler(pred_vertices, pred_faces)
+    pred_ok = pred_sampler is not None
     if compute_iou is None:
         compute_iou = not pred_ok or is_watertight(pred_vertices, pred_faces)
     if not pred_ok:
         warn_empty(f"object {uid!r}: predicted mesh has no surface")
         return _empty(thresholds, convention, compute_iou)
 
-    p, pn = sample_surface_unordered(pred_vertices, pred_faces, pred_points,
-                           rng_for(seed, uid, "metrics", "pred_surface"))
+    p, pn = pred_sampler.sample_unordered(pred_points,
+                                          rng_for(seed, uid, "metrics", "pred_surface"))
     out = scores_from_matching(match_point_clouds(p, g, pn, gn, workers, caller_order=False),
                                thresholds,
                                convention)
