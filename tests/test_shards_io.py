@@ -214,3 +214,37 @@ def test_second_writer_is_refused(tmp_path):
     with DatasetState(tmp_path / "ds"):
         with pytest.raises(InputError, match="another shapegen process"):
             DatasetState(tmp_path / "ds")
+
+
+def test_verify_checks_view_meta_against_the_datasets(tmp_path):
+    """A render group whose packed view_meta disagrees with its own datasets (checksums
+    right) is a problem verify names; a consistent one passes."""
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from shapegen_data.shards.verify import verify_report
+    from shapegen_data.shards.writer import view_meta
+
+    good = SyntheticDataset(2, views=3, resolution=16).write(tmp_path / "good")
+    def render_problems(out):  # (synthetic geometry lacks the geometry stage's attributes)
+        return [p for p in verify_report(out, workers=1).problems if p.startswith("renders/")]
+
+    assert render_problems(good) == []
+    bad = SyntheticDataset(2, views=3, resolution=16).write(tmp_path / "bad")
+    rel = "renders/basic/shard-00000.h5"
+    ds = open_dataset(bad)
+    arrays = {u: {k: v for k, v in ds.renders(u, "basic").items() if k != "attrs"}
+              for u in ds.uids}
+    attrs = {u: ds.renders(u, "basic")["attrs"] for u in ds.uids}
+    ds.close()
+    packed = view_meta(arrays[ds.uids[1]])
+    packed["azimuth"][1] += 10.0  # a wrong angle in the packed copy only
+    arrays[ds.uids[1]]["view_meta"] = packed
+    w = ShardWriter(bad / rel, kind="render", key="synthetic", scene="basic", per_view=True)
+    for u in sorted(arrays):
+        w.add(u, arrays[u], attrs[u])
+    entry = w.close()
+    with DatasetState(bad) as st:
+        st.add_shard({**entry, "path": rel, "kind": "render"})
+        st.save()
+    problems = render_problems(bad)
+    assert any("view_meta field azimuth disagrees" in p for p in problems), problems
+    assert len(problems) == 1

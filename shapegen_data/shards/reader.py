@@ -133,7 +133,11 @@ class _RenderObject:
     def dataset(self, name: str) -> h5py.Dataset:
         d = self._datasets.get(name)
         if d is None:
-            d = self._datasets[name] = self.group[name]
+            try:
+                d = self._datasets[name] = self.group[name]
+            except KeyError:
+                raise KeyError(f"{self.group.file.filename}: {self.group.name} has no "
+                               f"dataset '{name}'") from None
         return d
 
 

@@ -28,6 +28,7 @@ from ..fileio import file_sha256
 from ..geometry.sdf import unsigned_distance
 from .reader import open_dataset
 from .schema import (GEOMETRY, GEOMETRY_ATTRS, GEOMETRY_DIR, RENDER_OTHER, RENDER_REQUIRED, RENDER_VIEWS,
+                     VIEW_META, VIEW_META_PER_OBJECT,
                      SHARD_SCHEMA, check_shape, object_group)
 
 #: Back-projected depth may sit this far from the watertight surface (normalized units), on
@@ -82,6 +83,20 @@ def _check_render(g: h5py.Group, where: str, mesh: tuple | None, pixels: int,
     problems = _check_arrays(g, specs, RENDER_REQUIRED, where)
     if problems:
         return problems
+    if VIEW_META in g:  # the packed copy a reader uses must say what the datasets say
+        packed = g[VIEW_META][()]
+        names = packed.dtype.names or ()
+        for k in names:
+            want = g[k][()] if k in g else None
+            if k in VIEW_META_PER_OBJECT and want is not None:
+                want = np.broadcast_to(want, (len(packed),) + want.shape)
+            if want is None or not np.array_equal(packed[k], want):
+                problems.append(f"{where}: {VIEW_META} field {k} disagrees with dataset {k}")
+        if "world_to_camera" in g and len(packed) != len(g["world_to_camera"]):
+            problems.append(f"{where}: {VIEW_META} has {len(packed)} rows for "
+                            f"{len(g['world_to_camera'])} views")
+        if problems:
+            return problems
     depth, mask = g["depth"][()], g["mask"][()]
     if not np.array_equal(mask, depth > 0):
         bad = int((mask != (depth > 0)).sum())
