@@ -85,16 +85,18 @@ def make_stage_render(cfg: BuildConfig, scene: SceneConfig, name: str,
     return Stage("render", name, f"{RENDERS_DIR}/{name}", key, scene, bgs)
 
 
-def _source_sha(state: DatasetState, rec: Record) -> str:
-    """sha256 of the source file, reused from the index while size and mtime match."""
+def _source_sha(state: DatasetState, rec: Record) -> tuple[str, list[int]]:
+    """(sha256 of the source file, its [size, mtime_ns]); the hash is reused from the index
+    while size and mtime match the ones stored with it. Stores nothing: the stat belongs in
+    the entry only beside the hash it was taken with, so only a caller that adopts the hash
+    stores both (a caller that keeps the old hash and stored the new stat would make later
+    runs trust the old hash for the edited file)."""
     st = rec.path.stat()
     entry = state.objects.get(rec.uid, {})
     stat = [st.st_size, st.st_mtime_ns]
     if entry.get("source_stat") == stat and entry.get("source_sha256"):
-        return entry["source_sha256"]
-    sha = file_sha256(rec.path)
-    entry["source_stat"] = stat
-    return sha
+        return entry["source_sha256"], stat
+    return file_sha256(rec.path), stat
 
 
 def _progress(total: int, desc: str) -> tqdm:
@@ -173,7 +175,7 @@ def _prepare_objects(state: DatasetState, records: list[Record], subsets: dict[s
                      split=subsets.get(rec.uid, ""), source_path=rec.rel_path)
         entry.setdefault("renders", {})
         try:
-            entry["source_sha256"] = _source_sha(state, rec)
+            entry["source_sha256"], entry["source_stat"] = _source_sha(state, rec)
         except OSError as e:
             state.record_failure(rec.uid, "source", f"{rec.path}: unreadable source "
                                  f"({e.strerror or e})", "", cls="transient")
@@ -349,7 +351,7 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
             why = None
             if not rec.path.is_file():
                 why = f"{rec.path}: source mesh not found"
-            elif _source_sha(state, rec) != o["source_sha256"]:
+            elif _source_sha(state, rec)[0] != o["source_sha256"]:  # the entry keeps its stat
                 why = (f"{rec.path}: source changed since the dataset was built "
                        f"(rerun shapegen build to update its geometry)")
             if why:
