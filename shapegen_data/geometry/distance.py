@@ -2,10 +2,25 @@
 
 A BVH (fcpw, float32, about six times faster than libigl's AABB tree here; libigl when fcpw is
 missing) finds each query's nearest triangle; the distance to that triangle is then recomputed
-in float64, so the values are exact to about 1e-7 whatever the BVH's precision. The sign
-comes from the angle-weighted pseudonormal of the nearest feature (face, edge or vertex;
-Baerentzen and Aanaes 2005), which is exact on a closed, outward-oriented 2-manifold and needs
-no winding-number or ray query. Negative inside (CONTRACT.md).
+in float64, so the values are exact to about 1e-7 whatever the BVH's precision. Negative
+inside (CONTRACT.md). Signs are those of the generalized winding number wherever it is clear
+(at least WINDING_CLEAR from 0.5), and never depend on how the vertices are indexed: the
+connectivity they use is that of the vertices merged by position (a mesh split at texture
+seams, as ShapeNet's are, is the mesh merged; pseudonormals over the split indices saw each
+seam as a boundary, and beside a sharp edge a point came back inside with the right
+magnitude).
+- A mesh that is closed and consistently oriented once merged (every edge in exactly two
+  faces, once each way: the geometry stage's watertight meshes, a closed mesh split at seams)
+  takes the sign of the angle-weighted pseudonormal of the nearest feature (face, edge or
+  vertex; Baerentzen and Aanaes 2005): on such a surface it is the winding number's sign
+  wherever the surface does not pass through itself, at no cost beyond the nearest-triangle
+  query.
+- Any other mesh (open, non-manifold, inconsistently oriented) takes it from libigl's fast
+  winding number (its hierarchy built once per mesh) where that is clear, and from the
+  pseudonormals of the merged mesh near 0.5 (beside a hole). The winding number costs two to
+  three times the distance query per point (car, 100K faces: 0.65 s per 100K near-surface
+  points against 0.55 s; the original's strata of a 29K-face mesh as given 11x), which is why
+  a closed mesh does without it.
 
 Threads: every query is cut into fixed chunks of CHUNK points (the cut never depends on the
 thread count) run on a thread pool of ``threads`` workers (default: SHAPEGEN_GEOMETRY_THREADS,
@@ -40,6 +55,15 @@ BUILDS = {"sah": "bvh_surface_area", "fast": "bvh_longest_axis_center"}
 
 #: Points per chunk of a threaded query (fixed, so results never depend on the thread count).
 CHUNK = 16_384
+
+#: A winding number at least this far from 0.5 gives the sign. Off a closed surface it is 0 or
+#: 1 to within the fast evaluation's error (about 1e-2 at worst here); only near a hole of an
+#: open mesh does it take values between.
+WINDING_CLEAR = 0.25
+
+#: libigl's fast winding number: Taylor expansion order and accuracy (Barnes-Hut beta; its
+#: recommended 2: the far-field error stays far below WINDING_CLEAR).
+WINDING_ORDER, WINDING_ACCURACY = 2, 2.0
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
@@ -190,6 +214,8 @@ class MeshDistance:
             raise ValueError(f"unknown BVH build {build!r} (one of {sorted(BUILDS)})")
         self.backend = backend
         self._pseudo = None
+        self._closed = False  # closed and oriented once merged: set with the pseudonormals
+        self._winding = None
         self._sampler: SurfaceSampler | None = None
         if backend == "fcpw":
             scene = _fcpw.scene_3D()
@@ -299,10 +325,32 @@ class MeshDistance:
         return self.closest(points, max_distance)[0]
 
     # -- signs ---------------------------------------------------------------------------
+    def _winding_tree(self):
+        """libigl's fast-winding-number hierarchy of this mesh (built once; its queries are
+        per point, so any chunking gives the same values)."""
+        if self._winding is None:
+            tree = igl.FastWindingNumberBVH()
+            tree.init(self.vertices, self.faces, WINDING_ORDER)
+            self._winding = tree
+        return self._winding
+
+    def winding_number(self, points: np.ndarray) -> np.ndarray:
+        """(N,) float64 generalized winding number of each (N, 3) point (libigl's fast
+        winding number): 1 inside a closed outward mesh, 0 outside, between near holes."""
+        p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(p) == 0:
+            return np.zeros(0)
+        return np.asarray(self._winding_tree().winding_number(p, WINDING_ACCURACY),
+                          dtype=np.float64)
+
     def _pseudonormals(self):
+        """(face normals (F, 3), vertex pseudonormals (V, 3) by merged vertex, edge
+        pseudonormals (F, 3, 3), faces (F, 3) onto the vertices merged by position): the
+        connectivity is that of the positions, not of the indices, so splitting a vertex at a
+        seam changes nothing."""
         if self._pseudo is None:
-            v, f = self.vertices, self.faces
-            tri = v[f]
+            v, f = self.vertices, weld_by_position(self.vertices, self.faces)
+            tri = v[self.faces]
             n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
             ln = np.linalg.norm(n, axis=1, keepdims=True)
             n = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
@@ -322,7 +370,8 @@ class MeshDistance:
             _, inverse = np.unique(edges[:, 0] * len(v) + edges[:, 1], return_inverse=True)
             rep = np.repeat(n, 3, axis=0)
             en = np.stack([np.bincount(inverse, weights=rep[:, j]) for j in range(3)], axis=1)
-            self._pseudo = (n, vn, en[inverse].reshape(-1, 3, 3))
+            self._pseudo = (n, vn, en[inverse].reshape(-1, 3, 3), f)
+            self._closed = is_closed_oriented(f, len(v))
         return self._pseudo
 
     def inside(self, points: np.ndarray) -> np.ndarray:
@@ -336,20 +385,23 @@ class MeshDistance:
         p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if len(p) == 0:
             return np.zeros(0, dtype=bool)
-        w = np.asarray(igl.fast_winding_number(self.vertices, self.faces, p), dtype=np.float64)
+        w = self.winding_number(p)
         out = w > 0.5
-        unsure = np.abs(w - 0.5) < 0.25
+        unsure = np.abs(w - 0.5) < WINDING_CLEAR
         if unsure.any():
             out[unsure] = self.signed(p[unsure]) < 0
         return out
 
     def signed(self, points: np.ndarray, max_distance: float = np.inf) -> np.ndarray:
-        """(N,) float64 exact signed distance, negative inside (closed, outward mesh);
-        +inf where no face lies within max_distance (a bound the BVH prunes with: the
-        values within it are those of an unbounded query). Chunked over the thread pool
-        (see the module docstring)."""
+        """(N,) float64 exact signed distance, negative inside (the winding number's sign
+        where it is clear, whatever the vertex indexing: see the module docstring); +inf
+        where no face lies within max_distance (a bound the BVH prunes with: the values
+        within it are those of an unbounded query). Chunked over the thread pool (see the
+        module docstring)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         pseudo = self._pseudonormals()  # once, before the threads
+        if not self._closed:
+            self._winding_tree()
         bound = np.full(min(len(p), CHUNK), float(max_distance))
 
         def run_all(q):
@@ -365,23 +417,52 @@ class MeshDistance:
 
     def _signed_chunk(self, p, max_distance, pseudo):
         dist, face, q, region = self._closest_chunk(p, max_distance)
-        fn, vn, en = pseudo
+        fn, vn, en, welded = pseudo
         pn = np.empty((len(p), 3))
         r = region.astype(np.int64)
         m = r == FACE
         pn[m] = fn[face[m]]
         for k, reg in enumerate((VERTEX_A, VERTEX_B, VERTEX_C)):
             m = r == reg
-            pn[m] = vn[self.faces[face[m], k]]
+            pn[m] = vn[welded[face[m], k]]
         for k, reg in enumerate((EDGE_AB, EDGE_BC, EDGE_CA)):
             m = r == reg
             pn[m] = en[face[m], k]
         miss = face < 0
         pn[miss] = 0.0
         outside = np.einsum("ij,ij->i", p - q, pn) >= 0
+        hit = ~miss
+        if not self._closed and hit.any():  # the winding number decides wherever it is clear
+            w = self.winding_number(p[hit])
+            clear = np.abs(w - 0.5) >= WINDING_CLEAR
+            outside[np.flatnonzero(hit)[clear]] = w[clear] < 0.5
         return np.where(miss, np.inf, np.where(outside, dist, -dist))
 
 
-__all__ = ["MeshDistance", "CHUNK", "default_threads", "map_chunks",
+def is_closed_oriented(faces: np.ndarray, n_vertices: int) -> bool:
+    """Whether faces (F, 3) form a closed, consistently oriented 2-manifold by their indices:
+    every directed edge once, and its reverse once (each edge in two faces, once each way),
+    no face with a repeated index."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(f) == 0 or np.any((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])):
+        return False
+    a = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    b = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    fwd, bwd = np.sort(a * n_vertices + b), np.sort(b * n_vertices + a)
+    return bool(np.all(fwd[1:] != fwd[:-1]) and np.array_equal(fwd, bwd))
+
+
+def weld_by_position(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """faces (F, 3) re-indexed onto the distinct positions of vertices (V, 3) -> (F, 3) int64
+    indices into the V' <= V distinct positions (numbered in sorted order of their bytes;
+    -0.0 and 0.0 are one position). Vertices split at a seam become one vertex again."""
+    v = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64) + 0.0)
+    key = v.view(np.dtype((np.void, v.dtype.itemsize * 3))).ravel()
+    _, inverse = np.unique(key, return_inverse=True)
+    return inverse.reshape(-1)[np.asarray(faces, dtype=np.int64)]
+
+
+__all__ = ["MeshDistance", "CHUNK", "WINDING_CLEAR", "default_threads", "map_chunks",
+           "is_closed_oriented", "weld_by_position",
            "closest_point_on_triangles", "FACE", "VERTEX_A", "VERTEX_B",
            "VERTEX_C", "EDGE_AB", "EDGE_BC", "EDGE_CA"]
