@@ -44,15 +44,26 @@ def fixed_batch_loss(trainer: Trainer) -> float:
         return float(trainer.loss(trainer._to_device(batch)))
 
 
+@pytest.fixture(scope="module")
+def one_box():
+    """One training object with one view: every step sees the same input, as the fixed
+    batch does, so the fall of its loss is the network's and not the sampling's."""
+    return SyntheticDataset(2, views=1, resolution=32, splits=("train", "val"))
+
+
 @pytest.mark.parametrize("kw,factor", [
-    (dict(task="sdfnet", input_kind="gt", rep="sdf"), 0.7),
+    (dict(task="sdfnet", input_kind="gt", rep="sdf"), 0.5),
     # BCE starts near ln 2 and falls slowly on near-surface points
-    (dict(task="sdfnet", input_kind="img", rep="occ", coords="oc"), 0.95),
-    (dict(task="estimator"), 0.7),
+    (dict(task="sdfnet", input_kind="img", rep="occ", coords="oc"), 0.85),
+    (dict(task="estimator"), 0.5),
 ], ids=["sdf-gt-3dof", "occ-img-oc", "estimator"])
-def test_a_few_steps_lower_the_loss(kw, factor, boxes, tmp_path):
-    trainer = Trainer(small(steps=10, lr=3e-4, **kw), tmp_path / "run", echo=lambda *_: None,
-                      progress=False, reader=boxes)
+def test_a_few_steps_lower_the_loss(kw, factor, one_box, tmp_path):
+    """20 steps on one object fit it: after / before is about 0.17, 0.72 and 0.22 with
+    torch's portable kernels and with AVX2 alike (to 0.01), far from each bound. (10 steps
+    over three objects at lr 3e-4 gave ratios that moved by 0.06 between the two kernels
+    and crossed the old bound of 0.95 for occ-img-oc on AVX2: 0.952.)"""
+    trainer = Trainer(small(steps=20, lr=1e-3, **kw), tmp_path / "run", echo=lambda *_: None,
+                      progress=False, reader=one_box)
     before = fixed_batch_loss(trainer)
     trainer.fit()
     after = fixed_batch_loss(trainer)
