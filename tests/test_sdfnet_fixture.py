@@ -26,15 +26,18 @@ def _one_thread():
 
 
 def test_a_few_steps_on_fixture_shards_lower_the_loss(tiny_dataset, tmp_path):
-    # The paper's learning rate; batch 2 is noisy, so give it a few dozen steps.
+    """30 steps at batch 2, lr 1e-3: after / before 0.11 to 0.28 over seeds 0-2 with torch's
+    portable kernels and with AVX2, far under the bound. (At the paper's lr 1e-4 the ratio
+    was 0.41 with one kernel set and 0.52 with the other: too near 0.7 for any CPU.)"""
     cfg = TrainConfig(task="sdfnet", dataset=str(tiny_dataset), renders="lrbg", steps=30,
                       batch_size=2, input_kind="gt", coords="3dof", image_size=32, points=128,
-                      lr=1e-4, log_every=1, val_every=0, workers=2, device="cpu")
+                      lr=1e-3, log_every=1, val_every=0, workers=2, device="cpu")
     trainer = Trainer(cfg, tmp_path / "run", echo=lambda *_: None, progress=False)
     assert trainer.uids == sorted(open_dataset(tiny_dataset).subset("train"))
     before = batch_loss(trainer)
     trainer.fit()
-    assert batch_loss(trainer) < 0.7 * before
+    after = batch_loss(trainer)
+    assert after < 0.5 * before, (before, after)
 
 
 def test_eval_on_fixture_shards_scores_the_test_objects(tiny_dataset, tmp_path):
