@@ -43,7 +43,12 @@ def test_two_gloo_processes_match_one_process(tmp_path):
     assert "resuming" in r.stdout and "2 processes" in r.stdout
     one, two = _losses(tmp_path / "one"), _losses(tmp_path / "two")
     assert len(one) == len(two) == 6
-    np.testing.assert_allclose(two, one, rtol=1e-3)
+    # The first steps agree to float precision (below 1e-5 here); from step 4 the two
+    # processes' gradient sums, added in another order, move Adam's early steps apart: 2e-3
+    # by step 6 with torch's portable kernels, 8e-4 with AVX2. A wrong split of the batch
+    # shows at step 1, a wrong exchange of gradients from step 2.
+    np.testing.assert_allclose(two[:3], one[:3], rtol=1e-4)
+    np.testing.assert_allclose(two, one, rtol=2e-2)
     assert len(set(np.round(one, 3))) == 6  # the curve moves: the comparison is not trivial
     a, b = load_checkpoint(tmp_path / "one")["model"], load_checkpoint(tmp_path / "two")["model"]
     assert a.keys() == b.keys()  # rank 0 wrote the plain network, no DDP prefixes
