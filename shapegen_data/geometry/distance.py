@@ -57,8 +57,8 @@ BUILDS = {"sah": "bvh_surface_area", "fast": "bvh_longest_axis_center"}
 CHUNK = 16_384
 
 #: A winding number at least this far from 0.5 gives the sign. Off a closed surface it is 0 or
-#: 1 to within the fast evaluation's error (about 1e-2 at worst here); only near a hole of an
-#: open mesh does it take values between.
+#: 1 to within the fast evaluation's error (within 0.007 on the car's 100K SDF samples farther
+#: than 1e-3 from its watertight surface); only near a hole does it take values between.
 WINDING_CLEAR = 0.25
 
 #: libigl's fast winding number: Taylor expansion order and accuracy (Barnes-Hut beta; its
