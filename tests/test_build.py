@@ -304,7 +304,7 @@ def test_paper_profile_on_render_needs_sun_backgrounds_and_the_originals_poses(t
     r = CliRunner().invoke(main, ["render", str(ds), "--scene", "basic", "--name", "p",
                                   "--profile", "paper"])
     assert r.exit_code == 2 and "--pose-mode uniform" in r.output, r.output
-    assert "p" not in json.loads((ds / "index.json").read_text())["renders"]
+    assert "p" not in read_index(ds)["renders"]
 
 
 def test_bundled_photos_over_100_objects_warn_and_are_recorded():
@@ -339,7 +339,7 @@ def test_paper_profile_build_resolves_to_the_originals_settings(tmp_path):
                                   "--workers", "1"])
     assert r.exit_code == 0, r.output
     assert "warning" not in r.output
-    idx = json.loads((out / "index.json").read_text())
+    idx = read_index(out)
     assert idx["config"]["poses"]["rotation"] == "original"
     entry = idx["renders"]["lrbg"]
     assert entry["profile"] == "paper" and entry["bundled_backgrounds"] is False

@@ -343,7 +343,7 @@ def _write_marker(dest: Path, out: Path, ds, scene: str, subset: str, objects, c
     """The marker, written whole under a temporary name: before any object (incomplete, all
     the objects chosen, so an interrupted export is replaced whole too) and at the end."""
     m = {"layout": LAYOUT, "dataset": str(out.resolve()),
-         "config_hash": ds.index.get("config_hash"), "scene": scene, "subset": subset,
+         "config_hash": ds.meta.get("config_hash"), "scene": scene, "subset": subset,
          "complete": complete, "objects": sorted(f"{c}/{o}" for c, o in objects)}
     tmp = dest / f".{MARKER}.tmp"
     tmp.write_text(json.dumps(m, indent=1, sort_keys=True) + "\n")
