@@ -36,7 +36,16 @@ Reports, for the car (02958343, 29K faces) and ship (04530566, 50K faces) fixtur
 - growth with the grid resolution (128, 256, 512): watertight-step time, band nodes, marching
   cubes faces, peak RSS;
 - growth with face count: the car subdivided (each triangle split in 4, same surface) to 2x,
-  4x and 16x its faces, watertight step at 256.
+  4x and 16x its faces, watertight step at 256;
+- ``--sections set`` (issue 25): a varied set, every fixture mesh (ShapeNet and ABC) and
+  synthetic ones (an open thin sheet with thin rods, 400 small separate components, a bumpy
+  sphere of 328K faces, the car subdivided to 117K faces), each mesh's per-step seconds
+  (normalize, BVH builds, watertight offset surface with its distance queries, simplify,
+  validate, the SDF samples' distance queries and winding numbers, surface and IoU sampling,
+  fidelity, shard writing) from one mesh alone in this process, then the steady state of a
+  build (the stage's pool over ``--copies`` copies, default one per process) beside the
+  original's 256^3 grid on the same mesh, alternating mesh by mesh. Its BENCH line gives the
+  median ratio over the set (the goal: >= 20x).
 """
 
 from __future__ import annotations
@@ -266,6 +275,169 @@ def bench_faces(path, repeat):
     return out
 
 
+# -- the varied set (issue 25) ----------------------------------------------------------------
+SET_FIXTURES = "shapenet/ShapeNetCore.v2/*/*/models/model_normalized.obj", "abc/*/*/*.obj"
+
+#: MeshDistance methods timed as their own steps inside compute_geometry's (exclusive time:
+#: a method's time excludes the timed methods it calls).
+PROFILED = {"__init__": "bvh_build", "approx_unsigned": "distance_approx",
+            "nearest_face": "distance_nearest", "closest": "distance_exact",
+            "signed": "distance_signed", "inside": "winding_numbers",
+            "sample_surface": "surface_draws"}
+
+
+class StepProfile:
+    """Wall seconds per MeshDistance method (exclusive) while active: ``with StepProfile() as
+    prof: ...; prof.seconds``. The methods run their threads inside, so the caller's wall
+    time is the step's."""
+
+    def __init__(self):
+        from shapegen_data.geometry import distance  # noqa: PLC0415
+
+        self.cls = distance.MeshDistance
+        self.seconds: dict[str, float] = {}
+        self._stack: list[float] = []
+        self._saved = {}
+
+    def _wrap(self, fn, label):
+        def timed(*a, **k):
+            self._stack.append(0.0)
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                dt = time.perf_counter() - t0
+                nested = self._stack.pop()
+                self.seconds[label] = self.seconds.get(label, 0.0) + dt - nested
+                if self._stack:
+                    self._stack[-1] += dt
+        return timed
+
+    def __enter__(self):
+        for name, label in PROFILED.items():
+            fn = self.cls.__dict__[name]
+            self._saved[name] = fn
+            setattr(self.cls, name, self._wrap(fn, label))
+        return self
+
+    def __exit__(self, *exc):
+        for name, fn in self._saved.items():
+            setattr(self.cls, name, fn)
+
+
+def synthetic_set(folder: Path, car: Path) -> list[tuple[str, Path]]:
+    """Synthetic meshes written as OBJ into ``folder``: an open thin sheet with thin rods,
+    400 small separate components, a bumpy 328K-face sphere, the car subdivided to 4x."""
+    import trimesh  # noqa: PLC0415
+
+    rng = np.random.default_rng(0)
+    out = []
+    # thin parts: a wavy open sheet (one-sided, 20K faces) with 12 thin rods through it
+    n = 101
+    x, y = np.meshgrid(np.linspace(-0.5, 0.5, n), np.linspace(-0.35, 0.35, n), indexing="ij")
+    z = 0.05 * np.sin(6 * x) * np.cos(5 * y)
+    verts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+    ij = np.arange(n * n).reshape(n, n)
+    a, b, c, d = ij[:-1, :-1].ravel(), ij[1:, :-1].ravel(), ij[1:, 1:].ravel(), ij[:-1, 1:].ravel()
+    parts = [trimesh.Trimesh(verts, np.concatenate([np.stack([a, b, c], 1),
+                                                    np.stack([a, c, d], 1)]), process=False)]
+    for k in range(12):
+        rod = trimesh.creation.cylinder(radius=0.004, height=0.6, sections=12)
+        rod.apply_translation([-0.45 + 0.08 * k, 0.0, 0.0])
+        parts.append(rod)
+    out.append(("synthetic_thin", trimesh.util.concatenate(parts)))
+    # many small components: 400 icospheres of radius 0.01-0.03
+    spheres = []
+    for _ in range(400):
+        sph = trimesh.creation.icosphere(subdivisions=1, radius=float(rng.uniform(0.01, 0.03)))
+        sph.apply_translation(rng.uniform(-0.5, 0.5, 3))
+        spheres.append(sph)
+    out.append(("synthetic_components", trimesh.util.concatenate(spheres)))
+    # 100K+ faces: a bumpy sphere (icosphere level 7, 328K faces)
+    sph = trimesh.creation.icosphere(subdivisions=7, radius=0.5)
+    v = sph.vertices * (1 + 0.05 * np.sin(8 * sph.vertices[:, :1]) * np.cos(8 * sph.vertices[:, 1:2]))
+    out.append(("synthetic_bumpy_328k", trimesh.Trimesh(v, sph.faces, process=False)))
+    mesh, _, _ = load_normalized(car)
+    v, f = trimesh.remesh.subdivide(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    v, f = trimesh.remesh.subdivide(v, f)
+    out.append(("car_subdivided_117k", trimesh.Trimesh(v, f, process=False)))
+    paths = []
+    for name, m in out:
+        path = folder / f"{name}.obj"
+        m.export(path)
+        paths.append((name, path))
+    return paths
+
+
+def mesh_set(fix: Path, folder: Path, fixtures: int = 0) -> list[tuple[str, Path]]:
+    """The fixture meshes (category/uid names; ``fixtures`` > 0: that many, spread evenly over
+    the sorted list, ShapeNet then ABC) and the synthetic ones."""
+    meshes = []
+    for pattern in SET_FIXTURES:
+        for path in sorted(fix.glob(pattern)):
+            rel = path.relative_to(fix).parts
+            name = (f"{rel[2]}/{rel[3][:6]}" if rel[0] == "shapenet" else f"abc/{rel[2]}")
+            meshes.append((name, path))
+    if 0 < fixtures < len(meshes):
+        meshes = [meshes[i] for i in np.linspace(0, len(meshes) - 1, fixtures).round().astype(int)]
+    return meshes + synthetic_set(folder, fix / CAR)
+
+
+def profile_one(path: Path) -> dict:
+    """One mesh alone in this process: compute_geometry's steps, the MeshDistance methods
+    inside them, and writing the object into a shard -> {step: seconds}, faces."""
+    from shapegen_data.shards.writer import ShardWriter  # noqa: PLC0415
+
+    steps: dict = {}
+    with StepProfile() as prof:
+        arrays, attrs = compute_geometry(path, GeometryConfig(), seed=0, uid="bench",
+                                         timings=steps)
+    work = Path(tempfile.mkdtemp(prefix="geom_write_"))
+    try:
+        t0 = time.perf_counter()
+        with ShardWriter(work / "shard-00000.h5", kind="geometry", key="bench") as w:
+            w.add("bench", arrays, {k: v for k, v in attrs.items()
+                                    if isinstance(v, (int, float, str, np.ndarray))})
+        steps["write"] = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return {"steps": steps, "methods": prof.seconds, "source_faces": attrs["source_faces"],
+            "mesh_faces": attrs["mesh_faces"], "band_nodes": attrs.get("band_nodes")}
+
+
+def bench_set(fix: Path, exe: Path | None, copies: int | None, fixtures: int = 0) -> dict:
+    """Per mesh of the set: the per-step profile (one mesh alone), the stage's pool per mesh
+    (steady state of a build) and the original's 256^3 grid, alternating mesh by mesh."""
+    folder = Path(tempfile.mkdtemp(prefix="geom_set_"))
+    pool = None
+    out = {}
+    try:
+        meshes = mesh_set(fix, folder, fixtures)
+        pool = StagePool()
+        copies = copies or pool.workers
+        pool.warm(meshes[0][1])
+        for name, path in meshes:
+            row = profile_one(path)
+            row["pool"] = pool.per_mesh(path, copies)
+            if exe is not None:
+                row["original_grid_256"] = run_original(exe, path)
+                row["ratio_pool"] = row["original_grid_256"]["wall"] / row["pool"]["wall"]
+            out[name] = row
+            st, me = row["steps"], row["methods"]
+            line = " ".join(f"{k}={v:.2f}" for k, v in st.items() if k != "total")
+            meth = " ".join(f"{k}={v:.2f}" for k, v in sorted(me.items()))
+            orig = (f" | original {row['original_grid_256']['wall']:.2f} s = "
+                    f"{row['ratio_pool']:.1f}x" if exe is not None else "")
+            print(f"{name} ({row['source_faces']} faces -> {row['mesh_faces']}): alone "
+                  f"{st['total']:.2f} s [{line}] [{meth}] | pool {row['pool']['wall']:.2f} "
+                  f"s/mesh{orig}", flush=True)
+    finally:
+        if pool is not None:
+            pool.close()
+        shutil.rmtree(folder, ignore_errors=True)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fixtures")
@@ -278,6 +450,8 @@ def main(argv=None):
     ap.add_argument("--copies", type=int, default=None,
                     help="copies of each mesh through the stage's pool per timing (default: "
                          "3 per pool process, so every process is busy to the end)")
+    ap.add_argument("--set-fixtures", type=int, default=0,
+                    help="set section: this many fixture meshes, spread evenly (default all)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     if args.copies is not None and args.copies < 1:
@@ -336,6 +510,22 @@ def main(argv=None):
         for nf, row in rf.items():
             print(f"car subdivided to {nf} faces: watertight @ 256 {row['wall']:.2f} s wall, "
                   f"{row['cpu']:.2f} s cpu")
+    if "set" in sections:
+        exe = original_binary(args.original)
+        rs = bench_set(fix, exe, args.copies, args.set_fixtures)
+        report["set"] = rs
+        pool_med = float(np.median([r["pool"]["wall"] for r in rs.values()]))
+        if exe is not None:
+            ratios = np.array([r["ratio_pool"] for r in rs.values()])
+            orig_med = float(np.median([r["original_grid_256"]["wall"] for r in rs.values()]))
+            bench_line = (f"BENCH geometry set: ours median {pool_med:.2f} s/mesh over "
+                          f"{len(rs)} meshes (steady state, the build's pool) | original "
+                          f"256^3 grid alone median {orig_med:.2f} s/mesh | median ratio "
+                          f"{np.median(ratios):.1f}x (min {ratios.min():.1f}x, max "
+                          f"{ratios.max():.1f}x; load average {os.getloadavg()[0]:.1f} at end)")
+        else:
+            bench_line = (f"BENCH geometry set: ours median {pool_med:.2f} s/mesh over "
+                          f"{len(rs)} meshes | original not available (ratio skipped)")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, default=float))
     print(bench_line)

@@ -10,12 +10,24 @@ read through the reader like any built dataset) into a temporary folder. The fir
 --warmup steps are left out. A step's time runs from the end of the previous step to the
 end of its optimizer update; its data time is how long it waited for its batch. On a GPU
 (--device cuda) the trainer uses mixed precision and channels-last, as in training.
+
+The machine's limit (issue 25; on by default, ``--no-limit`` skips it): the attainable FLOP/s
+of this device from two microbenchmarks, an fp32 matrix product (4096 x 1024 by 1024 x 1024)
+and ResNet-18's 3x3 convolution of layer2 (batch 8, 128 channels, 28 x 28, forward and
+backward), and the FLOPs of one SDFNet training step (forward and backward of the encoder on
+--image-size px and the decoder on --points points, counted by torch's FlopCounterMode; the
+optimizer's update is a few MFLOPs and left out). The microbenchmarks and the trainer's own
+compute step on one fixed batch (the model, loss, backward and Adam update exactly as
+``train`` runs them, no data loading) alternate --rounds times; each figure is the min and the
+median of its rounds, and the step's share of the limit is the FLOPs over its min time over
+the better microbenchmark's best rate. The full loop (data path included) runs after.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -27,6 +39,70 @@ from shapegen_data.sdfnet.checkpoint import read_log  # noqa: E402
 from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
 from shapegen_data.sdfnet.train import (TrainConfig, describe_device,  # noqa: E402
                                         resolve_device, train)
+
+
+def _time(fn, reps: int) -> float:
+    """Seconds per call of fn (mean over reps after one untimed call)."""
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - t0) / reps
+
+
+def machine_limit(cfg: TrainConfig, rounds: int) -> dict:
+    """Attainable FLOP/s (matmul, conv) and the SDFNet step's FLOPs and time, interleaved."""
+    import torch  # noqa: PLC0415
+    from torch.utils.flop_counter import FlopCounterMode  # noqa: PLC0415
+
+    from shapegen_data.sdfnet.train import Trainer  # noqa: PLC0415
+
+    torch.manual_seed(0)
+    a, b = torch.randn(4096, 1024), torch.randn(1024, 1024)
+    mm_flops = 2 * 4096 * 1024 * 1024
+    conv = torch.nn.Conv2d(128, 128, 3, 1, 1, bias=False)
+    x = torch.randn(8, 128, 28, 28, requires_grad=True)
+    conv_flops = 3 * 2 * 8 * 128 * 128 * 9 * 28 * 28  # forward, grad input, grad weight
+
+    def conv_step():
+        conv.weight.grad = None
+        x.grad = None
+        conv(x).sum().backward()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(cfg, Path(tmp) / "run", echo=lambda *_: None, progress=False)
+        ds = trainer._dataset(trainer.uids, 0)
+        items = [ds[(i % len(trainer.uids), 0)] for i in range(cfg.batch_size)]
+        batch = trainer._to_device({k: torch.stack([torch.as_tensor(it[k]) for it in items])
+                                    for k in items[0]})
+        trainer.model.train()
+
+        def train_step():
+            trainer.optimizer.zero_grad(set_to_none=True)
+            loss = trainer.loss(batch)
+            loss.backward()
+            trainer.optimizer.step()
+
+        with FlopCounterMode(display=False) as counter:
+            trainer.loss(batch).backward()
+        step_flops = counter.get_total_flops()
+        trainer.optimizer.zero_grad(set_to_none=True)
+        rows = {"matmul": [], "conv": [], "step": []}
+        for _ in range(rounds):
+            rows["matmul"].append(_time(lambda: torch.mm(a, b), 8))
+            rows["conv"].append(_time(conv_step, 3))
+            rows["step"].append(_time(train_step, 1))
+    best = {k: min(v) for k, v in rows.items()}
+    med = {k: float(sorted(v)[len(v) // 2]) for k, v in rows.items()}
+    rate = {"matmul": mm_flops / best["matmul"], "conv": conv_flops / best["conv"],
+            "step": step_flops / best["step"]}
+    limit = max(rate["matmul"], rate["conv"])
+    return {"rounds": rounds, "seconds_min": best, "seconds_median": med,
+            "flops": {"matmul": mm_flops, "conv": conv_flops, "step": step_flops},
+            "flop_per_s": rate, "attainable_flop_per_s": limit,
+            "step_share_of_limit": rate["step"] / limit,
+            "step_share_of_limit_median": (step_flops / med["step"])
+            / max(mm_flops / med["matmul"], conv_flops / med["conv"])}
 
 
 def main(argv=None) -> int:
@@ -43,8 +119,13 @@ def main(argv=None) -> int:
     ap.add_argument("--coords", default="3dof", choices=["oc", "2dof", "3dof"])
     ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="rounds of the interleaved machine-limit measurement")
+    ap.add_argument("--no-limit", dest="limit", action="store_false",
+                    help="skip the machine-limit measurement")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    limit = None
 
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset
@@ -62,6 +143,8 @@ def main(argv=None) -> int:
                           workers=args.workers, device=args.device, threads=args.threads,
                           log_every=1,
                           val_every=0, checkpoint_every=10**9)
+        if args.limit:
+            limit = machine_limit(cfg, args.rounds)
         run = Path(tmp) / "run"
         train(cfg, run, echo=lambda *_: None, progress=False)
         device = describe_device(resolve_device(args.device))  # after the threads are set
@@ -76,6 +159,7 @@ def main(argv=None) -> int:
         "samples_per_s": len(log) * args.batch_size / step_time,
         "data_wait_share": data_time / step_time,
         "seconds_per_step": step_time / len(log),
+        "load_average": os.getloadavg()[0], "machine_limit": limit,
     }
     if args.json:
         print(json.dumps(result, sort_keys=True))
@@ -86,6 +170,22 @@ def main(argv=None) -> int:
         print(f"  {result['steps_per_s']:.3f} steps/s, {result['samples_per_s']:.2f} samples/s "
               f"({result['seconds_per_step']:.2f} s/step over {len(log)} steps)")
         print(f"  waiting on data: {100 * result['data_wait_share']:.1f}% of step time")
+        if limit is not None:
+            fl, r = limit["flops"], limit["flop_per_s"]
+            print(f"  machine limit ({limit['rounds']} interleaved rounds, min | median s): "
+                  f"matmul {r['matmul'] / 1e9:.1f} GFLOP/s "
+                  f"({limit['seconds_min']['matmul']:.4f} | "
+                  f"{limit['seconds_median']['matmul']:.4f}), conv 3x3 fwd+bwd "
+                  f"{r['conv'] / 1e9:.1f} GFLOP/s ({limit['seconds_min']['conv']:.4f} | "
+                  f"{limit['seconds_median']['conv']:.4f})")
+            print(f"  SDFNet step: {fl['step'] / 1e9:.1f} GFLOP (forward + backward), "
+                  f"{limit['seconds_min']['step']:.3f} | {limit['seconds_median']['step']:.3f} "
+                  f"s compute-only = {r['step'] / 1e9:.1f} GFLOP/s")
+            print(f"BENCH train limit: SDFNet step {r['step'] / 1e9:.1f} GFLOP/s | attainable "
+                  f"{limit['attainable_flop_per_s'] / 1e9:.1f} GFLOP/s (best of matmul, conv; "
+                  f"same run, interleaved) | {100 * limit['step_share_of_limit']:.0f}% of the "
+                  f"limit (median rounds {100 * limit['step_share_of_limit_median']:.0f}%; "
+                  f"load average {result['load_average']:.1f})")
         print(f"BENCH train: {result['samples_per_s']:.2f} samples/s on {result['device']} | "
               f"no baseline of the original's trainer here; {100 * result['data_wait_share']:.1f}"
               "% of each step spent waiting on data")
