@@ -45,7 +45,11 @@ Reports, for the car (02958343, 29K faces) and ship (04530566, 50K faces) fixtur
   fidelity, shard writing) from one mesh alone in this process, then the steady state of a
   build (the stage's pool over ``--copies`` copies, default one per process) beside the
   original's 256^3 grid on the same mesh, alternating mesh by mesh. Its BENCH line gives the
-  median ratio over the set (the goal: >= 20x).
+  median ratio over the set (the goal: >= 20x);
+- ``--sections build`` (issue 25): a whole ``shapegen build --stages geometry`` of
+  BUILD_MESHES (5 fixture meshes, ShapeNet layout) as a separate process, its wall time from
+  start to exit (imports, pool spin-up, shard writing, index included), beside the original's
+  256^3 grid on the same 5 meshes, alternating build and grids for --build-rounds rounds.
 """
 
 from __future__ import annotations
@@ -438,6 +442,47 @@ def bench_set(fix: Path, exe: Path | None, copies: int | None, fixtures: int = 0
     return out
 
 
+# -- a whole geometry build (issue 25) ---------------------------------------------------------
+BUILD_MESHES = ("03636649/a0723e5e419f0813586f7e6e98645380",
+                "04256520/756f665c27b349f705d26c901a1a5fe2",
+                "02876657/8f2616e3a62a4ef939a963b622bdbd5f",
+                "04379243/120a3539deb2490aed22a3276032af87",
+                "04530566/5ab59d297f4534876dad87cc54a5dfee")
+
+
+def bench_build(fix: Path, exe: Path, rounds: int) -> dict:
+    """``shapegen build ROOT --stages geometry`` of BUILD_MESHES, the whole process, and the
+    original's grid on each, alternating, ``rounds`` times -> seconds per round."""
+    shapegen = Path(sys.executable).with_name("shapegen")
+    work = Path(tempfile.mkdtemp(prefix="geom_build_"))
+    src = fix / "shapenet" / "ShapeNetCore.v2"
+    root = work / "root"
+    paths = []
+    for m in BUILD_MESHES:
+        (root / m).parent.mkdir(parents=True, exist_ok=True)
+        (root / m).symlink_to(src / m)
+        paths.append(src / m / "models" / "model_normalized.obj")
+    shutil.copy(src / "taxonomy.json", root / "taxonomy.json")
+    rows = {"build": [], "original": []}
+    try:
+        for r in range(rounds):
+            out = work / f"out{r}"
+            t0 = time.perf_counter()
+            res = subprocess.run([str(shapegen), "build", str(root), "--source", "shapenet",
+                                  "--subset", "all", "--stages", "geometry", "--out", str(out)],
+                                 capture_output=True, text=True)
+            rows["build"].append(time.perf_counter() - t0)
+            if res.returncode != 0:
+                raise RuntimeError(f"build failed: {res.stderr[-800:]}")
+            rows["original"].append(sum(run_original(exe, p)["wall"] for p in paths))
+            shutil.rmtree(out, ignore_errors=True)
+            print(f"build round {r}: whole 5-mesh build {rows['build'][-1]:.1f} s, original "
+                  f"grids {rows['original'][-1]:.1f} s", flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fixtures")
@@ -452,6 +497,8 @@ def main(argv=None):
                          "3 per pool process, so every process is busy to the end)")
     ap.add_argument("--set-fixtures", type=int, default=0,
                     help="set section: this many fixture meshes, spread evenly (default all)")
+    ap.add_argument("--build-rounds", type=int, default=2,
+                    help="build section: rounds of build and original grids, alternating")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     if args.copies is not None and args.copies < 1:
@@ -526,6 +573,21 @@ def main(argv=None):
         else:
             bench_line = (f"BENCH geometry set: ours median {pool_med:.2f} s/mesh over "
                           f"{len(rs)} meshes | original not available (ratio skipped)")
+    if "build" in sections:
+        exe = original_binary(args.original)
+        if exe is None:
+            bench_line = "BENCH geometry build: original not available (row skipped)"
+        else:
+            rb = bench_build(fix, exe, args.build_rounds)
+            report["build"] = rb
+            b, o = np.array(rb["build"]), np.array(rb["original"])
+            bench_line = (f"BENCH geometry build: whole 5-mesh `shapegen build --stages "
+                          f"geometry` {b.min() / 5:.2f} s/mesh (min; median "
+                          f"{np.median(b) / 5:.2f}) | original 256^3 grids alone "
+                          f"{o.min() / 5:.2f} s/mesh (min; median {np.median(o) / 5:.2f}) | "
+                          f"{o.min() / b.min():.1f}x min, {np.median(o) / np.median(b):.1f}x "
+                          f"median ({len(b)} rounds alternating; load average "
+                          f"{os.getloadavg()[0]:.1f} at end)")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, default=float))
     print(bench_line)

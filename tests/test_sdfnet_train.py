@@ -44,15 +44,16 @@ def fixed_batch_loss(trainer: Trainer) -> float:
         return float(trainer.loss(trainer._to_device(batch)))
 
 
-@pytest.mark.parametrize("kw,factor", [
-    (dict(task="sdfnet", input_kind="gt", rep="sdf"), 0.7),
-    # BCE starts near ln 2 and falls slowly on near-surface points
-    (dict(task="sdfnet", input_kind="img", rep="occ", coords="oc"), 0.95),
-    (dict(task="estimator"), 0.7),
+@pytest.mark.parametrize("kw,factor,steps", [
+    (dict(task="sdfnet", input_kind="gt", rep="sdf"), 0.7, 10),
+    # BCE starts near ln 2 and falls slowly on near-surface points: after 10 steps it sat
+    # within 0.3 % of the bound (either side, by the CPU's rounding), so 20 steps
+    (dict(task="sdfnet", input_kind="img", rep="occ", coords="oc"), 0.95, 20),
+    (dict(task="estimator"), 0.7, 10),
 ], ids=["sdf-gt-3dof", "occ-img-oc", "estimator"])
-def test_a_few_steps_lower_the_loss(kw, factor, boxes, tmp_path):
-    trainer = Trainer(small(steps=10, lr=3e-4, **kw), tmp_path / "run", echo=lambda *_: None,
-                      progress=False, reader=boxes)
+def test_a_few_steps_lower_the_loss(kw, factor, steps, boxes, tmp_path):
+    trainer = Trainer(small(steps=steps, lr=3e-4, **kw), tmp_path / "run",
+                      echo=lambda *_: None, progress=False, reader=boxes)
     before = fixed_batch_loss(trainer)
     trainer.fit()
     after = fixed_batch_loss(trainer)

@@ -118,7 +118,10 @@ class Trainer:
         self.model: nn.Module = self.net
         self.adapter: nn.Module | None = None
         self.estimator_state = None
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        # CPU: the fused update (one kernel over each parameter instead of a dozen passes;
+        # the per-parameter loop took about 15 % of a batch-8 step on 2 cores)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr,
+                                          fused=self.device.type == "cpu" or None)
         self.amp = self.cuda and cfg.amp
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
         self.step = 0

@@ -61,8 +61,26 @@ class CBatchNorm(nn.Module):
             scale = gamma * s
             shift = beta - scale * self.bn.running_mean
             return torch.addcmul(shift[:, None, :], x, scale[:, None, :])
-        xn = self.bn(x.reshape(b * t, ch)).reshape(b, t, ch)
-        return gamma[:, None, :] * xn + beta[:, None, :]
+        # (a synchronized batch norm under DDP keeps its own forward: its statistics span
+        # the ranks)
+        if not (self.training and type(self.bn) is nn.BatchNorm1d
+                and self.bn.track_running_stats and b * t > 1):
+            xn = self.bn(x.reshape(b * t, ch)).reshape(b, t, ch)
+            return gamma[:, None, :] * xn + beta[:, None, :]
+        # train: the batch statistics folded into the code's scale and shift: one pass for
+        # the statistics and one multiply-add, where BatchNorm1d then the code's scale and
+        # shift make three passes over the (B * T, C) features (and three back)
+        var, mean = torch.var_mean(x.reshape(b * t, ch), dim=0, correction=0)
+        bn = self.bn
+        with torch.no_grad():  # BatchNorm1d's own running-statistics update
+            bn.num_batches_tracked.add_(1)
+            m = (1.0 / float(bn.num_batches_tracked) if bn.momentum is None
+                 else bn.momentum)
+            bn.running_mean.lerp_(mean.detach(), m)
+            bn.running_var.lerp_(var.detach() * (b * t / (b * t - 1)), m)
+        scale = gamma * torch.rsqrt(var + bn.eps)
+        shift = beta - scale * mean
+        return torch.addcmul(shift[:, None, :], x, scale[:, None, :])
 
 
 class CResnetBlock(nn.Module):
