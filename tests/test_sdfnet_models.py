@@ -67,6 +67,29 @@ def test_cbn_starts_as_plain_batch_norm_and_is_driven_by_the_code():
     assert not torch.allclose(cbn(x, c1), cbn(x, c2))
 
 
+
+def test_cbn_features_last_training_matches_batch_norm_then_the_code():
+    """The folded train path (statistics into the code's scale and shift) gives what
+    BatchNorm1d then scale and shift gives: values, gradients, running statistics."""
+    torch.manual_seed(0)
+    a, b = CBatchNorm(8, 16).train(), CBatchNorm(8, 16).train()
+    for p in a.parameters():
+        torch.nn.init.normal_(p)
+    b.load_state_dict(a.state_dict())
+    x = (3 * torch.randn(2, 40, 16) + 1).requires_grad_()
+    c = torch.randn(2, 8, requires_grad=True)
+    for _ in range(2):
+        folded = a.forward_last(x, c)
+        plain = b(x.transpose(1, 2), c).transpose(1, 2)  # the channels-first reference
+        assert torch.allclose(folded, plain, atol=1e-5)
+        g1 = torch.autograd.grad(folded.square().sum(), (x, c))
+        g2 = torch.autograd.grad(plain.square().sum(), (x, c))
+        for u, v in zip(g1, g2):
+            assert torch.allclose(u, v, rtol=1e-4, atol=1e-4 * v.abs().max().item())
+    assert int(a.bn.num_batches_tracked) == int(b.bn.num_batches_tracked) == 2
+    assert torch.allclose(a.bn.running_mean, b.bn.running_mean, atol=1e-6)
+    assert torch.allclose(a.bn.running_var, b.bn.running_var, rtol=1e-5)
+
 def test_decoder_output_depends_on_the_code():
     net = SDFNet(in_channels=3).eval()
     for p in net.decoder.parameters():  # move away from the identity initialisation
