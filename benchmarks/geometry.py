@@ -409,7 +409,8 @@ def profile_one(path: Path) -> dict:
             "mesh_faces": attrs["mesh_faces"], "band_nodes": attrs.get("band_nodes")}
 
 
-def bench_set(fix: Path, exe: Path | None, copies: int | None, fixtures: int = 0) -> dict:
+def bench_set(fix: Path, exe: Path | None, copies: int | None, fixtures: int = 0,
+              only: str | None = None) -> dict:
     """Per mesh of the set: the per-step profile (one mesh alone), the stage's pool per mesh
     (steady state of a build) and the original's 256^3 grid, alternating mesh by mesh."""
     folder = Path(tempfile.mkdtemp(prefix="geom_set_"))
@@ -417,6 +418,8 @@ def bench_set(fix: Path, exe: Path | None, copies: int | None, fixtures: int = 0
     out = {}
     try:
         meshes = mesh_set(fix, folder, fixtures)
+        if only:  # a comma-separated list of name prefixes (to complete an interrupted run)
+            meshes = [m for m in meshes if m[0].startswith(tuple(only.split(",")))]
         pool = StagePool()
         copies = copies or pool.workers
         pool.warm(meshes[0][1])
@@ -497,6 +500,8 @@ def main(argv=None):
                          "3 per pool process, so every process is busy to the end)")
     ap.add_argument("--set-fixtures", type=int, default=0,
                     help="set section: this many fixture meshes, spread evenly (default all)")
+    ap.add_argument("--set-only", help="set section: only the meshes whose names start with "
+                                         "one of these comma-separated prefixes")
     ap.add_argument("--build-rounds", type=int, default=2,
                     help="build section: rounds of build and original grids, alternating")
     ap.add_argument("--json")
@@ -559,7 +564,7 @@ def main(argv=None):
                   f"{row['cpu']:.2f} s cpu")
     if "set" in sections:
         exe = original_binary(args.original)
-        rs = bench_set(fix, exe, args.copies, args.set_fixtures)
+        rs = bench_set(fix, exe, args.copies, args.set_fixtures, args.set_only)
         report["set"] = rs
         pool_med = float(np.median([r["pool"]["wall"] for r in rs.values()]))
         if exe is not None:
