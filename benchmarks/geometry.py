@@ -359,7 +359,8 @@ def synthetic_set(folder: Path, car: Path) -> list[tuple[str, Path]]:
     out.append(("synthetic_components", trimesh.util.concatenate(spheres)))
     # 100K+ faces: a bumpy sphere (icosphere level 7, 328K faces)
     sph = trimesh.creation.icosphere(subdivisions=7, radius=0.5)
-    v = sph.vertices * (1 + 0.05 * np.sin(8 * sph.vertices[:, :1]) * np.cos(8 * sph.vertices[:, 1:2]))
+    sv = sph.vertices
+    v = sv * (1 + 0.05 * np.sin(8 * sv[:, :1]) * np.cos(8 * sv[:, 1:2]))
     out.append(("synthetic_bumpy_328k", trimesh.Trimesh(v, sph.faces, process=False)))
     mesh, _, _ = load_normalized(car)
     v, f = trimesh.remesh.subdivide(np.asarray(mesh.vertices), np.asarray(mesh.faces))
