@@ -39,7 +39,7 @@ Reports, for the car (02958343, 29K faces) and ship (04530566, 50K faces) fixtur
   4x and 16x its faces, watertight step at 256;
 - ``--sections set`` (issue 25): a varied set, every fixture mesh (ShapeNet and ABC) and
   synthetic ones (an open thin sheet with thin rods, 400 small separate components, a bumpy
-  sphere of 328K faces, the car subdivided to 117K faces), each mesh's per-step seconds
+  sphere of 328K faces, the car subdivided twice to 466K faces), each mesh's per-step seconds
   (normalize, BVH builds, watertight offset surface with its distance queries, simplify,
   validate, the SDF samples' distance queries and winding numbers, surface and IoU sampling,
   fidelity, shard writing) from one mesh alone in this process, then the steady state of a
@@ -331,7 +331,7 @@ class StepProfile:
 
 def synthetic_set(folder: Path, car: Path) -> list[tuple[str, Path]]:
     """Synthetic meshes written as OBJ into ``folder``: an open thin sheet with thin rods,
-    400 small separate components, a bumpy 328K-face sphere, the car subdivided to 4x."""
+    400 small separate components, a bumpy 328K-face sphere, the car subdivided twice (16x, 466K faces)."""
     import trimesh  # noqa: PLC0415
 
     rng = np.random.default_rng(0)
@@ -365,7 +365,7 @@ def synthetic_set(folder: Path, car: Path) -> list[tuple[str, Path]]:
     mesh, _, _ = load_normalized(car)
     v, f = trimesh.remesh.subdivide(np.asarray(mesh.vertices), np.asarray(mesh.faces))
     v, f = trimesh.remesh.subdivide(v, f)
-    out.append(("car_subdivided_117k", trimesh.Trimesh(v, f, process=False)))
+    out.append(("car_subdivided_466k", trimesh.Trimesh(v, f, process=False)))
     paths = []
     for name, m in out:
         path = folder / f"{name}.obj"
