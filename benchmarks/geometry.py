@@ -331,7 +331,8 @@ class StepProfile:
 
 def synthetic_set(folder: Path, car: Path) -> list[tuple[str, Path]]:
     """Synthetic meshes written as OBJ into ``folder``: an open thin sheet with thin rods,
-    400 small separate components, a bumpy 328K-face sphere, the car subdivided twice (16x, 466K faces)."""
+    400 small separate components, a bumpy 328K-face sphere, the car subdivided twice (16x,
+    466K faces)."""
     import trimesh  # noqa: PLC0415
 
     rng = np.random.default_rng(0)
