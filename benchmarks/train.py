@@ -11,18 +11,23 @@ read through the reader like any built dataset) into a temporary folder. The fir
 end of its optimizer update; its data time is how long it waited for its batch. On a GPU
 (--device cuda) the trainer uses mixed precision and channels-last, as in training.
 
-``--flops`` also measures what this machine attains (float32, torch's threads): a matmul
-(2,048^3) and a ResNet-18-like convolution (3x3, 64 -> 64 channels at 56 px, the batch's
-size; NCHW and channels-last), each the best of several timed calls, and counts the SDFNet
-step's FLOPs (forward and backward of the network at the batch, image size and points,
-torch.utils.flop_counter), so the step's share of the attainable FLOP/s is
-step FLOPs / step seconds / the better microbenchmark.
+The machine's limit (issue 25; on by default, ``--no-limit`` skips it): the attainable FLOP/s
+of this device from two microbenchmarks, an fp32 matrix product (4096 x 1024 by 1024 x 1024)
+and ResNet-18's 3x3 convolution of layer2 (batch 8, 128 channels, 28 x 28, forward and
+backward), and the FLOPs of one SDFNet training step (forward and backward of the encoder on
+--image-size px and the decoder on --points points, counted by torch's FlopCounterMode; the
+optimizer's update is a few MFLOPs and left out). The microbenchmarks and the trainer's own
+compute step on one fixed batch (the model, loss, backward and Adam update exactly as
+``train`` runs them, no data loading) alternate --rounds times; each figure is the min and the
+median of its rounds, and the step's share of the limit is the FLOPs over its min time over
+the better microbenchmark's best rate. The full loop (data path included) runs after.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -36,103 +41,68 @@ from shapegen_data.sdfnet.train import (TrainConfig, describe_device,  # noqa: E
                                         resolve_device, train)
 
 
-def _best_seconds(fn, reps: int = 5) -> float:
-    fn()  # warm: allocations, kernels chosen
-    best = float("inf")
+def _time(fn, reps: int) -> float:
+    """Seconds per call of fn (mean over reps after one untimed call)."""
+    fn()
+    t0 = time.perf_counter()
     for _ in range(reps):
-        t0 = time.perf_counter()
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return (time.perf_counter() - t0) / reps
 
 
-def attainable_flops(batch: int, device: str = "cpu") -> dict:
-    """FLOP/s of a float32 matmul and of a ResNet-18-like 3x3 convolution (NCHW and
-    channels-last) on ``device``, best of several calls."""
-    import torch
-    dev = torch.device(device)
-    sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
-    n = 2048
-    a, b = torch.randn(n, n, device=dev), torch.randn(n, n, device=dev)
+def machine_limit(cfg: TrainConfig, rounds: int) -> dict:
+    """Attainable FLOP/s (matmul, conv) and the SDFNet step's FLOPs and time, interleaved."""
+    import torch  # noqa: PLC0415
+    from torch.utils.flop_counter import FlopCounterMode  # noqa: PLC0415
 
-    def mm():
-        a @ b
-        sync()
-    out = {"matmul_2048": 2 * n ** 3 / _best_seconds(mm)}
-    conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False).to(dev)
-    x = torch.randn(batch, 64, 56, 56, device=dev)
-    flops = 2 * batch * 64 * 56 * 56 * 64 * 9
-    with torch.no_grad():
-        def c():
-            conv(x)
-            sync()
-        out["conv3x3_64_56px"] = flops / _best_seconds(c)
-        conv_cl = conv.to(memory_format=torch.channels_last)
-        x_cl = x.contiguous(memory_format=torch.channels_last)
+    from shapegen_data.sdfnet.train import Trainer  # noqa: PLC0415
 
-        def c_cl():
-            conv_cl(x_cl)
-            sync()
-        out["conv3x3_64_56px_channels_last"] = flops / _best_seconds(c_cl)
-    return out
+    torch.manual_seed(0)
+    a, b = torch.randn(4096, 1024), torch.randn(1024, 1024)
+    mm_flops = 2 * 4096 * 1024 * 1024
+    conv = torch.nn.Conv2d(128, 128, 3, 1, 1, bias=False)
+    x = torch.randn(8, 128, 28, 28, requires_grad=True)
+    conv_flops = 3 * 2 * 8 * 128 * 128 * 9 * 28 * 28  # forward, grad input, grad weight
 
+    def conv_step():
+        conv.weight.grad = None
+        x.grad = None
+        conv(x).sum().backward()
 
-def step_flops(batch: int, image_size: int, points: int, input_kind: str) -> int:
-    """FLOPs of one SDFNet training step's forward and backward (torch's flop counter; the
-    optimizer's elementwise update left out)."""
-    import torch
-    from torch.utils.flop_counter import FlopCounterMode
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(cfg, Path(tmp) / "run", echo=lambda *_: None, progress=False)
+        ds = trainer._dataset(trainer.uids, 0)
+        items = [ds[(i % len(trainer.uids), 0)] for i in range(cfg.batch_size)]
+        batch = trainer._to_device({k: torch.stack([torch.as_tensor(it[k]) for it in items])
+                                    for k in items[0]})
+        trainer.model.train()
 
-    from shapegen_data.sdfnet.inputs import input_channels
-    from shapegen_data.sdfnet.models import SDFNet
-    model = SDFNet(in_channels=input_channels(input_kind)).train()
-    x = torch.randn(batch, input_channels(input_kind), image_size, image_size)
-    p = torch.rand(batch, points, 3) - 0.5
-    counter = FlopCounterMode(display=False)
-    with counter:
-        model(x, p).abs().mean().backward()
-    return int(counter.get_total_flops())
+        def train_step():
+            trainer.optimizer.zero_grad(set_to_none=True)
+            loss = trainer.loss(batch)
+            loss.backward()
+            trainer.optimizer.step()
 
-
-def interleaved_share(batch: int, image_size: int, points: int, input_kind: str,
-                      rounds: int = 3) -> dict:
-    """The SDFNet forward + backward (no optimizer, no data) timed in rounds alternating with
-    the matmul and the channels-last convolution in this process (a load spike hits all
-    alike): best seconds of each, the step's GFLOP/s and its share of the better one."""
-    import torch
-
-    from shapegen_data.sdfnet.inputs import input_channels
-    from shapegen_data.sdfnet.models import SDFNet
-    model = SDFNet(in_channels=input_channels(input_kind)).train()
-    x = torch.randn(batch, input_channels(input_kind), image_size, image_size)
-    p = torch.rand(batch, points, 3) - 0.5
-    n = 2048
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False).to(
-        memory_format=torch.channels_last)
-    xc = torch.randn(batch, 64, 56, 56).contiguous(memory_format=torch.channels_last)
-
-    def step():
-        model.zero_grad(set_to_none=True)
-        model(x, p).abs().mean().backward()
-
-    def cv():
-        with torch.no_grad():
-            conv(xc)
-    fns = {"step": step, "matmul": lambda: a @ b, "conv": cv}
-    for fn in fns.values():
-        fn()
-    best = {k: float("inf") for k in fns}
-    for _ in range(rounds):
-        for k, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            best[k] = min(best[k], time.perf_counter() - t0)
-    flops = step_flops(batch, image_size, points, input_kind)
-    rate = {"step": flops / best["step"], "matmul": 2 * n ** 3 / best["matmul"],
-            "conv": 2 * batch * 64 * 56 * 56 * 64 * 9 / best["conv"]}
-    return {"best_seconds": best, "flops_per_s": rate,
-            "share": rate["step"] / max(rate["matmul"], rate["conv"])}
+        with FlopCounterMode(display=False) as counter:
+            trainer.loss(batch).backward()
+        step_flops = counter.get_total_flops()
+        trainer.optimizer.zero_grad(set_to_none=True)
+        rows = {"matmul": [], "conv": [], "step": []}
+        for _ in range(rounds):
+            rows["matmul"].append(_time(lambda: torch.mm(a, b), 8))
+            rows["conv"].append(_time(conv_step, 3))
+            rows["step"].append(_time(train_step, 1))
+    best = {k: min(v) for k, v in rows.items()}
+    med = {k: float(sorted(v)[len(v) // 2]) for k, v in rows.items()}
+    rate = {"matmul": mm_flops / best["matmul"], "conv": conv_flops / best["conv"],
+            "step": step_flops / best["step"]}
+    limit = max(rate["matmul"], rate["conv"])
+    return {"rounds": rounds, "seconds_min": best, "seconds_median": med,
+            "flops": {"matmul": mm_flops, "conv": conv_flops, "step": step_flops},
+            "flop_per_s": rate, "attainable_flop_per_s": limit,
+            "step_share_of_limit": rate["step"] / limit,
+            "step_share_of_limit_median": (step_flops / med["step"])
+            / max(mm_flops / med["matmul"], conv_flops / med["conv"])}
 
 
 def main(argv=None) -> int:
@@ -149,10 +119,13 @@ def main(argv=None) -> int:
     ap.add_argument("--coords", default="3dof", choices=["oc", "2dof", "3dof"])
     ap.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="rounds of the interleaved machine-limit measurement")
+    ap.add_argument("--no-limit", dest="limit", action="store_false",
+                    help="skip the machine-limit measurement")
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--flops", action="store_true",
-                    help="also the machine's attainable FLOP/s and the step's share of it")
     args = ap.parse_args(argv)
+    limit = None
 
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset
@@ -170,6 +143,8 @@ def main(argv=None) -> int:
                           workers=args.workers, device=args.device, threads=args.threads,
                           log_every=1,
                           val_every=0, checkpoint_every=10**9)
+        if args.limit:
+            limit = machine_limit(cfg, args.rounds)
         run = Path(tmp) / "run"
         train(cfg, run, echo=lambda *_: None, progress=False)
         device = describe_device(resolve_device(args.device))  # after the threads are set
@@ -184,19 +159,8 @@ def main(argv=None) -> int:
         "samples_per_s": len(log) * args.batch_size / step_time,
         "data_wait_share": data_time / step_time,
         "seconds_per_step": step_time / len(log),
+        "load_average": os.getloadavg()[0], "machine_limit": limit,
     }
-    if args.flops:
-        import os
-        dev_type = "cuda" if "cuda" in str(resolve_device(args.device)) else "cpu"
-        result["load_average"] = os.getloadavg()[0]
-        result["attainable_flops"] = attainable_flops(args.batch_size, dev_type)
-        result["step_flops"] = step_flops(args.batch_size, args.image_size, args.points,
-                                          args.input_kind)
-        best = max(result["attainable_flops"].values())
-        result["step_flops_per_s"] = result["step_flops"] / result["seconds_per_step"]
-        result["share_of_attainable"] = result["step_flops_per_s"] / best
-        result["interleaved"] = interleaved_share(args.batch_size, args.image_size,
-                                                  args.points, args.input_kind)
     if args.json:
         print(json.dumps(result, sort_keys=True))
     else:
@@ -206,21 +170,22 @@ def main(argv=None) -> int:
         print(f"  {result['steps_per_s']:.3f} steps/s, {result['samples_per_s']:.2f} samples/s "
               f"({result['seconds_per_step']:.2f} s/step over {len(log)} steps)")
         print(f"  waiting on data: {100 * result['data_wait_share']:.1f}% of step time")
-        if args.flops:
-            for k, v in result["attainable_flops"].items():
-                print(f"  attainable, {k}: {v / 1e9:.1f} GFLOP/s")
-            print(f"  SDFNet step: {result['step_flops'] / 1e9:.1f} GFLOP (forward + backward)"
-                  f", {result['step_flops_per_s'] / 1e9:.1f} GFLOP/s, "
-                  f"{100 * result['share_of_attainable']:.1f}% of the best microbenchmark "
-                  f"(load average {result['load_average']:.1f}; the step from the run "
-                  "above, the microbenchmarks after it)")
-            il = result["interleaved"]
-            print(f"  interleaved in this process (forward + backward alone, best of rounds): "
-                  f"step {il['best_seconds']['step']:.2f} s, "
-                  f"{il['flops_per_s']['step'] / 1e9:.1f} GFLOP/s vs matmul "
-                  f"{il['flops_per_s']['matmul'] / 1e9:.1f}, conv (channels-last) "
-                  f"{il['flops_per_s']['conv'] / 1e9:.1f}: {100 * il['share']:.1f}% of the "
-                  "better")
+        if limit is not None:
+            fl, r = limit["flops"], limit["flop_per_s"]
+            print(f"  machine limit ({limit['rounds']} interleaved rounds, min | median s): "
+                  f"matmul {r['matmul'] / 1e9:.1f} GFLOP/s "
+                  f"({limit['seconds_min']['matmul']:.4f} | "
+                  f"{limit['seconds_median']['matmul']:.4f}), conv 3x3 fwd+bwd "
+                  f"{r['conv'] / 1e9:.1f} GFLOP/s ({limit['seconds_min']['conv']:.4f} | "
+                  f"{limit['seconds_median']['conv']:.4f})")
+            print(f"  SDFNet step: {fl['step'] / 1e9:.1f} GFLOP (forward + backward), "
+                  f"{limit['seconds_min']['step']:.3f} | {limit['seconds_median']['step']:.3f} "
+                  f"s compute-only = {r['step'] / 1e9:.1f} GFLOP/s")
+            print(f"BENCH train limit: SDFNet step {r['step'] / 1e9:.1f} GFLOP/s | attainable "
+                  f"{limit['attainable_flop_per_s'] / 1e9:.1f} GFLOP/s (best of matmul, conv; "
+                  f"same run, interleaved) | {100 * limit['step_share_of_limit']:.0f}% of the "
+                  f"limit (median rounds {100 * limit['step_share_of_limit_median']:.0f}%; "
+                  f"load average {result['load_average']:.1f})")
         print(f"BENCH train: {result['samples_per_s']:.2f} samples/s on {result['device']} | "
               f"no baseline of the original's trainer here; {100 * result['data_wait_share']:.1f}"
               "% of each step spent waiting on data")
