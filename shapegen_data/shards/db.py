@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from ..errors import ShardError
+from .schema import SCHEMA_V1
 
 SCHEMA_V2 = "shapegen/2"
 DB_NAME = "index.sqlite"
@@ -59,6 +60,17 @@ CREATE TABLE IF NOT EXISTS plan_units(name TEXT NOT NULL, path TEXT NOT NULL,
 #: Top-level keys of the schema-1 form that live in their own tables, not in ``meta``.
 TABLE_KEYS = ("objects", "shards", "renders", "failures", "plans")
 
+
+
+def read_v1(path: Path) -> dict:
+    """A schema-1 dataset's whole ``index.json`` (read-only use, or ``migrate``)."""
+    try:
+        index = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ShardError(f"{path}: unreadable index ({e})") from e
+    if index.get("schema") != SCHEMA_V1:
+        raise ShardError(f"{path}: schema {index.get('schema')!r}, expected {SCHEMA_V1!r}")
+    return index
 
 def dumps(obj: Any) -> str:
     """The compact, key-sorted JSON every row holds (so equal records give equal text)."""

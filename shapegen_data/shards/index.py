@@ -24,20 +24,10 @@ from typing import Any, Iterator
 
 from ..errors import InputError, ShardError
 from . import db
-from .schema import FAILURES, INDEX, INDEX_V1, SCHEMA, SCHEMA_V1
+from .schema import FAILURES, INDEX, INDEX_V1, SCHEMA
 
 #: The top-level records ``DatasetState.index`` holds (the small ones, kept in memory).
 META_DEFAULTS = {"schema": SCHEMA, "config": {}, "config_hash": ""}
-
-
-def _read_v1(path: Path) -> dict:
-    try:
-        index = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ShardError(f"{path}: unreadable index ({e})") from e
-    if index.get("schema") != SCHEMA_V1:
-        raise ShardError(f"{path}: schema {index.get('schema')!r}, expected {SCHEMA_V1!r}")
-    return index
 
 
 def migrate(out: str | Path) -> bool:
@@ -54,7 +44,7 @@ def migrate(out: str | Path) -> bool:
         return False
     if not old.is_file():
         raise InputError(f"{out}: not a shapegen dataset (no {INDEX} or {INDEX_V1})")
-    write_index(out, _read_v1(old))
+    write_index(out, db.read_v1(old))
     os.replace(old, out / (INDEX_V1 + ".schema1"))
     db.fsync_dir(out)
     return True

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import InputError, ShardError
 from . import db
-from .schema import (INDEX, INDEX_V1, RENDER_IMAGES, SCHEMA_V1, VIEW_META,
+from .schema import (INDEX, INDEX_V1, RENDER_IMAGES, VIEW_META,
                      VIEW_META_PER_OBJECT, VIEW_META_PER_VIEW, object_group)
 
 #: Raw chunk cache per file: a few views' worth (HDF5's default is 1 MiB).
@@ -39,13 +39,7 @@ def _connect(root: Path) -> sqlite3.Connection:
         return db.connect_reader(root / INDEX)
     v1 = root / INDEX_V1
     if v1.is_file():
-        try:
-            index = json.loads(v1.read_text())
-        except (OSError, ValueError) as e:
-            raise ShardError(f"{v1}: unreadable index ({e})") from e
-        if index.get("schema") != SCHEMA_V1:
-            raise ShardError(f"{v1}: schema {index.get('schema')!r}, expected {SCHEMA_V1!r}")
-        return db.memory_copy(index)
+        return db.memory_copy(db.read_v1(v1))
     raise ShardError(f"{root / INDEX}: not found (is {root} a shapegen dataset?)")
 
 
