@@ -31,6 +31,7 @@ def _run(fn):
     def wrapper(*args, **kwargs):
         try:
             code = fn(*args, **kwargs)
+            sys.stdout.flush()  # a closed pipe shows here, inside the handlers below
         except InputError as e:
             click.echo(f"shapegen: error: {e}", err=True)
             sys.exit(2)
@@ -47,6 +48,10 @@ def _run(fn):
             sys.exit(130)
         except (click.exceptions.Exit, click.ClickException, SystemExit):
             raise
+        except BrokenPipeError:  # the reader went away (`| head`): not an error of ours
+            devnull = os.open(os.devnull, os.O_WRONLY)  # no second error at exit's flush
+            os.dup2(devnull, sys.stdout.fileno())
+            sys.exit(0)
         except Exception as e:  # noqa: BLE001 - one line for the user; details with -vv
             logging.getLogger("shapegen").debug("unexpected error", exc_info=True)
             click.echo(f"shapegen: failed: {type(e).__name__}: {e} (rerun with -vv for the "

@@ -136,3 +136,17 @@ def test_summary_names_failures_jsonl_only_when_it_has_lines(tmp_path):
     assert len((out / "failures.jsonl").read_text().splitlines()) == 1
     assert r.output.splitlines()[-1].endswith(
         f"; 1 failure(s) listed in {out / 'failures.jsonl'}")
+
+
+def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
+    """`shapegen inspect ... | head` : the reader closing the pipe is no failure of ours, so
+    no "failed: BrokenPipeError" line and no traceback at exit, and exit status 0."""
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    ds = SyntheticDataset(1, views=1, resolution=8, sdf_points=100).write(tmp_path / "ds")
+    for args in (["inspect", str(ds), "--uid", "box000"], ["inspect", str(ds), "--index"]):
+        p = subprocess.Popen([sys.executable, "-m", "shapegen_data.cli", *args],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        p.stdout.close()  # before the child has started: its first write meets a closed pipe
+        err = p.stderr.read().decode()
+        assert p.wait() == 0, err
+        assert "BrokenPipe" not in err and "Traceback" not in err, err
