@@ -30,6 +30,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
+from mathutils import Matrix  # bpy's
 
 from ..geometry.gltf import write_static_copy
 from .plan import ObjectPlan
@@ -167,10 +168,10 @@ def import_gltf(plan: ObjectPlan, work_dir: Path) -> tuple[list, np.ndarray, lis
     n[:3, :3] *= s
     n[:3, 3] = -np.asarray(plan.norm_center, dtype=float) * s
     to_frame = n @ GLTF_TO_BLENDER.T  # Blender world -> glTF frame -> normalized frame
-    from .blender import _matrix  # blender.py imports this module when it meets a glTF
     for o in new:
         if o.parent is None:
-            o.matrix_world = _matrix(to_frame @ np.asarray(o.matrix_world, dtype=np.float64))
+            m = to_frame @ np.asarray(o.matrix_world, dtype=np.float64)
+            o.matrix_world = Matrix([list(map(float, row)) for row in m])
     bpy.context.view_layer.update()
     verts = world_vertices(meshes)
     lo, hi = verts.min(axis=0), verts.max(axis=0)
