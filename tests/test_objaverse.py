@@ -51,6 +51,14 @@ def glb(tree: Path, name: str) -> Path:
     return tree / PATHS[UID[name]]
 
 
+def objaverse_tree_of(src: Path, dest: Path, *names: str) -> Path:
+    """A new Objaverse-layout tree at ``dest`` holding only the named generated assets."""
+    for name in names:
+        (dest / PATHS[UID[name]]).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(glb(src, name), dest / PATHS[UID[name]])
+    return dest
+
+
 def scene_parts(path: Path) -> dict[str, trimesh.Trimesh]:
     """Each mesh node instance (each primitive) of the scene, in the normalized frame of the
     whole scene."""
@@ -493,10 +501,7 @@ def test_normal_maps_shape_the_shading_and_the_normal_pass(tree, tmp_path):
 
 @pytest.mark.slow
 def test_a_broken_glb_fails_as_input_and_the_build_goes_on(tmp_path, tree):
-    src = tree
-    tree = tmp_path / "objaverse"
-    (tree / PATHS[UID["box"]]).parent.mkdir(parents=True, exist_ok=True)
-    shutil.copy(glb(src, "box"), tree / PATHS[UID["box"]])
+    src, tree = tree, objaverse_tree_of(tree, tmp_path / "objaverse", "box")
     bad = tree / "glbs" / "000-002" / ("e" * 32 + ".glb")
     bad.parent.mkdir(parents=True)
     bad.write_bytes(glb(src, "truck").read_bytes()[:5000])
@@ -558,10 +563,7 @@ def test_a_gltf_with_external_files_in_a_folder_source_renders_its_texture(tmp_p
 
 @pytest.mark.slow
 def test_the_report_shows_gltf_objects_with_their_source_scene(tmp_path, tree):
-    src = tree
-    tree = tmp_path / "objaverse"
-    (tree / PATHS[UID["truck"]]).parent.mkdir(parents=True, exist_ok=True)
-    shutil.copy(glb(src, "truck"), tree / PATHS[UID["truck"]])
+    tree = objaverse_tree_of(tree, tmp_path / "objaverse", "truck")
     out = tmp_path / "out"
     r = CliRunner().invoke(main, [
         "build", str(tree), "--out", str(out), "--source", "objaverse", "--scene", "basic",
