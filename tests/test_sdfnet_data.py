@@ -191,3 +191,27 @@ def test_items_read_only_the_image_arrays_their_input_needs(boxes3, tmp_path, ta
             ("sdfnet", "gt"): {"depth", "normal", "mask"},
             ("estimator", "img"): {"rgb", "depth", "normal", "mask"}}[(task, input_kind)]
     assert asked and all(set(f) == want for f in asked)
+
+
+def test_a_type_error_inside_a_read_is_not_taken_for_a_reader_that_cannot_select():
+    """view_arrays asks the reader's signature whether it selects fields; a TypeError raised
+    by the read itself (a bad index, h5py's own) reaches the caller instead of a silent
+    second read of every array."""
+    from shapegen_data.sdfnet.data import view_arrays
+
+    calls = []
+
+    class Selecting:
+        def view(self, uid, scene, i, fields=None):
+            calls.append(fields)
+            raise TypeError("h5py: bad selection")
+
+    class Whole:
+        def view(self, uid, scene, i):
+            calls.append("whole")
+            return {"rgb": i}
+
+    with pytest.raises(TypeError, match="bad selection"):
+        view_arrays(Selecting(), "u", "basic", 0, ("rgb",))
+    assert calls == [("rgb",)]
+    assert view_arrays(Whole(), "u", "basic", 3, ("rgb",)) == {"rgb": 3}

@@ -11,6 +11,7 @@ record.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 from typing import Any, Callable
@@ -20,6 +21,8 @@ from ..shards.index import DatasetState
 from ..shards.schema import shard_name
 from .stage import Stage
 from .units import ObjectSpec, UnitResult, UnitSpec, load_result, result_path
+
+log = logging.getLogger(__name__)
 
 #: Tries of an object whose failures are transient (crashes, hangs, lost workers) before the
 #: failure is remembered like an input failure (until `build --retry-failed`).
@@ -142,7 +145,13 @@ class Committer:
     def close(self) -> None:
         if self._thread.is_alive():
             self._queue.put(self._DONE)
-            self._thread.join()
+            # Until the thread has ended, whatever comes: the state's connection is closed
+            # after this, and a merge cut off half-way would commit half a unit.
+            while self._thread.is_alive():
+                try:
+                    self._thread.join()
+                except KeyboardInterrupt:
+                    continue
         if self._error is not None:
             err, self._error = self._error, None
             raise err
@@ -151,7 +160,13 @@ class Committer:
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self.close()
+        if exc[0] is None:
+            self.close()
+            return
+        try:  # leaving on an error: that error is the one to see, not a commit's after it
+            self.close()
+        except Exception:  # noqa: BLE001
+            log.warning("a commit failed while the build was stopping", exc_info=True)
 
 
 def merge_pending(state: DatasetState) -> int:

@@ -13,6 +13,7 @@ dataset can be handed to DataLoader worker processes.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Iterator
@@ -70,21 +71,29 @@ def select_uids(reader, subset: str, renders: str | None) -> list[str]:
     return sorted(out)
 
 
+def _takes(method, name: str) -> bool:
+    """Whether a reader's method accepts keyword ``name`` (asked of its signature, never by
+    catching a TypeError, which the real read may raise for reasons of its own)."""
+    try:
+        params = inspect.signature(method).parameters
+    except (TypeError, ValueError):  # a builtin without a signature
+        return False
+    return name in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
 def geometry_arrays(reader, uid: str, names: tuple[str, ...]) -> dict[str, Any]:
     """Some of an object's geometry arrays (a reader that cannot select reads them all)."""
-    try:
+    if _takes(reader.geometry, "names"):
         return reader.geometry(uid, names=names)
-    except TypeError:
-        return reader.geometry(uid)
+    return reader.geometry(uid)
 
 
 def view_arrays(reader, uid: str, renders: str, v: int, fields: tuple[str, ...]) -> dict:
     """View ``v`` with the image arrays ``fields`` (and its metadata); a reader that cannot
     select reads them all."""
-    try:
+    if _takes(reader.view, "fields"):
         return reader.view(uid, renders, v, fields=fields)
-    except TypeError:
-        return reader.view(uid, renders, v)
+    return reader.view(uid, renders, v)
 
 
 def num_views(reader, uid: str, renders: str) -> int:

@@ -105,7 +105,9 @@ def connect_reader(path: Path) -> sqlite3.Connection:
         conn = sqlite3.connect(f"{uri}?mode=ro", uri=True, isolation_level=None, timeout=60,
                                check_same_thread=False)
         conn.execute("SELECT 1 FROM meta LIMIT 1").fetchall()
-    except sqlite3.OperationalError:
+    except sqlite3.OperationalError as e:
+        if "locked" in str(e):  # a writer holds it: never read around its locks (immutable)
+            raise ShardError(f"{path}: index database busy ({e})") from e
         try:
             conn = sqlite3.connect(f"{uri}?mode=ro&immutable=1", uri=True,
                                    isolation_level=None, check_same_thread=False)
