@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry.distance import MeshDistance
+from ..geometry.distance import MeshDistance, weld_by_position
 from ..geometry.sampling import (CUBE_HALF, FAR_BAND, NEAR_BAND, PAPER_FRACTIONS,
                                  SDFNET_POINTS, sample_sdf_sdfnet_code)
 from ..geometry.sdf import contains
@@ -86,8 +86,7 @@ def is_watertight(vertices: np.ndarray, faces: np.ndarray) -> bool:
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     if len(f) == 0 or len(v) == 0:
         return False
-    _, inverse = np.unique(v, axis=0, return_inverse=True)
-    f = np.asarray(inverse).reshape(-1)[f]
+    f = weld_by_position(v, f)
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     _, counts = np.unique(edges, axis=0, return_counts=True)
     return bool(np.all(counts == 2))
