@@ -82,6 +82,14 @@ def main(verbose: int) -> None:
     logging.captureWarnings(True)
 
 
+#: --profile, the same on build and render
+_profile_option = click.option(
+    "--profile", type=click.Choice(["paper"]), default=None,
+    help="paper: every choice of the original at once (original poses and light jitter, fixed "
+         "samples, the nearest denoiser, SUN backgrounds required via --backgrounds); "
+         "default: the presets with our corrections.")
+
+
 def _executor_options(fn):
     """The Ray and SLURM options, shared by `build` and `render`."""
     opts = [
@@ -155,10 +163,7 @@ def _pop_executor_options(opts: dict) -> dict | None:
 @click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
 @click.option("--backgrounds", type=click.Path(path_type=Path), default=None,
               help="Folder of background photos (SUN397-style); default: the bundled ones.")
-@click.option("--profile", type=click.Choice(["paper"]), default=None,
-              help="paper: every choice of the original at once (original poses and light "
-                   "jitter, fixed samples, the nearest denoiser, SUN backgrounds required "
-                   "via --backgrounds); default: the presets with our corrections.")
+@_profile_option
 @click.option("--sdf-points", type=int, default=100_000, show_default=True)
 @click.option("--surface-points", type=int, default=100_000, show_default=True)
 @click.option("--iou-points", type=int, default=100_000, show_default=True)
@@ -213,10 +218,7 @@ def build(root, out, **opts):
               show_default=True)
 @click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
 @click.option("--backgrounds", type=click.Path(path_type=Path), default=None)
-@click.option("--profile", type=click.Choice(["paper"]), default=None,
-              help="paper: every choice of the original at once (original poses and light "
-                   "jitter, fixed samples, the nearest denoiser, SUN backgrounds required "
-                   "via --backgrounds); default: the presets with our corrections.")
+@_profile_option
 @click.option("--workers", type=int, default=0)
 @click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto")
 @click.option("--executor", type=click.Choice(["local", "ray", "slurm"]), default="local")
