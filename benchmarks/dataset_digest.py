@@ -30,8 +30,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 #: Keys whose values record a run, not its result.
-VOLATILE = re.compile(r"(^_run$|seconds|time|date|created|host|elapsed|pid|started|finished"
-                      r"|duration|mtime|stat)", re.I)
+VOLATILE = re.compile(r"(^_run$|timing|seconds|time|date|created|host|elapsed|pid|started|finished"
+                      r"|duration|mtime|source_stat)", re.I)
 
 
 def _clean(value):
