@@ -55,6 +55,7 @@ from shapegen_data.geometry.normalize import load_normalized  # noqa: E402
 from shapegen_data.render import RenderJob, RenderWorker  # noqa: E402
 from shapegen_data.render.backgrounds import bundled_backgrounds, list_photos  # noqa: E402
 from shapegen_data.render.backgrounds import photo_sizes  # noqa: E402
+from shapegen_data.render.names import LAMP_OBJECTS  # noqa: E402
 from shapegen_data.render.plan import plan_object  # noqa: E402
 
 
@@ -97,11 +98,11 @@ def baseline_child(plan_file: str, out_file: str) -> None:
     t_import = time.perf_counter() - t0
     with open(plan_file, "rb") as f:
         plan = pickle.load(f)
-    blender.reset_blender()
-    blender.select_device("cpu")
-    blender.setup_scene(plan.resolution, plan.cycles, 0, plan.ambient, "CPU")
+    renderer = blender.BlenderRenderer("cpu")
+    renderer.setup_scene(plan.camera.resolution, plan.scene.cycles,
+                         float(plan.scene.lights.ambient))
     work = Path(tempfile.mkdtemp(dir="/dev/shm" if os.path.isdir("/dev/shm") else None))
-    blender.load_object(plan, work)
+    renderer.load_object(plan, work)
     vl = bpy.context.scene.view_layers[0]
     vl.use_pass_normal = False
     vl.use_pass_object_index = True  # the original's segmentation
@@ -111,12 +112,12 @@ def baseline_child(plan_file: str, out_file: str) -> None:
     # (each makes Blender rebuild the depsgraph's relations), so the process model keeps them;
     # the lamp powers then are set_light's (the images are ours to the bit).
     jitter = len(plan.scene.lights.types) > 1
-    lamps = [bpy.data.objects[n] for n in ("shapegen_area", "shapegen_point")]
+    lamps = [bpy.data.objects[n] for n in LAMP_OBJECTS.values()]
     for view in plan.views:
         for lamp in lamps if jitter else ():
             lamp.hide_render = True
             lamp.hide_render = False
-        cycles += blender.render_view(plan, view, str(work / f"image_{view.index}.exr"))[0]
+        cycles += renderer.render_view(plan, view, str(work / f"image_{view.index}.exr"))[0]
     # second pass: every material replaced by an emission of the camera-space normal
     mat = bpy.data.materials.new("normals")
     nt = mat.node_tree
@@ -141,7 +142,7 @@ def baseline_child(plan_file: str, out_file: str) -> None:
     bpy.context.scene.cycles.use_denoising = False  # the original's normals pass
     vl.use_pass_z = vl.use_pass_diffuse_color = vl.use_pass_object_index = False
     for view in plan.views:
-        cycles += blender.render_view(plan, view, str(work / f"normal_{view.index}.exr"))[0]
+        cycles += renderer.render_view(plan, view, str(work / f"normal_{view.index}.exr"))[0]
     Path(out_file).write_text(json.dumps({"cycles_s": cycles, "import_s": t_import,
                                           "child_s": time.perf_counter() - t0}))
 

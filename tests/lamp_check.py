@@ -23,9 +23,10 @@ from shapegen_data.config import CameraConfig, PoseConfig, load_scene, replace
 from shapegen_data.geometry.normalize import load_normalized
 from shapegen_data.render import RenderJob, blender
 from shapegen_data.render.backgrounds import bundled_backgrounds, list_photos, photo_sizes
+from shapegen_data.render.names import LAMP_OBJECTS
 from shapegen_data.render.plan import plan_object
 
-LAMPS = ("shapegen_area", "shapegen_point")
+LAMPS = tuple(LAMP_OBJECTS.values())
 
 
 def main(mesh: str, root: str, out: str) -> None:
@@ -34,30 +35,28 @@ def main(mesh: str, root: str, out: str) -> None:
     scene = replace(load_scene("lrbg"), **{"cycles.samples": 4, "cycles.denoise": False})
     plan = plan_object(job, scene, CameraConfig(resolution=48), PoseConfig(dof=3, views=6),
                        photo_sizes(list_photos(bundled_backgrounds())))
-    blender.reset_blender()
-    blender.select_device("cpu")
-    blender.setup_scene(plan.resolution, plan.cycles, 0, plan.ambient, "CPU", albedo=False)
+    renderer = blender.BlenderRenderer("cpu")
+    renderer.setup_scene(plan.camera.resolution, plan.scene.cycles,
+                         float(plan.scene.lights.ambient), albedo=False)
     work = Path(tempfile.mkdtemp())
-    blender.load_object(plan, work)
+    renderer.load_object(plan, work)
     exr = str(work / "view.exr")
-
-    set_light = blender.set_light
 
     def render(view, lamps: bool = True):
         """render_view as the renderer calls it; lamps=False: the lamps as they are now."""
-        blender.set_light = set_light if lamps else (lambda view: None)
+        if not lamps:  # an instance attribute hides the method for this call only
+            renderer.set_light = lambda view: None
         try:
-            blender.render_view(plan, view, exr)
+            renderer.render_view(plan, view, exr)
         finally:
-            blender.set_light = set_light
+            vars(renderer).pop("set_light", None)
         return blender.read_passes(exr)
 
     rows = []
     for view in plan.views:  # in turn, so a lamp on in one view is off in the next
         ours = render(view)
         on = {lp.type for lp in view.lights}
-        off = [bpy.data.objects[n] for n, kind in zip(LAMPS, ("AREA", "POINT"))
-               if kind not in on]
+        off = [bpy.data.objects[n] for kind, n in LAMP_OBJECTS.items() if kind not in on]
         for o in off:
             o.hide_render = True
         hidden = render(view, lamps=False)

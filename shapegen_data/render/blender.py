@@ -1,6 +1,9 @@
 """The one door to Blender: turns an ``ObjectPlan`` into bpy calls and reads the passes back.
 
-Imported only in the render worker's child process. Checked against bpy 5.0.1.
+Imported only in the render worker's child process. Checked against bpy 5.0.1. What Blender
+holds for shapegen between calls (the camera and lamps it made, the loaded object's vertices)
+lives on a ``BlenderRenderer``, as kubric keeps its scene on its renderer: the child makes one
+and renders every object through it. The functions around it keep no state of their own.
 """
 
 from __future__ import annotations
@@ -21,11 +24,9 @@ from ..camera import blender_camera_matrix
 from ..config import CyclesConfig
 from ..geometry.gltf import is_gltf
 from .materials import sanitize_obj
+from .names import (CAMERA_OBJECT, DEFAULT_MATERIAL, LAMBERTIAN_MATERIAL, LAMP_OBJECTS,
+                    PRINCIPLED_MATERIAL, TEMP_PREFIX, WORLD)
 from .plan import ObjectPlan, ViewPlan, crop_box
-
-_KEEP = {"shapegen_camera", "shapegen_area", "shapegen_point"}
-#: The loaded object's vertices in the normalized frame, (N, 3), for the per-view crop.
-_OBJECT = {"vertices": np.zeros((0, 3))}
 
 GPU_TYPES = ("OPTIX", "CUDA", "HIP")
 
@@ -91,179 +92,245 @@ def reset_blender() -> None:
     bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
-def setup_scene(resolution: int, cycles: CyclesConfig, threads: int, ambient: float,
-                device: str, albedo: bool = True) -> None:
-    """Render settings, passes, output format, camera, the two lights and the world.
-    albedo: write the Diffuse Color pass (the denoiser makes its own guides without it)."""
-    scene = bpy.context.scene
-    scene.render.engine = "CYCLES"
-    c = scene.cycles
-    c.device = device
-    c.samples = cycles.samples
-    c.use_adaptive_sampling = cycles.adaptive_threshold > 0
-    if cycles.adaptive_threshold > 0:
-        c.adaptive_threshold = cycles.adaptive_threshold
-        c.adaptive_min_samples = cycles.adaptive_min_samples
-    c.max_bounces = cycles.max_bounces
-    c.diffuse_bounces = cycles.diffuse_bounces
-    c.glossy_bounces = cycles.glossy_bounces
-    c.transmission_bounces = cycles.transmission_bounces
-    c.transparent_max_bounces = cycles.transparent_max_bounces
-    c.volume_bounces = 0
-    c.use_light_tree = cycles.light_tree
-    c.caustics_reflective = False
-    c.caustics_refractive = False
-    c.use_denoising = cycles.denoise
-    c.denoiser = "OPENIMAGEDENOISE"
-    c.denoising_quality = cycles.denoiser_quality
-    c.denoising_prefilter = cycles.denoise_prefilter
-    c.denoising_input_passes = cycles.denoise_guides
-    c.denoising_use_gpu = device == "GPU"  # OIDN on the GPU when rendering there
-    c.filter_width = cycles.pixel_filter_width
-    r = scene.render
-    r.resolution_x = r.resolution_y = resolution
-    r.resolution_percentage = 100
-    r.pixel_aspect_x = r.pixel_aspect_y = 1.0
-    r.film_transparent = True
-    r.use_persistent_data = True
-    r.threads_mode = "FIXED" if threads > 0 else "AUTO"
-    if threads > 0:
-        r.threads = threads
-    # RGB through the Standard view transform (applied in numpy to the linear EXR); data
-    # passes are written raw to the EXR, never colour-managed.
-    scene.view_settings.view_transform = "Standard"
-    scene.view_settings.look = "None"
-    scene.view_settings.exposure = 0.0
-    scene.view_settings.gamma = 1.0
-    im = r.image_settings
-    im.media_type = "MULTI_LAYER_IMAGE"
-    im.file_format = "OPEN_EXR_MULTILAYER"
-    im.color_depth = "32"
-    im.exr_codec = "NONE"
-    vl = scene.view_layers[0]
-    vl.use_pass_combined = True
-    vl.use_pass_z = True
-    vl.use_pass_normal = True
-    vl.use_pass_position = False
-    vl.use_pass_diffuse_color = albedo
-    # Data passes take the first surface hit even where a material is see-through (glass,
-    # ShapeNet windows, MTL "d" < 0.5): the mask and depth must follow the geometry.
-    vl.pass_alpha_threshold = 0.0
-    scene.compositing_node_group = None
-    if "shapegen_camera" not in bpy.data.objects:
-        cam = bpy.data.cameras.new("shapegen_camera")
-        obj = bpy.data.objects.new("shapegen_camera", cam)
-        scene.collection.objects.link(obj)
-        scene.camera = obj
-        for kind, name in (("AREA", "shapegen_area"), ("POINT", "shapegen_point")):
-            light = bpy.data.lights.new(name, kind)
-            lo = bpy.data.objects.new(name, light)
-            scene.collection.objects.link(lo)
-    world = scene.world or bpy.data.worlds.new("shapegen_world")
-    scene.world = world
-    world.color = (ambient, ambient, ambient)
-    bg = world.node_tree.nodes.get("Background") if world.node_tree else None
-    if bg is not None:
-        bg.inputs["Color"].default_value = (ambient, ambient, ambient, 1.0)
-        bg.inputs["Strength"].default_value = 1.0
+# --------------------------------------------------------------------------- the renderer
+class BlenderRenderer:
+    """Blender in this process as shapegen drives it, one object after another.
 
+    Making one empties Blender (no default cube, camera or light) and picks the Cycles
+    device (``select_device``). ``setup_scene`` makes the camera and the two lamps once and
+    sets the render settings for each object; ``load_object`` imports an object,
+    ``render_view`` renders its views and ``clear_object`` removes it again. The instance
+    holds what those calls share: the datablocks it made and keeps (``keep``: object names)
+    and the loaded object's vertices (``vertices``: (N, 3) float64 in the normalized frame,
+    for the per-view crop). One per process: Blender itself has one scene.
 
-def set_camera(plan: ObjectPlan, view: ViewPlan) -> None:
-    obj = bpy.data.objects["shapegen_camera"]
-    cam = obj.data
-    cam.type = "PERSP"
-    cam.lens = plan.focal_length_mm
-    cam.sensor_width = plan.sensor_mm
-    cam.sensor_fit = "HORIZONTAL"  # K fits the sensor to the image width
-    cam.shift_x = cam.shift_y = 0.0
-    cam.clip_start = 0.01
-    cam.clip_end = 1000.0
-    obj.matrix_world = _matrix(blender_camera_matrix(view.world_to_camera))
+    device: as ``select_device``; threads: Cycles threads, 0 for Blender's own count.
+    """
 
+    def __init__(self, device: str = "cpu", threads: int = 0):
+        reset_blender()
+        self.device, self.device_names, self.device_log = select_device(device)
+        self.threads = threads
+        self.camera = None                 # bpy object, made by the first setup_scene
+        self.lamps: dict[str, object] = {}  # lamp type -> bpy object, likewise
+        self.keep: frozenset[str] = frozenset()
+        self.vertices = np.zeros((0, 3))
 
-def set_light(view: ViewPlan) -> None:
-    """Turn on the view's lamps (at most one of each type) and put the others out.
+    # ----------------------------------------------------------------------- scene
+    def setup_scene(self, resolution: int, cycles: CyclesConfig, ambient: float,
+                    albedo: bool = True) -> None:
+        """Render settings, passes, output format, camera, the two lights and the world.
+        resolution: px (square); ambient: the world's grey, linear;
+        albedo: write the Diffuse Color pass (the denoiser makes its own guides without it)."""
+        device, threads = self.device, self.threads
+        scene = bpy.context.scene
+        scene.render.engine = "CYCLES"
+        c = scene.cycles
+        c.device = device
+        c.samples = cycles.samples
+        c.use_adaptive_sampling = cycles.adaptive_threshold > 0
+        if cycles.adaptive_threshold > 0:
+            c.adaptive_threshold = cycles.adaptive_threshold
+            c.adaptive_min_samples = cycles.adaptive_min_samples
+        c.max_bounces = cycles.max_bounces
+        c.diffuse_bounces = cycles.diffuse_bounces
+        c.glossy_bounces = cycles.glossy_bounces
+        c.transmission_bounces = cycles.transmission_bounces
+        c.transparent_max_bounces = cycles.transparent_max_bounces
+        c.volume_bounces = 0
+        c.use_light_tree = cycles.light_tree
+        c.caustics_reflective = False
+        c.caustics_refractive = False
+        c.use_denoising = cycles.denoise
+        c.denoiser = "OPENIMAGEDENOISE"
+        c.denoising_quality = cycles.denoiser_quality
+        c.denoising_prefilter = cycles.denoise_prefilter
+        c.denoising_input_passes = cycles.denoise_guides
+        c.denoising_use_gpu = device == "GPU"  # OIDN on the GPU when rendering there
+        c.filter_width = cycles.pixel_filter_width
+        r = scene.render
+        r.resolution_x = r.resolution_y = resolution
+        r.resolution_percentage = 100
+        r.pixel_aspect_x = r.pixel_aspect_y = 1.0
+        r.film_transparent = True
+        r.use_persistent_data = True
+        r.threads_mode = "FIXED" if threads > 0 else "AUTO"
+        if threads > 0:
+            r.threads = threads
+        # RGB through the Standard view transform (applied in numpy to the linear EXR); data
+        # passes are written raw to the EXR, never colour-managed.
+        scene.view_settings.view_transform = "Standard"
+        scene.view_settings.look = "None"
+        scene.view_settings.exposure = 0.0
+        scene.view_settings.gamma = 1.0
+        im = r.image_settings
+        im.media_type = "MULTI_LAYER_IMAGE"
+        im.file_format = "OPEN_EXR_MULTILAYER"
+        im.color_depth = "32"
+        im.exr_codec = "NONE"
+        vl = scene.view_layers[0]
+        vl.use_pass_combined = True
+        vl.use_pass_z = True
+        vl.use_pass_normal = True
+        vl.use_pass_position = False
+        vl.use_pass_diffuse_color = albedo
+        # Data passes take the first surface hit even where a material is see-through (glass,
+        # ShapeNet windows, MTL "d" < 0.5): the mask and depth must follow the geometry.
+        vl.pass_alpha_threshold = 0.0
+        scene.compositing_node_group = None
+        if self.camera is None:
+            cam = bpy.data.cameras.new(CAMERA_OBJECT)
+            obj = bpy.data.objects.new(CAMERA_OBJECT, cam)
+            scene.collection.objects.link(obj)
+            scene.camera = obj
+            self.camera = obj
+            for kind, name in LAMP_OBJECTS.items():
+                light = bpy.data.lights.new(name, kind)
+                lo = bpy.data.objects.new(name, light)
+                scene.collection.objects.link(lo)
+                self.lamps[kind] = lo
+            self.keep = frozenset([obj.name, *(lo.name for lo in self.lamps.values())])
+        world = scene.world or bpy.data.worlds.new(WORLD)
+        scene.world = world
+        world.color = (ambient, ambient, ambient)
+        bg = world.node_tree.nodes.get("Background") if world.node_tree else None
+        if bg is not None:
+            bg.inputs["Color"].default_value = (ambient, ambient, ambient, 1.0)
+            bg.inputs["Strength"].default_value = 1.0
 
-    A lamp not in the view stays in the scene at power 0 rather than being hidden: any write
-    to ``hide_render``, even of the value it has, makes Blender rebuild the depsgraph's
-    relations and Cycles sync the whole scene again (15-25 ms a view here, more on larger
-    meshes), while a lamp of power 0 gives images the same to the bit as a hidden one, light
-    tree on or off (tests/test_render_lights.py)."""
-    by_type = {lp.type: lp for lp in view.lights}
-    for name, kind in (("shapegen_area", "AREA"), ("shapegen_point", "POINT")):
-        obj = bpy.data.objects[name]
-        if obj.hide_render:  # setup_scene makes them visible; only a caller hides one
-            obj.hide_render = False
-        lp = by_type.get(kind)
-        light = obj.data
-        if lp is None:
-            light.energy = 0.0
-            continue
-        light.energy = lp.power
-        light.color = (1.0, 1.0, 1.0)
-        light.use_temperature = True
-        light.temperature = lp.temperature
-        if kind == "AREA":
-            light.shape = "SQUARE"
-            light.size = lp.size
+    def set_camera(self, plan: ObjectPlan, view: ViewPlan) -> None:
+        """The camera of ``plan`` at the view's pose."""
+        obj = self.camera
+        cam = obj.data
+        cam.type = "PERSP"
+        cam.lens = plan.camera.focal_length_mm
+        cam.sensor_width = plan.camera.sensor_mm
+        cam.sensor_fit = "HORIZONTAL"  # K fits the sensor to the image width
+        cam.shift_x = cam.shift_y = 0.0
+        cam.clip_start = 0.01
+        cam.clip_end = 1000.0
+        obj.matrix_world = _matrix(blender_camera_matrix(view.world_to_camera))
+
+    def set_light(self, view: ViewPlan) -> None:
+        """Turn on the view's lamps (at most one of each type) and put the others out.
+
+        A lamp not in the view stays in the scene at power 0 rather than being hidden: any write
+        to ``hide_render``, even of the value it has, makes Blender rebuild the depsgraph's
+        relations and Cycles sync the whole scene again (15-25 ms a view here, more on larger
+        meshes), while a lamp of power 0 gives images the same to the bit as a hidden one, light
+        tree on or off (tests/test_render_lights.py)."""
+        by_type = {lp.type: lp for lp in view.lights}
+        for kind, obj in self.lamps.items():
+            if obj.hide_render:  # setup_scene makes them visible; only a caller hides one
+                obj.hide_render = False
+            lp = by_type.get(kind)
+            light = obj.data
+            if lp is None:
+                light.energy = 0.0
+                continue
+            light.energy = lp.power
+            light.color = (1.0, 1.0, 1.0)
+            light.use_temperature = True
+            light.temperature = lp.temperature
+            if kind == "AREA":
+                light.shape = "SQUARE"
+                light.size = lp.size
+            else:
+                light.shadow_soft_size = lp.size
+            obj.matrix_world = _matrix(lp.matrix_world)
+
+    # ----------------------------------------------------------------------- the object
+    def load_object(self, plan: ObjectPlan, work_dir: Path) -> list[str]:
+        """Import the mesh in the normalized frame with its materials set per the plan; return
+        warnings (missing or refused material libraries and textures)."""
+        job = plan.job
+        mesh_path = str(job.mesh_path)
+        if is_gltf(mesh_path):
+            return self.load_gltf_object(plan, work_dir)
+        san = sanitize_obj(mesh_path, str(job.root), work_dir, job.uid)
+        before = set(bpy.data.objects.keys())
+        # forward Y, up Z: no axis conversion, so Blender's world is the source frame
+        bpy.ops.wm.obj_import(filepath=str(san.obj_path), forward_axis="Y", up_axis="Z",
+                              use_split_objects=False, use_split_groups=False,
+                              validate_meshes=True)
+        new = [bpy.data.objects[n] for n in bpy.data.objects.keys() if n not in before]
+        meshes = [o for o in new if o.type == "MESH"]
+        if not meshes or not any(len(o.data.polygons) for o in meshes):
+            raise RuntimeError(f"{mesh_path}: no faces")
+        s = 1.0 / float(job.norm_scale)
+        c = np.asarray(tuple(float(x) for x in job.norm_center), dtype=float)
+        m = np.eye(4)
+        m[:3, :3] *= s
+        m[:3, 3] = -c * s
+        for o in new:
+            if o.parent is None:  # importer objects have identity transforms
+                o.matrix_world = _matrix(m @ np.asarray(o.matrix_world))
+        verts = []
+        for o in meshes:
+            _shade(o.data, plan.scene.shading, float(plan.scene.smooth_angle))
+            co = np.empty(len(o.data.vertices) * 3, np.float32)
+            o.data.vertices.foreach_get("co", co)
+            mw = np.asarray(o.matrix_world, dtype=np.float64)
+            verts.append(co.reshape(-1, 3).astype(np.float64) @ mw[:3, :3].T + mw[:3, 3])
+        self.vertices = np.concatenate(verts) if verts else np.zeros((0, 3))
+        mode = plan.scene.material.mode
+        if mode == "lambertian":
+            _assign_lambertian(meshes, plan.color)
+        elif mode == "random_color":
+            _assign_principled(meshes, plan.color, plan.specular_ior_level, plan.roughness)
         else:
-            light.shadow_soft_size = lp.size
-        obj.matrix_world = _matrix(lp.matrix_world)
+            _jitter_materials(meshes, plan.specular_ior_level, plan.roughness)
+        return san.warnings
+
+    def load_gltf_object(self, plan: ObjectPlan, work_dir: Path) -> list[str]:
+        """A glTF asset (.glb, .gltf) through Blender's glTF importer, with its own PBR materials
+        as the scene's material mode decides (render/gltf.py); its own normals are kept."""
+        from .gltf import assign_gltf_materials, import_gltf
+        meshes, verts, warnings = import_gltf(plan, work_dir)
+        self.vertices = verts
+        assign_gltf_materials(plan, meshes)
+        return warnings
+
+    def clear_object(self) -> int:
+        """Remove everything but the camera and lights, and purge the orphan data (meshes,
+        materials, images) so a long-lived process does not grow; returns IDs purged."""
+        self.vertices = np.zeros((0, 3))
+        for o in list(bpy.data.objects):
+            if o.name not in self.keep:
+                bpy.data.objects.remove(o, do_unlink=True)
+        return bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+
+    # ----------------------------------------------------------------------- rendering
+    def render_view(self, plan: ObjectPlan, view: ViewPlan, exr_path: str
+                    ) -> tuple[float, tuple[int, int, int, int] | None]:
+        """Render one view to a multilayer EXR; return the seconds spent in Cycles and the pixel
+        box rendered (None: the whole frame). With ``cycles.crop_to_object`` only the object's
+        box is traced, denoised and written; the rest of the frame is empty (transparent film)."""
+        self.set_camera(plan, view)
+        self.set_light(view)
+        scene = bpy.context.scene
+        r = scene.render
+        resolution = plan.camera.resolution
+        box = crop_box(self.vertices, plan.K, view.world_to_camera, resolution) \
+            if plan.scene.cycles.crop_to_object else None
+        r.use_border = box is not None
+        if box is not None:
+            x0, y0, x1, y1 = box
+            R = float(resolution)
+            # Blender truncates border * size to whole pixels: aim half a pixel in; its y runs
+            # from the bottom
+            r.use_crop_to_border = True
+            r.border_min_x, r.border_max_x = (x0 + 0.5) / R, (x1 + 0.5) / R
+            r.border_min_y, r.border_max_y = (R - y1 + 0.5) / R, (R - y0 + 0.5) / R
+        scene.render.filepath = exr_path
+        t = time.perf_counter()
+        bpy.ops.render.render(write_still=True)
+        return time.perf_counter() - t, box
 
 
 def _matrix(m: np.ndarray):
     return Matrix([list(map(float, row)) for row in np.asarray(m)])
 
-
-# --------------------------------------------------------------------------- the object
-def load_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
-    """Import the mesh in the normalized frame with its materials set per the plan; return
-    warnings (missing or refused material libraries and textures)."""
-    if is_gltf(plan.mesh_path):
-        return load_gltf_object(plan, work_dir)
-    san = sanitize_obj(plan.mesh_path, plan.root, work_dir, plan.uid)
-    before = set(bpy.data.objects.keys())
-    # forward Y, up Z: no axis conversion, so Blender's world is the source frame
-    bpy.ops.wm.obj_import(filepath=str(san.obj_path), forward_axis="Y", up_axis="Z",
-                          use_split_objects=False, use_split_groups=False,
-                          validate_meshes=True)
-    new = [bpy.data.objects[n] for n in bpy.data.objects.keys() if n not in before]
-    meshes = [o for o in new if o.type == "MESH"]
-    if not meshes or not any(len(o.data.polygons) for o in meshes):
-        raise RuntimeError(f"{plan.mesh_path}: no faces")
-    s = 1.0 / plan.norm_scale
-    c = np.asarray(plan.norm_center, dtype=float)
-    m = np.eye(4)
-    m[:3, :3] *= s
-    m[:3, 3] = -c * s
-    for o in new:
-        if o.parent is None:  # importer objects have identity transforms
-            o.matrix_world = _matrix(m @ np.asarray(o.matrix_world))
-    verts = []
-    for o in meshes:
-        _shade(o.data, plan.shading, plan.smooth_angle)
-        co = np.empty(len(o.data.vertices) * 3, np.float32)
-        o.data.vertices.foreach_get("co", co)
-        mw = np.asarray(o.matrix_world, dtype=np.float64)
-        verts.append(co.reshape(-1, 3).astype(np.float64) @ mw[:3, :3].T + mw[:3, 3])
-    _OBJECT["vertices"] = np.concatenate(verts) if verts else np.zeros((0, 3))
-    if plan.material_mode == "lambertian":
-        _assign_lambertian(meshes, plan.color)
-    elif plan.material_mode == "random_color":
-        _assign_principled(meshes, plan.color, plan.specular_ior_level, plan.roughness)
-    else:
-        _jitter_materials(meshes, plan.specular_ior_level, plan.roughness)
-    return san.warnings
-
-
-def load_gltf_object(plan: ObjectPlan, work_dir: Path) -> list[str]:
-    """A glTF asset (.glb, .gltf) through Blender's glTF importer, with its own PBR materials
-    as the scene's material mode decides (render/gltf.py); its own normals are kept."""
-    from .gltf import assign_gltf_materials, import_gltf
-    meshes, verts, warnings = import_gltf(plan, work_dir)
-    _OBJECT["vertices"] = verts
-    assign_gltf_materials(plan, meshes)
-    return warnings
 
 
 def _shade(mesh, shading: str, smooth_angle: float) -> None:
@@ -318,7 +385,7 @@ def _mark_sharp(mesh, edges: np.ndarray) -> None:
 
 
 def _assign_lambertian(meshes, color) -> None:
-    mat = bpy.data.materials.new("shapegen_lambertian")
+    mat = bpy.data.materials.new(LAMBERTIAN_MATERIAL)
     nt = mat.node_tree
     nt.nodes.clear()
     bsdf = nt.nodes.new("ShaderNodeBsdfDiffuse")
@@ -334,7 +401,7 @@ def _assign_lambertian(meshes, color) -> None:
 def _assign_principled(meshes, color, specular: float, roughness: float) -> None:
     """One Principled material of the given colour for every mesh (the original's ABC
     renders: ``add_principled_material``)."""
-    mat = bpy.data.materials.new("shapegen_principled")
+    mat = bpy.data.materials.new(PRINCIPLED_MATERIAL)
     nt = mat.node_tree
     bsdf = next(n for n in nt.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
     bsdf.inputs["Base Color"].default_value = (*color, 1.0)
@@ -353,7 +420,7 @@ def _jitter_materials(meshes, specular: float, roughness: float) -> None:
         for i, mat in enumerate(o.data.materials):
             if mat is None:
                 if default is None:
-                    default = bpy.data.materials.new("shapegen_default")
+                    default = bpy.data.materials.new(DEFAULT_MATERIAL)
                 mat = default
                 o.data.materials[i] = mat
             for node in mat.node_tree.nodes if mat.node_tree else ():
@@ -362,42 +429,8 @@ def _jitter_materials(meshes, specular: float, roughness: float) -> None:
                     node.inputs["Roughness"].default_value = roughness
 
 
-def clear_object() -> int:
-    """Remove everything but the camera and lights, and purge the orphan data (meshes,
-    materials, images) so a long-lived process does not grow; returns IDs purged."""
-    for o in list(bpy.data.objects):
-        if o.name not in _KEEP:
-            bpy.data.objects.remove(o, do_unlink=True)
-    return bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
 
-
-# --------------------------------------------------------------------------- rendering
-def render_view(plan: ObjectPlan, view: ViewPlan, exr_path: str
-                ) -> tuple[float, tuple[int, int, int, int] | None]:
-    """Render one view to a multilayer EXR; return the seconds spent in Cycles and the pixel
-    box rendered (None: the whole frame). With ``cycles.crop_to_object`` only the object's
-    box is traced, denoised and written; the rest of the frame is empty (transparent film)."""
-    set_camera(plan, view)
-    set_light(view)
-    scene = bpy.context.scene
-    r = scene.render
-    box = crop_box(_OBJECT["vertices"], plan.K, view.world_to_camera, plan.resolution) \
-        if plan.cycles.crop_to_object else None
-    r.use_border = box is not None
-    if box is not None:
-        x0, y0, x1, y1 = box
-        R = float(plan.resolution)
-        # Blender truncates border * size to whole pixels: aim half a pixel in; its y runs
-        # from the bottom
-        r.use_crop_to_border = True
-        r.border_min_x, r.border_max_x = (x0 + 0.5) / R, (x1 + 0.5) / R
-        r.border_min_y, r.border_max_y = (R - y1 + 0.5) / R, (R - y0 + 0.5) / R
-    scene.render.filepath = exr_path
-    t = time.perf_counter()
-    bpy.ops.render.render(write_still=True)
-    return time.perf_counter() - t, box
-
-
+# --------------------------------------------------------------------------- passes
 def read_passes(exr_path: str) -> dict[str, np.ndarray]:
     """The passes of a multilayer EXR: 'Combined' (H,W,4), 'Depth' (H,W), 'Normal',
     'Diffuse Color' (H,W,3), float32, row 0 at the top."""
@@ -418,9 +451,6 @@ def read_passes(exr_path: str) -> dict[str, np.ndarray]:
     return passes
 
 
-TEMP_PREFIX = "shapegen-render-"
-
-
 def temp_dir() -> str:
     """Scratch space for EXRs: RAM-backed where there is some."""
     shm = "/dev/shm"
@@ -438,5 +468,5 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 
 
-__all__ = ["select_device", "reset_blender", "setup_scene", "set_camera", "set_light",
-           "load_object", "clear_object", "render_view", "read_passes", "temp_dir", "rss_mb"]
+__all__ = ["select_device", "reset_blender", "BlenderRenderer", "read_passes", "temp_dir",
+           "rss_mb"]

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .backgrounds import PhotoCache
+from .names import TEMP_PREFIX
 from .post import composite, data_passes, srgb_decode, srgb_encode, to_uint8
 
 
@@ -54,36 +55,36 @@ def _faults() -> dict[str, str]:
     return out
 
 
-def render_object(plan, photos, log, threads: int, cycles_device: str,
-                  fault: str | None = None) -> dict:
-    """Render every view of ``plan``; returns the arrays (V, ...), warnings and timing.
-    ObjectInputError when the object cannot be loaded (its file or materials)."""
-    from . import blender  # bpy: imported once, on the first object after start-up
+def render_object(plan, photos, log, renderer, fault: str | None = None) -> dict:
+    """Render every view of ``plan`` through ``renderer`` (a ``blender.BlenderRenderer``);
+    returns the arrays (V, ...), warnings and timing. ObjectInputError when the object cannot
+    be loaded (its file or materials)."""
+    from . import blender  # bpy's; imported by main before the first object
 
     t0 = time.perf_counter()
     c0 = time.process_time()
     work = blender.temp_dir()
+    scene, R = plan.scene, plan.camera.resolution
     try:
-        blender.setup_scene(plan.resolution, plan.cycles, threads, plan.ambient,
-                            cycles_device, albedo=plan.albedo)
+        renderer.setup_scene(R, scene.cycles, float(scene.lights.ambient), albedo=scene.albedo)
         try:
             if fault == "input":
-                raise RuntimeError(f"{plan.mesh_path}: injected input failure")
-            warnings = blender.load_object(plan, Path(work))
+                raise RuntimeError(f"{plan.job.mesh_path}: injected input failure")
+            warnings = renderer.load_object(plan, Path(work))
         except Exception as e:  # noqa: BLE001 - whatever the importer or materials raise
             raise ObjectInputError(f"cannot load the object into Blender: "
                                    f"{type(e).__name__}: {e}") from e
         t_load = time.perf_counter() - t0
-        V, R = len(plan.views), plan.resolution
+        V = len(plan.views)
         rgb = np.zeros((V, R, R, 3), np.uint8)
         depth = np.zeros((V, R, R), np.float32)
         normal = np.zeros((V, R, R, 3), np.float16)
         mask = np.zeros((V, R, R), bool)
-        albedo = np.zeros((V, R, R, 3), np.uint8) if plan.albedo else None
+        albedo = np.zeros((V, R, R, 3), np.uint8) if scene.albedo else None
         t_cycles = 0.0
         t_post = [0.0]
-        flat_bg = np.broadcast_to(srgb_decode(np.asarray(plan.background_color, np.float32)),
-                                  (R, R, 3))
+        flat = np.asarray(tuple(scene.background.color), np.float32)
+        flat_bg = np.broadcast_to(srgb_decode(flat), (R, R, 3))
 
         def post(v, view, exr, box):
             """View v's passes into the arrays (its own rows of each: threads never meet)."""
@@ -118,7 +119,7 @@ def render_object(plan, photos, log, threads: int, cycles_device: str,
             pending = None
             for v, view in enumerate(plan.views):
                 exr = os.path.join(work, f"view_{v:03d}.exr")
-                dt, box = blender.render_view(plan, view, exr)
+                dt, box = renderer.render_view(plan, view, exr)
                 t_cycles += dt
                 if pending is not None:
                     pending.result()  # a failed view stops the object here
@@ -126,7 +127,7 @@ def render_object(plan, photos, log, threads: int, cycles_device: str,
             if pending is not None:
                 pending.result()
         t = time.perf_counter()
-        purged = blender.clear_object()
+        purged = renderer.clear_object()
         t_clear = time.perf_counter() - t
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -160,8 +161,8 @@ def _exit_with_parent() -> None:
 def _remove_stale_scratch() -> None:
     """Scratch folders of render children that died without cleaning up (timeouts, crashes)."""
     for base in ("/dev/shm", tempfile.gettempdir()):
-        for d in glob.glob(os.path.join(base, "shapegen-render-*-*")):
-            pid = os.path.basename(d)[len("shapegen-render-"):].split("-", 1)[0]
+        for d in glob.glob(os.path.join(base, f"{TEMP_PREFIX}*-*")):
+            pid = os.path.basename(d)[len(TEMP_PREFIX):].split("-", 1)[0]
             if not pid.isdigit() or int(pid) == os.getpid():
                 continue
             try:
@@ -185,13 +186,13 @@ def main(argv: list[str]) -> int:
     try:
         import bpy  # noqa: F401 - once per process
         from . import blender
-        blender.reset_blender()
-        cycles_device, names, line = blender.select_device(device)
-        log(line)
+        renderer = blender.BlenderRenderer(device, threads)
+        log(renderer.device_log)
     except Exception as e:  # noqa: BLE001
         conn.send(("error", f"worker start failed: {type(e).__name__}: {e}"))
         return 1
-    conn.send(("ready", {"device": cycles_device, "devices": names, "log": line,
+    conn.send(("ready", {"device": renderer.device, "devices": renderer.device_names,
+                         "log": renderer.device_log,
                          "pid": os.getpid(), "blender": bpy.app.version_string}))
     photos = PhotoCache([])
     faults = _faults()
@@ -206,19 +207,18 @@ def main(argv: list[str]) -> int:
             photos = PhotoCache(msg[1])
             continue
         plan = msg[1]
-        log(f"object {plan.uid}: {plan.mesh_path}")
-        fault = faults.get(plan.uid)
+        log(f"object {plan.job.uid}: {plan.job.mesh_path}")
+        fault = faults.get(plan.job.uid)
         if fault == "crash":
             os.abort()
         if fault == "hang":
             time.sleep(1e6)
         try:
-            conn.send(("ok", render_object(plan, photos, log, threads, cycles_device,
-                                           fault)))
+            conn.send(("ok", render_object(plan, photos, log, renderer, fault)))
         except Exception as e:  # noqa: BLE001 - reported per object, the worker goes on
             log(traceback.format_exc())
             try:
-                blender.clear_object()
+                renderer.clear_object()
             except Exception:  # noqa: BLE001
                 pass
             if isinstance(e, ObjectInputError):

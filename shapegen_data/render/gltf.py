@@ -33,6 +33,7 @@ import numpy as np
 from mathutils import Matrix  # bpy's
 
 from ..geometry.gltf import write_static_copy
+from .names import LAMBERTIAN_MATERIAL, PRINCIPLED_MATERIAL
 from .plan import ObjectPlan
 
 #: glTF (x, y, z) -> Blender (x, -z, y): the importer's conversion, undone on the roots.
@@ -132,9 +133,10 @@ def import_gltf(plan: ObjectPlan, work_dir: Path) -> tuple[list, np.ndarray, lis
     (N, 3) in that frame, warnings). RuntimeError (an input failure) names the file when the
     importer fails or drops every face, or when the imported scene does not fill the
     normalized box as the geometry stage's did (depth would not land on its mesh)."""
-    src = Path(plan.mesh_path)
+    job = plan.job
+    src = Path(str(job.mesh_path))
     try:
-        copy, warnings = write_static_copy(src, plan.root, work_dir)
+        copy, warnings = write_static_copy(src, str(job.root), work_dir)
     except Exception as e:  # noqa: BLE001 - MeshError from the container check
         raise RuntimeError(str(e)) from e
     before = set(bpy.data.objects.keys())
@@ -163,10 +165,10 @@ def import_gltf(plan: ObjectPlan, work_dir: Path) -> tuple[list, np.ndarray, lis
     meshes = [o for o in new if o.type == "MESH" and o.name in bpy.context.scene.objects]
     if not meshes or not any(len(o.data.polygons) for o in meshes):
         raise RuntimeError(f"{src}: no faces (Blender's glTF importer made no mesh)")
-    s = 1.0 / plan.norm_scale
+    s = 1.0 / float(job.norm_scale)
     n = np.eye(4)
     n[:3, :3] *= s
-    n[:3, 3] = -np.asarray(plan.norm_center, dtype=float) * s
+    n[:3, 3] = -np.asarray(tuple(float(x) for x in job.norm_center), dtype=float) * s
     to_frame = n @ GLTF_TO_BLENDER.T  # Blender world -> glTF frame -> normalized frame
     for o in new:
         if o.parent is None:
@@ -187,13 +189,13 @@ def import_gltf(plan: ObjectPlan, work_dir: Path) -> tuple[list, np.ndarray, lis
 
 def assign_gltf_materials(plan: ObjectPlan, meshes) -> None:
     """The scene preset's material mode applied to the asset's materials (module docstring)."""
-    mode = plan.material_mode
+    mode = plan.scene.material.mode
     if mode == "lambertian":
         # Principled with specular, metal and the rest at 0 is Lambertian (Blender 4+)
-        _replace_surfaces(meshes, plan.color, 0.0, 1.0, "shapegen_lambertian")
+        _replace_surfaces(meshes, plan.color, 0.0, 1.0, LAMBERTIAN_MATERIAL)
     elif mode == "random_color":
         _replace_surfaces(meshes, plan.color, plan.specular_ior_level, plan.roughness,
-                          "shapegen_principled")
+                          PRINCIPLED_MATERIAL)
     elif plan.scene.material.pbr == "jitter":
         _jitter(meshes, plan.specular_ior_level, plan.roughness)
 

@@ -16,10 +16,7 @@ from ..camera import lamp_matrix_world, original_to_camera, sample_views, transf
 from ..config import CameraConfig, PoseConfig, SceneConfig, to_dict
 from ..seeding import rng_for
 from .job import RenderJob
-
-
-#: The lamps of the scene, one per type; the per-view light record has one slot per lamp.
-LAMPS = ("AREA", "POINT")
+from .names import LAMPS
 
 
 @dataclass(frozen=True)
@@ -76,7 +73,10 @@ class ViewPlan:
 @dataclass(frozen=True)
 class ObjectPlan:
     """Everything the Blender side needs for one object (picklable): the job, the scene and
-    the camera it is rendered with, and the random draws; no value is restated."""
+    the camera it is rendered with, and the random draws. Each value has one name: the mesh
+    and its frame are ``job``'s (``plan.job.mesh_path``), the appearance ``scene``'s
+    (``plan.scene.cycles``), the image size and lens ``camera``'s
+    (``plan.camera.resolution``); the fields below are the plan's own draws."""
 
     job: RenderJob
     scene: SceneConfig
@@ -89,25 +89,6 @@ class ObjectPlan:
     elevation: np.ndarray            # (V,) degrees
     object_rotation: np.ndarray      # (3, 3)
     views: tuple[ViewPlan, ...]
-
-    # the job's
-    uid = property(lambda self: self.job.uid)
-    mesh_path = property(lambda self: str(self.job.mesh_path))
-    root = property(lambda self: str(self.job.root))
-    norm_center = property(lambda self: tuple(float(x) for x in self.job.norm_center))
-    norm_scale = property(lambda self: float(self.job.norm_scale))
-    # the scene's
-    material_mode = property(lambda self: self.scene.material.mode)
-    ambient = property(lambda self: float(self.scene.lights.ambient))
-    shading = property(lambda self: self.scene.shading)
-    smooth_angle = property(lambda self: float(self.scene.smooth_angle))
-    cycles = property(lambda self: self.scene.cycles)
-    albedo = property(lambda self: self.scene.albedo)
-    background_color = property(lambda self: tuple(self.scene.background.color))
-    # the camera's
-    resolution = property(lambda self: self.camera.resolution)
-    focal_length_mm = property(lambda self: self.camera.focal_length_mm)
-    sensor_mm = property(lambda self: self.camera.sensor_mm)
 
 
 def draw_light(scene: SceneConfig, seed: int, uid: str, view: int,
@@ -231,11 +212,11 @@ def plan_object(job: RenderJob, scene: SceneConfig, camera: CameraConfig, poses:
 
 def plan_attrs(plan: ObjectPlan) -> dict:
     """The draws of a plan as JSON-able attributes."""
-    out = {"material": {"mode": plan.material_mode, "color": list(plan.color),
+    out = {"material": {"mode": plan.scene.material.mode, "color": list(plan.color),
                         "specular_ior_level": plan.specular_ior_level,
                         "roughness": plan.roughness},
            "lights": [[lp.attrs() for lp in v.lights] for v in plan.views],
-           "cycles": to_dict(plan.cycles)}
+           "cycles": to_dict(plan.scene.cycles)}
     if plan.views and plan.views[0].background is not None:
         out["backgrounds"] = [{"photo": v.background.photo, "box": list(v.background.box)}
                               for v in plan.views]
@@ -288,6 +269,6 @@ def light_record(plan: ObjectPlan) -> dict[str, np.ndarray]:
             "light_temperature": temp, "light_size": size}
 
 
-__all__ = ["CROP_MARGIN_PX", "crop_box", "LAMPS", "light_record", "draw_lights_original",
+__all__ = ["CROP_MARGIN_PX", "crop_box", "light_record", "draw_lights_original",
            "LightPlan", "CropPlan", "ViewPlan", "ObjectPlan", "draw_light", "draw_crop",
            "plan_object", "plan_attrs"]
