@@ -5,8 +5,10 @@ Blender's ``hide_render`` takes a lamp out of the render; then once with every l
     python lamp_check.py SOFA.obj SHAPENET_ROOT OUT.json
 
 Writes {"views": [{"lamps": [...], "max_diff": {pass: float}, "lit_mean": float,
-"dark_mean": float}]}: the largest difference, per pass, between the two renders of a view,
-and the mean RGB of the view's Combined and of the render with no lamp on.
+"dark_mean": float}], "renderer": {...}}: the largest difference, per pass, between the two
+renders of a view, and the mean RGB of the view's Combined and of the render with no lamp on;
+then what the renderer holds with the object loaded and after ``clear_object``: its vertex
+count, the objects left in Blender and the names it keeps.
 """
 
 from __future__ import annotations
@@ -72,7 +74,11 @@ def main(mesh: str, root: str, out: str) -> None:
                      "max_diff": {k: float(np.abs(ours[k] - hidden[k]).max()) for k in ours},
                      "lit_mean": float(ours["Combined"][..., :3].mean()),
                      "dark_mean": float(dark["Combined"][..., :3].mean())})
-    Path(out).write_text(json.dumps({"views": rows}))
+    loaded = len(renderer.vertices)
+    renderer.clear_object()
+    held = {"loaded_vertices": loaded, "cleared_vertices": len(renderer.vertices),
+            "objects_left": sorted(bpy.data.objects.keys()), "keep": sorted(renderer.keep)}
+    Path(out).write_text(json.dumps({"views": rows, "renderer": held}))
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """glTF objects into the scene through Blender's own importer (bpy's bundled io_scene_gltf2),
 as Objaverse's and kubric's renderers do, with the asset's PBR materials. Checked against
-bpy 5.0.1. Imported only in the render worker's child process, from ``blender.load_object``.
+bpy 5.0.1. Imported only in the render worker's child process, from
+``blender.BlenderRenderer.load_object``.
 
 The importer turns glTF's +y-up frame into Blender's +z-up one (x, y, z) -> (x, -z, y) on
 every node; the roots are turned back and normalized here, so Blender's world is the
