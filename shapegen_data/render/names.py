@@ -5,12 +5,14 @@ all read the same spelling.
 
 from __future__ import annotations
 
+from types import MappingProxyType
+
+#: Blender object (and light datablock) name of each lamp type (read-only).
+LAMP_OBJECTS = MappingProxyType({"AREA": "shapegen_area", "POINT": "shapegen_point"})
+
 #: The lamp types of the scene, one lamp of each; also the order of the per-view light
 #: record's slots (0 the area lamp, 1 the point lamp) and the original's lamp list.
-LAMPS = ("AREA", "POINT")
-
-#: Blender object (and light datablock) name of each lamp type.
-LAMP_OBJECTS = {"AREA": "shapegen_area", "POINT": "shapegen_point"}
+LAMPS = tuple(LAMP_OBJECTS)
 
 #: Blender object (and camera datablock) name of the camera.
 CAMERA_OBJECT = "shapegen_camera"
