@@ -223,17 +223,17 @@ def test_a_report_written_again_removes_what_the_dataset_no_longer_has(tmp_path)
 def test_per_view_light_records_are_found_whatever_their_form():
     """The plan's `lights` attribute, another light attribute and a per-view array are shown;
     image arrays and whole-object arrays are not."""
-    from shapegen_data.report.site import _per_view_extras
+    from shapegen_data.report.data import per_view_extras
     n = 3
     r = {"rgb": np.zeros((n, 4, 4, 3), np.uint8), "K": np.eye(3),
          "light_power": np.arange(n * 2, dtype=np.float32).reshape(n, 2),
          "attrs": {"lights": [{"type": "AREA", "i": i} for i in range(n)],
                    "light_record": [[{"type": "POINT", "i": i}] for i in range(n)],
                    "backgrounds": [{"photo": i} for i in range(n)], "warnings": []}}
-    got = _per_view_extras(r, 1, n)
+    got = per_view_extras(r, 1, n)
     assert got == {"lights": {"type": "AREA", "i": 1},
                    "light_record": [{"type": "POINT", "i": 1}], "light_power": [2.0, 3.0]}
-    assert _per_view_extras({"rgb": r["rgb"], "attrs": {}}, 0, n) == {}
+    assert per_view_extras({"rgb": r["rgb"], "attrs": {}}, 0, n) == {}
 
 
 # --------------------------------------------------------------------------- the sample
