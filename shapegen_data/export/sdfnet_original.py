@@ -359,15 +359,18 @@ def _init_worker(out: str, scene: str, renders: str, sdf: str) -> None:
                    paths=ExportPaths(Path(renders), Path(sdf)))
 
 
-def _one(ds, uid, scene, paths) -> tuple[str, dict | None, str]:
+def export_object_or_error(ds, uid: str, scene: str, paths: ExportPaths
+                           ) -> tuple[str, dict | None, str]:
+    """Export one object (``export_object``) -> (uid, its metadata, "") or, when it cannot
+    be written, (uid, None, the error) so the others go on."""
     try:
         return uid, export_object(ds, uid, scene, paths), ""
     except Exception as e:  # noqa: BLE001 - listed; the others go on
         return uid, None, f"{type(e).__name__}: {e}"
 
 
-def _run(uid: str) -> tuple[str, dict | None, str]:
-    return _one(_WORKER["ds"], uid, _WORKER["scene"], _WORKER["paths"])
+def _export_in_worker(uid: str) -> tuple[str, dict | None, str]:
+    return export_object_or_error(_WORKER["ds"], uid, _WORKER["scene"], _WORKER["paths"])
 
 
 def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
@@ -420,13 +423,13 @@ def export_sdfnet_original(out: str | Path, dest: str | Path, scene: str, *,
     results = []
     if n_workers <= 1 or len(chosen) <= 1:
         for uid in chosen:
-            results.append(_one(ds, uid, scene, paths))
+            results.append(export_object_or_error(ds, uid, scene, paths))
             bar.update(1)
     else:
         with mp.get_context("spawn").Pool(n_workers, initializer=_init_worker,
                                           initargs=(str(out), scene, str(paths.renders),
                                                     str(paths.sdf))) as pool:
-            for res in pool.imap_unordered(_run, chosen, chunksize=4):
+            for res in pool.imap_unordered(_export_in_worker, chosen, chunksize=4):
                 results.append(res)
                 bar.update(1)
     bar.close()
@@ -471,7 +474,9 @@ def coord_system(objects: list[dict]) -> str:
     return "3dvc" if any(m["turned"] for m in objects) else "2dvc"
 
 
-def _one_or_all(values: list):
+def _single_or_list(values: list):
+    """The one value of ``values`` when there is one (README's ``seq_len = 25``), else the
+    list (``seq_len = [3, 25]``, which the README flags)."""
     return values[0] if len(values) == 1 else values
 
 
@@ -499,7 +504,7 @@ def _readme(dest: Path, out: Path, scene: str, subset: str, objects: list[dict])
                      f" its loader\n#   resizes the {size_text} renders to it (the paper "
                      f"trained on 224 px from 256 px\n#   renders). Set it to the render "
                      f"size to feed every pixel as rendered.")
-    seq = _one_or_all(views) if views else 0
+    seq = _single_or_list(views) if views else 0
     seq_note = ("views per object" if len(views) <= 1 else
                 "views per object DIFFER here; the original reads one seq_len for all")
     return f"""Export of {out.resolve()} (render set '{scene}', subset {subset})

@@ -31,7 +31,10 @@ _SAFE = re.compile(r"[^A-Za-z0-9_\-]+")
 
 
 def safe_name(text: str) -> str:
-    """Make ``text`` safe as an HDF5 group name and a file name (no '/', '.', spaces)."""
+    """Make ``text`` safe as an HDF5 group name and a file name (no '/', '.', spaces): each
+    run of characters outside A-Z a-z 0-9 ``_ -`` becomes one ``-``, ``-`` is stripped from
+    both ends, and nothing left gives ``x``. uids are made with it, so this rule is part of
+    every dataset's uids (the report's file names have their own, ``report_file_name``)."""
     out = _SAFE.sub("-", text).strip("-")
     return out or "x"
 
