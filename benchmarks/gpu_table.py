@@ -61,7 +61,10 @@ S = dict(  # sizes: the issue's, or tiny for the CPU test
 
 
 #: What each section imports beyond numpy, h5py and the standard library (a section whose
-#: packages are missing is skipped with one line; gpu_wheels.sh downloads the small ones).
+#: packages are missing is skipped with one line; gpu_wheels.sh downloads them, 47 MB). As
+#: measured by importing each row's modules: the trainer and loader need trimesh and tomli_w
+#: only for the synthetic shards (no Cycles); eval loads geometry.distance (igl, which
+#: imports scipy) and the geometry package (manifold3d); pykdtree is optional (cKDTree else).
 NEEDS = {
     "shards": ("trimesh", "scipy", "skimage", "igl", "manifold3d", "fast_simplification",
                "tomli_w"),
@@ -70,7 +73,7 @@ NEEDS = {
                  "tomli_w"),
     "train": ("torch", "trimesh", "tomli_w"),
     "loader": ("torch", "trimesh", "tomli_w"),
-    "eval": ("torch", "trimesh", "scipy", "skimage", "pykdtree", "tomli_w"),
+    "eval": ("torch", "trimesh", "scipy", "skimage", "igl", "manifold3d", "tomli_w"),
 }
 
 
