@@ -3,7 +3,7 @@
 
 A synthetic dataset (entries of the real shapes: sources with their hashes and stats, a
 geometry stage, two render sets with timings, 2 % of the objects failing each stage) goes
-through the real ``run_stage`` -> ``plan_units`` -> ``merge_unit`` path with a fake
+through the real ``run_stage`` -> ``cut_into_units`` -> ``merge_unit`` path with a fake
 executor that hands each unit's result over at once (no shard is written: a 1M-object
 build's bookkeeping in minutes). Measured, per size:
 
@@ -88,12 +88,13 @@ class InstantExecutor:
         self.started = 0.0
         self.ran = 0.0
 
-    def run(self, stage, units, on_object, on_unit) -> None:
+    def run(self, units, on_result, on_object=None) -> None:
         from shapegen_data.pipeline.units import UnitResult
         self.started = time.perf_counter()
         for spec in units:
+            stage = spec.stage
             res = UnitResult(shard_path=spec.shard_path, entry=None,
-                             keys={o.uid: o.key for o in spec.objects})
+                             object_keys={o.uid: o.object_key for o in spec.objects})
             for o in spec.objects:
                 h = int(hashlib.sha1(f"{o.uid}/{stage.name}".encode()).hexdigest()[:8], 16)
                 if h % FAIL_EVERY == 0:
@@ -113,7 +114,7 @@ class InstantExecutor:
                 if stage.kind == "render":
                     res.entry["scene"] = stage.name
             t0, c0 = time.perf_counter(), time.process_time()
-            on_unit(spec, res)
+            on_result(spec, res)
             self.commits.append(time.perf_counter() - t0)
             self.cpu.append(time.process_time() - c0)
         self.ran = time.perf_counter() - self.started

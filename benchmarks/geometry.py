@@ -74,7 +74,7 @@ from shapegen_data.geometry import compute_geometry  # noqa: E402
 from shapegen_data.geometry.normalize import load_normalized  # noqa: E402
 from shapegen_data.geometry.watertight import effective_offset, offset_surface  # noqa: E402
 from shapegen_data.pipeline.executors import LocalExecutor  # noqa: E402
-from shapegen_data.pipeline.units import ObjectSpec, geometry_object  # noqa: E402
+from shapegen_data.pipeline.units import ObjectSpec, compute_object_geometry  # noqa: E402
 
 CAR = "shapenet/ShapeNetCore.v2/02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
 SHIP = "shapenet/ShapeNetCore.v2/04530566/5ab59d297f4534876dad87cc54a5dfee/models/model_normalized.obj"
@@ -168,19 +168,20 @@ class StagePool:
     """The geometry stage as ``shapegen build`` runs it on this machine: the local executor's
     own pool (one spawned process per core, each with its share of the cores' geometry
     threads, or --threads / SHAPEGEN_GEOMETRY_THREADS where set),
-    every object through ``geometry_object``. Seconds per mesh = wall time of a batch of
+    every object through ``compute_object_geometry``. Seconds per mesh = wall time of a batch of
     copies of the mesh / their number (the pool is started and warmed first, as a build
     starts it once)."""
 
     def __init__(self):
         self.cfg = BuildConfig()
-        self.executor = LocalExecutor(self.cfg)
+        self.executor = LocalExecutor(self.cfg.workers)
         self.pool = self.executor._geometry_pool()
         self.workers = self.executor.workers
 
     def _specs(self, path: Path, n: int) -> list:
         return [ObjectSpec(uid=f"bench{i}", dataset="bench", category="bench", path=str(path),
-                           rel_path=path.name, source_sha256="", key="") for i in range(n)]
+                           rel_path=path.name, source_sha256="", object_key="")
+                for i in range(n)]
 
     def _cpu(self) -> float:
         """CPU seconds (all threads) the pool's processes have used so far."""
@@ -198,9 +199,10 @@ class StagePool:
     def per_mesh(self, path: Path, copies: int) -> dict:
         specs = self._specs(path, copies)
         c0, t0 = self._cpu(), time.perf_counter()
-        results = list(self.pool.map(geometry_object, specs, [self.cfg] * len(specs)))
+        results = list(self.pool.map(compute_object_geometry, specs,
+                                     [self.cfg] * len(specs)))
         wall, cpu = time.perf_counter() - t0, self._cpu() - c0
-        bad = [r[2] for r in results if r[1] is None]
+        bad = [r.error for r in results if not r.ok]
         if bad:
             raise RuntimeError(f"geometry failed on {path}: {bad[0]}")
         return {"wall": wall / copies, "cpu": cpu / copies, "copies": copies,

@@ -396,7 +396,7 @@ def test_replanning_after_a_kill_never_reuses_a_shard_path(tmp_path):
     """A killed run left a plan; the rerun brings new objects: every unit gets its own path."""
     from shapegen_data.config import BuildConfig
     from shapegen_data.pipeline.build import make_stage_geometry
-    from shapegen_data.pipeline.merge import plan_units
+    from shapegen_data.pipeline.merge import cut_into_units
     from shapegen_data.pipeline.units import ObjectSpec
     from shapegen_data.shards.index import DatasetState
 
@@ -405,14 +405,14 @@ def test_replanning_after_a_kill_never_reuses_a_shard_path(tmp_path):
 
     def spec(u):
         return ObjectSpec(uid=u, dataset="x", category="c", path="/x", rel_path="x",
-                          source_sha256="s", key="k")
+                          source_sha256="s", object_key="k")
 
     with DatasetState(tmp_path / "ds") as st:
-        first = plan_units(st, stage, [spec(u) for u in "abcdef"], cfg, "/")
+        first = cut_into_units(st, stage, [spec(u) for u in "abcdef"], cfg, "/")
         assert [u.shard_path for u in first] == [f"geometry/shard-0000{i}.h5" for i in range(3)]
         st.add_shard({"path": first[0].shard_path, "sha256": "", "bytes": 0, "objects": 2})
         st.finish_unit("geometry", first[0].shard_path)  # unit 0 finished, then the kill
-        again = plan_units(st, stage, [spec(u) for u in "cdefgh"], cfg, "/")
+        again = cut_into_units(st, stage, [spec(u) for u in "cdefgh"], cfg, "/")
     paths = [u.shard_path for u in again]
     assert len(set(paths)) == len(paths)
     assert first[0].shard_path not in paths

@@ -13,7 +13,7 @@ import pytest
 from shapegen_data.config import BuildConfig
 from shapegen_data.pipeline.build import make_stage_geometry, run_stage
 from shapegen_data.pipeline.merge import MAX_ATTEMPTS, merge_pending
-from shapegen_data.pipeline.units import (Transient, UnitResult, run_unit, save_result)
+from shapegen_data.pipeline.units import ObjectOutcome, UnitResult, save_result, write_unit
 from shapegen_data.shards import open_dataset, read_index
 from shapegen_data.shards.index import DatasetState
 from shapegen_data.sources import Record
@@ -46,22 +46,23 @@ class FakeExecutor:
             self.seen.append(o.uid)
             kind = self.fail.get(o.uid)
             if kind == "input":
-                yield o.uid, None, f"{o.path}: not a closed 2-manifold"
+                yield ObjectOutcome.failure(o.uid, f"{o.path}: not a closed 2-manifold")
             elif kind == "transient":
-                yield o.uid, None, Transient(f"{o.path}: the worker died")
+                yield ObjectOutcome.failure(o.uid, f"{o.path}: the worker died",
+                                            transient=True)
             else:
-                yield o.uid, self.arrays(o.uid), {"norm_center": [0.0, 0.0, 0.0],
-                                                  "norm_scale": 1.0}
+                yield ObjectOutcome(o.uid, self.arrays(o.uid),
+                                    {"norm_center": [0.0, 0.0, 0.0], "norm_scale": 1.0})
 
-    def run(self, stage, units, on_object, on_unit) -> None:
+    def run(self, units, on_result, on_object=None) -> None:
         for n, spec in enumerate(units):
             if self.stop_after is not None and n == self.stop_after:
                 raise Killed()
-            res = run_unit(spec, self.results(spec), on_object)
+            res = write_unit(spec, self.results(spec), on_object)
             if n < self.away:
                 save_result(spec.out, res)  # finished while the driver was gone
                 continue
-            on_unit(spec, res)
+            on_result(spec, res)
 
 
 def _records(tmp_path: Path, uids: str) -> list[Record]:
@@ -145,9 +146,9 @@ def test_lost_unit_fails_every_object_transiently(tmp_path):
     recs = _records(tmp_path, "ab")
 
     class Lost(FakeExecutor):
-        def run(self, stage, units, on_object, on_unit):
+        def run(self, units, on_result, on_object=None):
             for spec in units:
-                on_unit(spec, UnitResult.lost(spec, "ray task failed: node died\ntrace"))
+                on_result(spec, UnitResult.lost(spec, "ray task failed: node died\ntrace"))
 
     out = tmp_path / "out"
     assert _run(out, recs, Lost()).failed == 2

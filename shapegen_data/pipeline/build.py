@@ -35,7 +35,7 @@ from ..shards.schema import GEOMETRY_DIR, INDEX, RENDERS_DIR
 from ..sources import Record, discover, safe_name
 from ..splits import resolve_split, select
 from .executors import make_executor
-from .merge import merge_pending, merge_unit, plan_units
+from .merge import cut_into_units, merge_pending, merge_unit
 from .stage import Stage
 from .units import ObjectSpec, UnitResult, UnitSpec
 
@@ -146,14 +146,14 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
     for rec, entry in zip(records, state.objects.read_many([r.uid for r in records])):
         if entry is None:
             raise KeyError(rec.uid)
-        key = stage.object_key(entry["source_sha256"])
-        if stage.is_done(entry, key):
+        object_key = stage.object_key(entry["source_sha256"])
+        if stage.is_done(entry, object_key):
             report.skipped += 1
             continue
-        known = state.failure(rec.uid, stage.plan_name)
+        known = state.failure(rec.uid, stage.index_name)
         if known and retry_failed:
-            state.clear_failure(rec.uid, stage.plan_name)  # tried afresh, attempts from 1
-        elif known and known.get("key") == key:
+            state.clear_failure(rec.uid, stage.index_name)  # tried afresh, attempts from 1
+        elif known and known.get("key") == object_key:
             report.failed += 1  # the same input failed before (or too often): not retried
             report.reasons[_reason(known["error"])] += 1
             continue
@@ -163,27 +163,28 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
             norm = (tuple(entry["norm_center"]), entry["norm_scale"])
         pending.append(ObjectSpec(uid=rec.uid, dataset=rec.dataset, category=rec.category,
                                   path=str(rec.path), rel_path=rec.rel_path,
-                                  source_sha256=entry["source_sha256"], key=key,
+                                  source_sha256=entry["source_sha256"],
+                                  object_key=object_key,
                                   norm_center=norm[0], norm_scale=norm[1]))
     if not pending:
         report.seconds = time.perf_counter() - t0
         return report
-    units = plan_units(state, stage, pending, cfg, root)
+    units = cut_into_units(state, stage, pending, cfg, root)
     label = "geometry" if stage.kind == "geometry" else f"render {stage.name}"
     bar = _progress(len(pending), label)
 
     def on_object(uid: str, ok: bool) -> None:
         bar.update(1)
 
-    def on_unit(spec: UnitSpec, res: UnitResult) -> None:
-        merge_unit(state, stage, res)
+    def on_result(spec: UnitSpec, res: UnitResult) -> None:
+        merge_unit(state, spec.stage, res)
         report.done += len(res.done)
         report.failed += len(res.failed)
         for err in res.failed.values():
             report.reasons[_reason(err)] += 1
 
     try:
-        executor.run(stage, units, on_object, on_unit)
+        executor.run(units, on_result, on_object)
     finally:
         bar.close()
     state.collect_garbage()

@@ -1,12 +1,12 @@
-"""Planning and merging: the driver's side of every executor.
+"""Cutting into units and merging: the driver's side of every executor.
 
-`plan_units` cuts a stage's pending objects into units of one shard each (reusing the plan a
-killed run left, so a resumed build has the same shards); `merge_unit` records a finished
-unit in the index; `merge_pending` merges the saved results of units that finished while no
-driver was there (SLURM array tasks); `Committer` runs the merges on a thread of their own,
-so an executor goes on dispatching while the index commits. The index itself (plans,
-failures, shards) belongs to `shards.index.DatasetState`; this file only says what to
-record.
+`cut_into_units` cuts a stage's pending objects into units of one shard each (reusing the
+unit list a killed run left, so a resumed build has the same shards); `merge_unit` records
+a finished unit in the index; `merge_pending` merges the saved results of units that
+finished while no driver was there (SLURM array tasks); `Committer` runs the merges on a
+thread of their own, so an executor goes on dispatching while the index commits. The index itself (the unit
+lists, which its tables call plans; failures; shards) belongs to `shards.index.DatasetState`;
+this file only says what to record.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-from typing import Any, Callable
+from typing import Any
 
 from ..config import BuildConfig
 from ..shards.index import DatasetState
 from ..shards.schema import shard_name
 from .stage import Stage
-from .units import ObjectSpec, UnitResult, UnitSpec, load_result, result_path
+from .units import ObjectSpec, OnResult, UnitResult, UnitSpec, load_result, result_path
 
 log = logging.getLogger(__name__)
 
@@ -29,33 +29,34 @@ log = logging.getLogger(__name__)
 MAX_ATTEMPTS = 3
 
 
-def plan_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec],
-               cfg: BuildConfig, root: str) -> list[UnitSpec]:
+def cut_into_units(state: DatasetState, stage: Stage, pending: list[ObjectSpec],
+                   cfg: BuildConfig, root: str) -> list[UnitSpec]:
     """Cut the pending objects into units of ``cfg.shard_size`` objects, one shard each,
-    reusing the plan a killed run left (so a resumed build has the same shards as an
-    uninterrupted one)."""
+    reusing the unit list a killed run left (so a resumed build has the same shards as an
+    uninterrupted one); the list is recorded in the index before any unit runs."""
     shard_size = cfg.shard_size
     by_uid = {o.uid: o for o in pending}
-    plan = state.plan(stage.plan_name)
+    left = state.plan(stage.index_name)  # the unit list of a run that did not finish
     units: list[tuple[str, list[str]]] = []
-    if plan and plan.get("key") == stage.key:
-        planned = {u for unit in plan["units"] for u in unit["uids"]}
-        for unit in plan["units"]:
+    if left and left.get("key") == stage.key:
+        listed = {u for unit in left["units"] for u in unit["uids"]}
+        for unit in left["units"]:
             uids = [u for u in unit["uids"] if u in by_uid]
             if uids:
                 units.append((unit["path"], uids))
-        rest = [o.uid for o in pending if o.uid not in planned]
+        rest = [o.uid for o in pending if o.uid not in listed]
     else:
         rest = [o.uid for o in pending]
     if rest:
-        # Number new units after every listed shard and every unit of any plan (the old one
-        # included, whose unfinished units are reused above), so no path is given twice.
+        # Number new units after every listed shard and every unit of any stage's list (the
+        # old one included, whose unfinished units are reused above), so no path is given
+        # twice.
         start = state.next_shard_number(stage.directory)
         rest.sort()
         for i in range(0, len(rest), shard_size):
             units.append((f"{stage.directory}/{shard_name(start + i // shard_size)}",
                           rest[i:i + shard_size]))
-    state.set_plan(stage.plan_name, stage.key, units)
+    state.set_plan(stage.index_name, stage.key, units)
     state.save()
     return [UnitSpec(stage=stage, out=str(state.out), shard_path=p,
                      objects=tuple(by_uid[u] for u in uids), config=cfg, root=root)
@@ -70,15 +71,15 @@ def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
         entry = state.objects[uid]
         if stage.kind == "geometry":
             entry["geometry"] = res.shard_path
-            entry["geometry_key"] = res.keys[uid]
+            entry["geometry_key"] = res.object_keys[uid]
             entry["norm_center"] = summary["norm_center"]
             entry["norm_scale"] = summary["norm_scale"]
         else:
             entry.setdefault("renders", {})[stage.name] = res.shard_path
-            entry.setdefault("render_keys", {})[stage.name] = res.keys[uid]
+            entry.setdefault("render_keys", {})[stage.name] = res.object_keys[uid]
             if "timing" in summary:  # seconds per step of this render (not in the shards)
                 entry.setdefault("render_timing", {})[stage.name] = summary["timing"]
-        state.clear_failure(uid, stage.plan_name)
+        state.clear_failure(uid, stage.index_name)
     transient = set(res.transient)
     for uid, error in res.failed.items():
         # A failed recompute must not leave the old output standing in for the new.
@@ -91,24 +92,24 @@ def merge_unit(state: DatasetState, stage: Stage, res: UnitResult) -> None:
             entry.get("render_keys", {}).pop(stage.name, None)
         # Input failures keep their key (skipped while the input is the same); failures of
         # the machinery get none, so the next run tries again, until MAX_ATTEMPTS.
-        # Attempts count tries of the same input (the same key) failing the same way; a
-        # changed source or stage setting starts again at 1.
-        prev = state.failure(uid, stage.plan_name) or {}
-        key = res.keys.get(uid, "")
+        # Attempts count tries of the same input (the same object key) failing the same
+        # way; a changed source or stage setting starts again at 1.
+        prev = state.failure(uid, stage.index_name) or {}
+        object_key = res.object_keys.get(uid, "")
         cls = "transient" if uid in transient else "input"
-        same = prev.get("class") == cls and prev.get("tried_key") == key
+        same = prev.get("class") == cls and prev.get("tried_key") == object_key
         attempts = int(prev.get("attempts", 0)) + 1 if same else 1
         remembered = cls == "input" or attempts >= MAX_ATTEMPTS
-        state.record_failure(uid, stage.plan_name, error, key if remembered else "",
-                             cls=cls, attempts=attempts, tried_key=key)
+        state.record_failure(uid, stage.index_name, error, object_key if remembered else "",
+                             cls=cls, attempts=attempts, tried_key=object_key)
     if res.entry is not None:
         state.add_shard(res.entry)
-    state.finish_unit(stage.plan_name, res.shard_path)
+    state.finish_unit(stage.index_name, res.shard_path)
     state.save()
 
 
 class Committer:
-    """Runs the driver's merge of each finished unit (``on_unit``) on one thread of its own,
+    """Runs the driver's merge of each finished unit (``on_result``) on one thread of its own,
     in the order handed over, so the executor goes on dispatching while the index commits.
 
     ``commit(spec, res)`` hands a unit over (waiting only when ``depth`` units are already
@@ -118,8 +119,8 @@ class Committer:
 
     _DONE = object()
 
-    def __init__(self, on_unit: Callable[[UnitSpec, UnitResult], None], depth: int = 64):
-        self._on_unit = on_unit
+    def __init__(self, on_result: OnResult, depth: int = 64):
+        self._on_result = on_result
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._loop, name="shapegen-commit",
@@ -133,7 +134,7 @@ class Committer:
                 return
             if self._error is None:
                 try:
-                    self._on_unit(*item)
+                    self._on_result(*item)
                 except BaseException as e:  # noqa: BLE001 - re-raised in the caller's thread
                     self._error = e
 
@@ -170,11 +171,11 @@ class Committer:
 
 
 def merge_pending(state: DatasetState) -> int:
-    """Merge the saved results of planned units whose tasks finished; -> units merged."""
+    """Merge the saved results of listed units whose tasks finished; -> units merged."""
     merged = 0
-    for plan_name, plan in state.plans():
-        stage = Stage.from_plan_name(plan_name, plan["key"])
-        for unit in list(plan["units"]):
+    for index_name, unit_list in state.plans():
+        stage = Stage.from_index_name(index_name, unit_list["key"])
+        for unit in list(unit_list["units"]):
             path = result_path(state.out, unit["path"])
             if not path.is_file():
                 continue
@@ -187,4 +188,4 @@ def merge_pending(state: DatasetState) -> int:
     return merged
 
 
-__all__ = ["MAX_ATTEMPTS", "plan_units", "merge_unit", "merge_pending", "Committer"]
+__all__ = ["MAX_ATTEMPTS", "cut_into_units", "merge_unit", "merge_pending", "Committer"]

@@ -3,8 +3,9 @@
 Geometry units run as tasks (retried when a worker dies); render units run in actors that
 each own a persistent Blender worker and ask Ray for one GPU where the cluster has GPUs
 (CPU-only clusters work too); actors restart, and their tasks retry, when a worker is lost.
-Every task runs `run_unit`, and the driver merges each result into the index as it arrives,
-exactly as the local executor does.
+Every task writes its unit with `write_unit`, with the stage and settings the unit carries
+(an actor's device and cores are the one thing Ray places), and the driver merges each
+result into the index as it arrives, exactly as the local executor does.
 
 The driver never holds the cluster up: geometry units are submitted in a bounded window (a
 few per CPU of the live cluster, ``window`` to fix it), not all at once (a unit pickles to
@@ -28,14 +29,15 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import Any, Callable
+from typing import Any
 
 from ..config import BuildConfig, replace
 from ..errors import InputError, ShapegenError
 from .merge import Committer
 from .stage import Stage
-from .units import (UnitResult, UnitSpec, geometry_results, make_render_workers,
-                    render_unit_results, run_unit, with_cpu_threads)
+from .units import (OnObject, OnResult, UnitResult, UnitSpec, compute_unit_geometry,
+                    cpu_render_config, make_render_workers, render_unit, same_settings_runs,
+                    write_unit)
 
 log = logging.getLogger(__name__)
 
@@ -139,11 +141,12 @@ def geometry_unit_task(spec: UnitSpec) -> UnitResult:
     """Body of the Ray geometry task: one shard, its objects in sequence. The task holds one
     CPU, so its distance queries get one thread (Ray runs a task per core)."""
     os.environ.setdefault("SHAPEGEN_GEOMETRY_THREADS", "1")
-    return run_unit(spec, geometry_results(spec.objects, spec.config))
+    return write_unit(spec, compute_unit_geometry(spec))
 
 
 class RenderActorBody:
-    """Body of the Ray render actor: persistent Blender workers for one render stage."""
+    """Body of the Ray render actor: persistent Blender workers for one render stage.
+    ``cfg``: the stage's units' config, placed on the actor's GPU or cores."""
 
     def __init__(self, stage: Stage, cfg: BuildConfig, out: str, index: int):
         self.workers = make_render_workers(stage, cfg, out, f"{stage.name}-ray{index}")
@@ -157,7 +160,7 @@ class RenderActorBody:
         return ray.get_runtime_context().get_node_id()
 
     def run(self, spec: UnitSpec) -> UnitResult:
-        return run_unit(spec, render_unit_results(spec, self.workers))
+        return write_unit(spec, render_unit(spec, self.workers))
 
     def close(self) -> None:
         for w in self.workers:
@@ -168,13 +171,12 @@ class RayExecutor:
     """Joins the cluster at ``ray_address`` (or RAY_ADDRESS, or one already running on this
     machine) and otherwise starts a local one, which it shuts down again when closed."""
 
-    def __init__(self, cfg: BuildConfig, ray_address: str | None = None,
+    def __init__(self, ray_address: str | None = None,
                  num_cpus: int | None = None, render_cpus: int | None = None,
                  stall_timeout_s: float | None = None, window: int | None = None):
         """``window``: geometry units in flight at most (default UNITS_PER_CPU per CPU of the
         live cluster, following nodes that come and go)."""
         self.ray = _import_ray()
-        self.cfg = cfg
         self.render_cpus = render_cpus
         if window is not None and window < 1:
             raise InputError(f"--ray-window {window}: expected at least 1 unit in flight")
@@ -260,27 +262,27 @@ class RayExecutor:
             return UnitResult.lost(spec, f"ray task for {spec.shard_path} failed: "
                                          f"{type(e).__name__}: {e}")
 
-    def run(self, stage: Stage, units: list[UnitSpec],
-            on_object: Callable[[str, bool], None],
-            on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
+    def run(self, units: list[UnitSpec], on_result: OnResult,
+            on_object: OnObject | None = None) -> None:
         self._check()
         self.peak_in_flight = 0
 
         def merge(spec: UnitSpec, res: UnitResult) -> None:
-            for o in spec.objects:
-                on_object(o.uid, o.uid in res.done)
-            on_unit(spec, res)
+            if on_object is not None:  # a task's objects are known only when it is back
+                for o in spec.objects:
+                    on_object(o.uid, o.uid in res.done)
+            on_result(spec, res)
 
         # Leaving the block merges what finished, whatever stopped the loop (a lost cluster
         # too: its finished shards are kept).
         with Committer(merge) as commit:
-            if stage.kind == "geometry":
-                self._run_geometry(stage, units, commit)
-            else:
-                self._run_render(stage, units, commit)
+            for run in same_settings_runs(units):
+                if run[0].stage.kind == "geometry":
+                    self._run_geometry(run, commit)
+                else:
+                    self._run_render(run, commit)
 
-    def _run_geometry(self, stage: Stage, units: list[UnitSpec],
-                      commit: Callable[[UnitSpec, UnitResult], None]) -> None:
+    def _run_geometry(self, units: list[UnitSpec], commit: OnResult) -> None:
         task = self.ray.remote(num_cpus=1, max_retries=TASK_RETRIES,
                                retry_exceptions=False)(geometry_unit_task)
         todo, pending = deque(units), {}
@@ -294,13 +296,13 @@ class RayExecutor:
             ref = self._wait_one(pending, progress)
             spec = pending.pop(ref)
             commit(spec, self._fetch(ref, spec))
-        log.info("ray: %s: %d units, at most %d in flight (window %d)", stage.plan_name,
-                 len(units), self.peak_in_flight, self._window())
+        log.info("ray: %s: %d units, at most %d in flight (window %d)",
+                 units[0].stage.index_name, len(units), self.peak_in_flight, self._window())
 
-    def _run_render(self, stage: Stage, units: list[UnitSpec],
-                    commit: Callable[[UnitSpec, UnitResult], None]) -> None:
+    def _run_render(self, units: list[UnitSpec], commit: OnResult) -> None:
+        """Units of one stage and config, on render actors made for them."""
         ray = self.ray
-        actors = self._render_actors(stage, units)
+        actors = self._render_actors(units)
         try:
             todo, pending, idle = deque(units), {}, list(actors)
             progress = [time.monotonic()]
@@ -330,24 +332,26 @@ class RayExecutor:
                         pass
                     ray.kill(a)
 
-    def _render_actors(self, stage: Stage, units: list[UnitSpec]) -> list:
-        """One actor per GPU on GPU clusters; on CPU clusters one per node (or per
-        render_cpus cores), pinned to that node and using its cores."""
+    def _render_actors(self, units: list[UnitSpec]) -> list:
+        """Actors for units of one stage and config, with that config placed: one actor per
+        GPU on GPU clusters; on CPU clusters one per node (or per render_cpus cores), pinned
+        to that node and using its cores."""
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
         ray = self.ray
+        stage, cfg = units[0].stage, units[0].config
 
-        def make(i: int, cfg: BuildConfig, **ray_opts):
+        def make(i: int, placed: BuildConfig, **ray_opts):
             cls = ray.remote(max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES,
                              **ray_opts)(RenderActorBody)
-            return cls.remote(stage, cfg, units[0].out, i)
+            return cls.remote(stage, placed, units[0].out, i)
 
-        if self.gpus and self.cfg.device != "cpu":
-            gpu_cfg = replace(self.cfg, device="gpu")
+        if self.gpus and cfg.device != "cpu":
+            gpu_cfg = replace(cfg, device="gpu")
             return [make(i, gpu_cfg, num_gpus=1) for i in range(min(self.gpus, len(units)))]
         actors = []
         for i, (node, cpus) in enumerate(self._cpu_actor_slots()[:len(units)]):
             strategy = NodeAffinitySchedulingStrategy(node_id=node, soft=False)
-            actors.append(make(i, with_cpu_threads(self.cfg, cpus), num_cpus=cpus,
+            actors.append(make(i, cpu_render_config(cfg, cpus), num_cpus=cpus,
                                scheduling_strategy=strategy))
         refs = {a.node.remote(): a for a in actors}
         progress = [time.monotonic()]

@@ -1,7 +1,7 @@
 """`--executor slurm`: one SLURM array task per shard, through submitit (an optional extra).
 
-Each array task runs `run_unit` for its shard (rendering with its own persistent Blender
-worker) and saves its `UnitResult` beside the dataset (``OUT/.units/``); the driver merges the
+Each array task writes its shard with `write_unit`, with the stage and settings its unit
+carries (rendering with its own persistent Blender worker), and saves its `UnitResult` beside the dataset (``OUT/.units/``); the driver merges the
 results as the tasks finish. If the driver is gone before they do, `shapegen build
 --merge-only` merges what finished; a rerun submits only the shards that are still missing.
 Tests use submitit's local executor (``cluster="local"``), which runs the same tasks as local
@@ -24,13 +24,10 @@ import shutil
 import subprocess
 import time
 from pathlib import Path
-from typing import Callable
-
-from ..config import BuildConfig
 from ..errors import InputError
-from .stage import Stage
-from .units import (UnitResult, UnitSpec, geometry_results, result_path, run_render_unit,
-                    run_unit, save_result)
+from .units import (OnObject, OnResult, UnitResult, UnitSpec, compute_unit_geometry,
+                    render_unit_alone, result_path, same_settings_runs, save_result,
+                    write_unit)
 
 log = logging.getLogger(__name__)
 
@@ -83,19 +80,19 @@ def split_arrays(units: list, size: int) -> list[list]:
 def slurm_unit_task(spec: UnitSpec) -> UnitResult:
     """Body of one array task: the unit's shard, then its result saved for the merge."""
     if spec.stage.kind == "geometry":
-        res = run_unit(spec, geometry_results(spec.objects, spec.config))
+        res = write_unit(spec, compute_unit_geometry(spec))
     else:
-        res = run_render_unit(spec, f"{spec.stage.name}-{Path(spec.shard_path).stem}")
+        res = render_unit_alone(spec, f"{spec.stage.name}-{Path(spec.shard_path).stem}")
     save_result(spec.out, res)
     return res
 
 
-def _record_array(out: Path, plan_name: str, jobs: list, units: list[UnitSpec]) -> None:
+def _record_array(out: Path, stage_name: str, jobs: list, units: list[UnitSpec]) -> None:
     """One line of OUT/logs/slurm/arrays.jsonl: the array's stage, its job id (the first
     task's, "<array>_0" on SLURM) and each task's job id and shard, appended."""
     path = out / "logs" / "slurm" / "arrays.jsonl"
     path.parent.mkdir(parents=True, exist_ok=True)
-    line = json.dumps({"stage": plan_name, "job": str(jobs[0].job_id) if jobs else "",
+    line = json.dumps({"stage": stage_name, "job": str(jobs[0].job_id) if jobs else "",
                        "tasks": [[str(j.job_id), u.shard_path] for j, u in zip(jobs, units)]})
     with open(path, "a") as f:
         f.write(line + "\n")
@@ -104,7 +101,7 @@ def _record_array(out: Path, plan_name: str, jobs: list, units: list[UnitSpec]) 
 class SlurmExecutor:
     """Submit units as a SLURM job array (or, with cluster="local", as local processes)."""
 
-    def __init__(self, cfg: BuildConfig, *, slurm_partition: str | None = None,
+    def __init__(self, *, slurm_partition: str | None = None,
                  slurm_gpus: int = 0, slurm_cpus: int = 8, slurm_mem_gb: int = 32,
                  slurm_time_min: int = 240, slurm_array_parallelism: int = 256,
                  slurm_max_array_size: int | None = None,
@@ -117,7 +114,6 @@ class SlurmExecutor:
             raise InputError("--executor slurm needs submitit: pip install "
                              "'shapegen[slurm]'") from e
         self.submitit = submitit
-        self.cfg = cfg
         self.params = dict(timeout_min=slurm_time_min, mem_gb=slurm_mem_gb,
                            cpus_per_task=slurm_cpus, slurm_array_parallelism=
                            slurm_array_parallelism)
@@ -129,29 +125,13 @@ class SlurmExecutor:
         self.poll_s = poll_s
         self.max_array_size = slurm_max_array_size or env_max_array_size()
 
-    def run(self, stage: Stage, units: list[UnitSpec],
-            on_object: Callable[[str, bool], None],
-            on_unit: Callable[[UnitSpec, UnitResult], None]) -> None:
-        out = Path(units[0].out)
-        ex = self.submitit.AutoExecutor(folder=out / "logs" / "slurm" / "%j",
-                                        cluster=self.cluster)
-        params = dict(self.params)
-        if ex.cluster != "slurm":  # submitit's local executor knows no slurm_* keys
-            params = {k: v for k, v in params.items() if not k.startswith("slurm_")}
-        ex.update_parameters(name=f"shapegen-{stage.plan_name.replace(':', '-')}", **params)
+    def run(self, units: list[UnitSpec], on_result: OnResult,
+            on_object: OnObject | None = None) -> None:
         for spec in units:  # a stale result of an earlier try must not be merged again
             result_path(spec.out, spec.shard_path).unlink(missing_ok=True)
-        size = self.max_array_size or (cluster_max_array_size() if ex.cluster == "slurm"
-                                       else DEFAULT_MAX_ARRAY_SIZE)
-        pending = {}
-        arrays = split_arrays(units, size)
-        for k, part in enumerate(arrays):
-            with ex.batch():
-                jobs = [ex.submit(slurm_unit_task, spec) for spec in part]
-            pending.update(zip(jobs, part))
-            _record_array(out, stage.plan_name, jobs, part)
-            log.info("submitted array %d of %d: %d %s tasks (job %s)", k + 1, len(arrays),
-                     len(jobs), ex.cluster, jobs[0].job_id if jobs else "-")
+        pending: dict = {}
+        for run in same_settings_runs(units):
+            pending.update(self._submit(run))
         while pending:
             finished = [j for j in pending if j.done()]
             if not finished:
@@ -166,10 +146,34 @@ class SlurmExecutor:
                     res = UnitResult.lost(spec, f"slurm task {job.job_id} for "
                                                 f"{spec.shard_path} failed: "
                                                 f"{type(e).__name__}: {last}")
-                for o in spec.objects:
-                    on_object(o.uid, o.uid in res.done)
-                on_unit(spec, res)
+                if on_object is not None:  # a task's objects are known only when it is back
+                    for o in spec.objects:
+                        on_object(o.uid, o.uid in res.done)
+                on_result(spec, res)
                 result_path(spec.out, spec.shard_path).unlink(missing_ok=True)
+
+    def _submit(self, units: list[UnitSpec]) -> dict:
+        """Submit units of one stage as arrays of at most the cluster's size, each recorded
+        in OUT/logs/slurm/arrays.jsonl; -> {job: unit}."""
+        out, stage = Path(units[0].out), units[0].stage
+        ex = self.submitit.AutoExecutor(folder=out / "logs" / "slurm" / "%j",
+                                        cluster=self.cluster)
+        params = dict(self.params)
+        if ex.cluster != "slurm":  # submitit's local executor knows no slurm_* keys
+            params = {k: v for k, v in params.items() if not k.startswith("slurm_")}
+        ex.update_parameters(name=f"shapegen-{stage.index_name.replace(':', '-')}", **params)
+        size = self.max_array_size or (cluster_max_array_size() if ex.cluster == "slurm"
+                                       else DEFAULT_MAX_ARRAY_SIZE)
+        submitted = {}
+        arrays = split_arrays(units, size)
+        for k, part in enumerate(arrays):
+            with ex.batch():
+                jobs = [ex.submit(slurm_unit_task, spec) for spec in part]
+            submitted.update(zip(jobs, part))
+            _record_array(out, stage.index_name, jobs, part)
+            log.info("submitted array %d of %d: %d %s tasks (job %s)", k + 1, len(arrays),
+                     len(jobs), ex.cluster, jobs[0].job_id if jobs else "-")
+        return submitted
 
     def close(self) -> None:
         pass

@@ -13,8 +13,9 @@ from ..shards.schema import GEOMETRY_DIR, RENDERS_DIR
 class Stage:
     """One stage of a build: geometry, or the render set of one scene.
 
-    key: the stage's configuration hash; scene and backgrounds (the photo files a photo
-    scene draws from) only for render stages.
+    key: the stage's configuration hash (what its shards and its unit list in the index are
+    stamped with); scene and backgrounds (the photo files a photo scene draws from) only for
+    render stages.
     """
 
     kind: str                   # "geometry" | "render"
@@ -25,18 +26,19 @@ class Stage:
     backgrounds: tuple[str, ...] = ()
 
     @property
-    def plan_name(self) -> str:
-        """The stage's name in the index's plans and failures: geometry | render:<name>."""
+    def index_name(self) -> str:
+        """The stage's name in the index (its unit list and its failures):
+        geometry | render:<name>."""
         return "geometry" if self.kind == "geometry" else f"render:{self.name}"
 
     @classmethod
-    def from_plan_name(cls, plan_name: str, key: str) -> "Stage":
-        """The stage a plan name stands for (no scene: enough to merge a saved result)."""
-        kind, _, name = plan_name.partition(":")
+    def from_index_name(cls, index_name: str, key: str) -> "Stage":
+        """The stage an index name stands for (no scene: enough to merge a saved result)."""
+        kind, _, name = index_name.partition(":")
         if kind == "geometry":
             return cls("geometry", "geometry", GEOMETRY_DIR, key)
         if kind != "render" or not name:
-            raise ValueError(f"not a plan name: {plan_name!r}")
+            raise ValueError(f"not a stage's index name: {index_name!r}")
         return cls("render", name, f"{RENDERS_DIR}/{name}", key)
 
     @property
@@ -44,13 +46,16 @@ class Stage:
         return self.name if self.kind == "render" else None
 
     def object_key(self, source_sha256: str) -> str:
+        """An object's key in this stage: its output is current while this is unchanged
+        (the index stores it as ``geometry_key`` / ``render_keys[<name>]``)."""
         return stable_hash(self.key, source_sha256)
 
-    def is_done(self, entry: dict, key: str) -> bool:
+    def is_done(self, entry: dict, object_key: str) -> bool:
+        """Whether the index entry holds this stage's output made with ``object_key``."""
         if self.kind == "geometry":
-            return bool(entry.get("geometry")) and entry.get("geometry_key") == key
+            return bool(entry.get("geometry")) and entry.get("geometry_key") == object_key
         return bool(entry.get("renders", {}).get(self.name)) and \
-            entry.get("render_keys", {}).get(self.name) == key
+            entry.get("render_keys", {}).get(self.name) == object_key
 
 
 __all__ = ["Stage"]
