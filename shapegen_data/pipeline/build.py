@@ -141,7 +141,7 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
                          reasons=Counter())
     t0 = time.perf_counter()
     pending: list[ObjectSpec] = []
-    geo_key = geometry_key(cfg)  # once, not per object: the plan scans every record
+    geo_key = geometry_key(cfg)  # once, not per object: the scan reads every record
     # one batched read of every entry, none kept: the scan only reads
     for rec, entry in zip(records, state.objects.read_many([r.uid for r in records])):
         if entry is None:

@@ -4,9 +4,9 @@
 unit list a killed run left, so a resumed build has the same shards); `merge_unit` records
 a finished unit in the index; `merge_pending` merges the saved results of units that
 finished while no driver was there (SLURM array tasks); `Committer` runs the merges on a
-thread of their own, so an executor goes on dispatching while the index commits. The index itself (the unit
-lists, which its tables call plans; failures; shards) belongs to `shards.index.DatasetState`;
-this file only says what to record.
+thread of their own, so an executor goes on dispatching while the index commits. The index
+itself (the unit lists, which its tables call plans; failures; shards) belongs to
+`shards.index.DatasetState`; this file only says what to record.
 """
 
 from __future__ import annotations

@@ -9,9 +9,9 @@ result into the index as it arrives, exactly as the local executor does.
 
 The driver never holds the cluster up: geometry units are submitted in a bounded window (a
 few per CPU of the live cluster, ``window`` to fix it), not all at once (a unit pickles to
-about 47 KB, every plan to gigabytes at a million objects), and the merges run on a thread of
-their own (`merge.Committer`, as the local executor's do), so the loop that hands out
-units keeps the window full while the index commits.
+about 47 KB, all of a stage's units to gigabytes at a million objects), and the merges run
+on a thread of their own (`merge.Committer`, as the local executor's do), so the loop that
+hands out units keeps the window full while the index commits.
 
 A CPU cluster gets one render actor per node (sized to that node's cores, or one per
 ``render_cpus`` cores), pinned to it. A cluster that dies does not hang the build: a

@@ -1,9 +1,10 @@
 """`--executor slurm`: one SLURM array task per shard, through submitit (an optional extra).
 
 Each array task writes its shard with `write_unit`, with the stage and settings its unit
-carries (rendering with its own persistent Blender worker), and saves its `UnitResult` beside the dataset (``OUT/.units/``); the driver merges the
-results as the tasks finish. If the driver is gone before they do, `shapegen build
---merge-only` merges what finished; a rerun submits only the shards that are still missing.
+carries (rendering with its own persistent Blender worker), and saves its `UnitResult`
+beside the dataset (``OUT/.units/``); the driver merges the results as the tasks finish.
+If the driver is gone before they do, `shapegen build --merge-only` merges what finished; a
+rerun submits only the shards that are still missing.
 Tests use submitit's local executor (``cluster="local"``), which runs the same tasks as local
 processes.
 
