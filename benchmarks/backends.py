@@ -18,6 +18,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from shapegen_data.config import build_config  # noqa: E402
 from shapegen_data.pipeline import build_dataset  # noqa: E402
 from shapegen_data.shards import open_dataset  # noqa: E402
 
@@ -47,9 +48,10 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=8)
     args = ap.parse_args()
     root = FIXTURES if FIXTURES.is_dir() else SAMPLES
-    opts = dict(source="shapenet", scenes=("basic",), views=args.views,
-                resolution=args.resolution, samples=args.samples, grid_resolution=128,
-                sdf_points=20_000, surface_points=20_000, iou_points=20_000, shard_size=1,
+    cfg = build_config(views=args.views, resolution=args.resolution, grid_resolution=128,
+                       sdf_points=20_000, surface_points=20_000, iou_points=20_000,
+                       shard_size=1)
+    opts = dict(source="shapenet", scenes=("basic",), samples=args.samples,
                 limit=args.objects, echo=lambda s: None)
     times, outs = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -59,7 +61,7 @@ def main() -> None:
                                                      {"cluster": "local", "poll_s": 0.5}})]:
             out = Path(tmp) / name.split()[0]
             t0 = time.perf_counter()
-            code = build_dataset(root, out, **opts, **kw)
+            code = build_dataset(root, out, cfg, **opts, **kw)
             times[name] = time.perf_counter() - t0
             assert code == 0, f"{name} build failed"
             outs[name] = out

@@ -161,14 +161,15 @@ def synthetic_shards(table: Table, work: Path) -> tuple[Path, str]:
 
 def build_shards(table: Table, work: Path) -> Path:
     """Geometry of the bundled meshes (the real shards every other row reads)."""
+    from shapegen_data.config import build_config  # noqa: PLC0415
     from shapegen_data.pipeline import build_dataset  # noqa: PLC0415
 
     out = work / "dataset"
     t0 = time.perf_counter()
-    code = build_dataset(SAMPLES_ROOT, out, source="shapenet", stages="geometry",
-                         views=S["views"], resolution=S["resolution"],
-                         sdf_points=S["sdf_points"], surface_points=S["sdf_points"],
-                         iou_points=S["sdf_points"], grid_resolution=S["grid"],
+    cfg = build_config(views=S["views"], resolution=S["resolution"],
+                       sdf_points=S["sdf_points"], surface_points=S["sdf_points"],
+                       iou_points=S["sdf_points"], grid_resolution=S["grid"])
+    code = build_dataset(SAMPLES_ROOT, out, cfg, source="shapenet", stages="geometry",
                          split=None, echo=lambda s: None)
     if code != 0:
         raise RuntimeError(f"geometry build of the bundled samples exited {code}")
@@ -178,6 +179,7 @@ def build_shards(table: Table, work: Path) -> Path:
 
 
 def render_rows(table: Table, dataset: Path):
+    from shapegen_data.config import build_config  # noqa: PLC0415
     from shapegen_data.pipeline import render_dataset  # noqa: PLC0415
 
     gpus = gpu_count()
@@ -191,8 +193,8 @@ def render_rows(table: Table, dataset: Path):
             os.environ["SHAPEGEN_CYCLES_BACKEND"] = backend
             try:
                 t0 = time.perf_counter()
-                code = render_dataset(dataset, scene=preset, name=name, samples=S["samples"],
-                                      device=device, echo=lambda s: None)
+                code = render_dataset(dataset, build_config(device=device), scene=preset,
+                                      name=name, samples=S["samples"], echo=lambda s: None)
                 dt = time.perf_counter() - t0
             finally:
                 if env_before is None:
@@ -228,6 +230,7 @@ def _render_device(dataset: Path, name: str) -> str:
 def geometry_row(table: Table, work: Path):
     from long_build import write_objects  # noqa: PLC0415
 
+    from shapegen_data.config import build_config  # noqa: PLC0415
     from shapegen_data.pipeline import build_dataset  # noqa: PLC0415
     from shapegen_data.pipeline.executors import cpu_count  # noqa: PLC0415
 
@@ -236,9 +239,9 @@ def geometry_row(table: Table, work: Path):
     src = work / "geometry_meshes"
     write_objects(src, n, seed=1, bases_from=SAMPLES_ROOT)
     t0 = time.perf_counter()
-    code = build_dataset(src, work / "geometry_only", source="folder", stages="geometry",
-                         sdf_points=S["sdf_points"], surface_points=S["sdf_points"],
-                         iou_points=S["sdf_points"], grid_resolution=S["grid"],
+    cfg = build_config(sdf_points=S["sdf_points"], surface_points=S["sdf_points"],
+                       iou_points=S["sdf_points"], grid_resolution=S["grid"])
+    code = build_dataset(src, work / "geometry_only", cfg, source="folder", stages="geometry",
                          echo=lambda s: None)
     dt = time.perf_counter() - t0
     if code != 0:

@@ -250,7 +250,7 @@ def run_long_build(n_objects: int, work: Path, *, window: int = 50, views: int =
                    recycle_every: int = 50, workers: int = 0, scene: str = "basic",
                    seed: int = 0) -> dict:
     """Write the objects, build them, and return {"rows": [...], "exit": status, ...}."""
-    from shapegen_data.config import RenderWorkerConfig  # noqa: PLC0415
+    from shapegen_data.config import RenderWorkerConfig, build_config, replace  # noqa: PLC0415
     from shapegen_data.pipeline import build as build_mod  # noqa: PLC0415
 
     src = work / "meshes"
@@ -264,12 +264,13 @@ def run_long_build(n_objects: int, work: Path, *, window: int = 50, views: int =
     build_mod._progress = rec.progress  # the benchmark's own bar; the pipeline is unchanged
     try:
         t0 = time.perf_counter()
-        code = build_mod.build_dataset(
-            src, out, source="folder", scenes=(scene,), views=views, resolution=resolution,
-            samples=samples, sdf_points=points, surface_points=points, iou_points=points,
-            grid_resolution=grid, shard_size=max(1, window), workers=workers, seed=seed,
-            echo=lambda s: None,
-            render_worker=RenderWorkerConfig(recycle_every=recycle_every))
+        cfg = replace(build_config(views=views, resolution=resolution, sdf_points=points,
+                                   surface_points=points, iou_points=points,
+                                   grid_resolution=grid, shard_size=max(1, window),
+                                   workers=workers, seed=seed),
+                      render_worker=RenderWorkerConfig(recycle_every=recycle_every))
+        code = build_mod.build_dataset(src, out, cfg, source="folder", scenes=(scene,),
+                                       samples=samples, echo=lambda s: None)
         seconds = time.perf_counter() - t0
     finally:
         build_mod._progress = original_progress

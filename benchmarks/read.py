@@ -50,10 +50,11 @@ from shapegen_data.shards.writer import view_meta  # noqa: E402
 
 
 def build_small(out: Path, views: int, resolution: int) -> Path:
+    from shapegen_data.config import build_config
     from shapegen_data.pipeline import build_dataset
     tree = REPO / "shapegen_data" / "samples" / "shapenet" / "ShapeNetCore.v2"
-    code = build_dataset(tree, out, scenes=("lrbg",), views=views, resolution=resolution,
-                         samples=2, grid_resolution=128, echo=lambda s: None)
+    cfg = build_config(views=views, resolution=resolution, grid_resolution=128)
+    code = build_dataset(tree, out, cfg, scenes=("lrbg",), samples=2, echo=lambda s: None)
     assert code == 0, "benchmark build failed"
     return out
 

@@ -4,7 +4,12 @@ torch is imported only by the commands that train or evaluate a network (sdfnet/
 by the render worker's own process, so `shapegen build` never loads either. Each command
 imports its library modules in its own body, so `shapegen --help`, `--version` and every
 command's `--help` load click and nothing of numpy, h5py, trimesh, torch or bpy; this module
-imports only `errors` from the package at start (tests/test_cli.py checks it).
+imports only `errors` and the config dataclasses (config.py, sdfnet/config.py) from the
+package at start (tests/test_cli.py checks it).
+
+The options that set a config value (`build`'s, `render`'s, `train`'s) are made from the config
+dataclasses' fields: type, choices, default and help text (the field's ``doc``) come from the
+field, so each default is written once, in the dataclass.
 
 Exit status: 0 success; 1 the job ran but something failed or a check found a problem;
 2 bad usage or bad input. Every failure prints a one-line cause.
@@ -12,19 +17,24 @@ Exit status: 0 success; 1 the job ran but something failed or a check found a pr
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import os
 import sys
+import types
+import typing
 from pathlib import Path
 
 import click
 
 from . import __version__
+from .config import BUILD_OPTIONS, BuildConfig, setting_default, setting_field
 from .errors import InputError, ShapegenError
+from .sdfnet.config import TrainConfig
 
 
-def _run(fn):
+def _exit_codes(fn):
     """Turn library errors into the contract's exit codes with a one-line cause."""
 
     @functools.wraps(fn)
@@ -60,6 +70,78 @@ def _run(fn):
         sys.exit(int(code or 0))
 
     return wrapper
+
+
+def _add_options(options):
+    """A decorator adding the click ``options`` (decorators), in the order listed."""
+    def deco(fn):
+        for opt in reversed(options):
+            fn = opt(fn)
+        return fn
+    return deco
+
+
+def _help(doc: str) -> str:
+    """A field's ``doc`` as a help sentence: capitalized, with a full stop."""
+    doc = doc.strip()
+    return doc[:1].upper() + doc[1:] + ("" if doc.endswith(".") else ".")
+
+
+def _setting_option(cls: type, path: str, *decls: str, **extra):
+    """A click option for the config field at ``path`` of dataclass ``cls`` ('poses.views';
+    nested with dots): its type (int, float, str, bool; ``choices`` as a click.Choice, numbers
+    by their text), its default (shown) and its help (the field's ``doc``) all from the field.
+    ``decls``: the option's names (default ``--<field name>``); ``extra``: what only the
+    command line has (a click type for paths, a flag's second name)."""
+    f, hint = setting_field(cls, path)
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))  # int | None
+    default, meta = setting_default(f), f.metadata
+    if not meta.get("doc"):
+        raise TypeError(f"{cls.__name__}.{path} has no doc for its --help")
+    kw: dict = {"default": default, "show_default": True, "help": _help(meta["doc"])}
+    if meta.get("choices"):
+        choices = meta["choices"]
+        kw["type"] = click.Choice([str(c) for c in choices])
+        if default is not None:
+            kw["default"] = str(default)
+        if hint is not str:  # --dof 2: the field's int, not the text
+            kw["callback"] = lambda ctx, param, v: v if v is None else hint(v)
+    elif hint is bool:
+        if not any("/" in d for d in decls):  # "--amp/--no-amp" makes its own flag pair
+            kw["is_flag"] = True
+    elif hint in (int, float, str):
+        kw["type"] = hint
+    else:
+        raise TypeError(f"{cls.__name__}.{path}: no command-line form for {hint}")
+    kw.update(extra)
+    decls = decls or (f"--{path.rpartition('.')[2].replace('_', '-')}",)
+    return click.option(*decls, **kw)
+
+
+def _build_option(name: str, **extra):
+    """The option ``--<name>`` of `shapegen build`/`render`, made from the BuildConfig field
+    BUILD_OPTIONS[name]; its parameter is named ``name``."""
+    return _setting_option(BuildConfig, BUILD_OPTIONS[name], f"--{name.replace('_', '-')}",
+                           name, **extra)
+
+
+def _train_option(name: str, *decls: str, **extra):
+    """An option of `shapegen train`, made from the TrainConfig field ``name``."""
+    return _setting_option(TrainConfig, name, *(decls or (f"--{name.replace('_', '-')}",)),
+                           name, **extra)
+
+
+def _given(opts: dict, names) -> dict:
+    """The options among ``names`` given on the command line (removed from ``opts``, given or
+    not): those left out keep the config's default, or a preset's or profile's value."""
+    ctx = click.get_current_context()
+    out = {}
+    for n in names:
+        value = opts.pop(n)
+        if ctx.get_parameter_source(n) is not click.core.ParameterSource.DEFAULT:
+            out[n] = value
+    return out
 
 
 def _require_dataset(out: Path) -> None:
@@ -152,41 +234,30 @@ def _pop_executor_options(opts: dict) -> dict | None:
 @click.option("--scene", "scenes", multiple=True,
               help="Scene preset name (basic, lrbg, abc-basic, abc-lrbg) or TOML file; "
                    "repeatable. Default: basic and lrbg.")
-@click.option("--dof", type=click.Choice(["2", "3"]), default="3", show_default=True,
-              help="2: azimuth/elevation views; 3: a random object rotation first.")
-@click.option("--pose-mode", type=click.Choice(["uniform", "original"]), default=None,
-              help="3-DOF object rotation: uniform over all rotations (the default), or the "
-                   "original's (azimuth [0, 360) about +y, then elevation [-90, 90] about +x; "
-                   "what --profile paper sets).")
-@click.option("--views", type=int, default=25, show_default=True, help="Views per object.")
-@click.option("--resolution", type=int, default=256, show_default=True, help="Image size (px).")
+@_build_option("dof")
+@_build_option("pose_mode")
+@_build_option("views")
+@_build_option("resolution")
 @click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
 @click.option("--backgrounds", type=click.Path(path_type=Path), default=None,
               help="Folder of background photos (SUN397-style); default: the bundled ones.")
 @_profile_option
-@click.option("--sdf-points", type=int, default=100_000, show_default=True)
-@click.option("--surface-points", type=int, default=100_000, show_default=True)
-@click.option("--iou-points", type=int, default=100_000, show_default=True)
-@click.option("--grid-resolution", type=int, default=256, show_default=True,
-              help="Marching-cubes resolution of the watertight surface.")
-@click.option("--sdf-layout", type=click.Choice(["paper", "sdfnet-code"]), default="paper",
-              show_default=True,
-              help="SDF samples: the paper's (50% within 0.03 of the surface, 30% within 0.1, "
-                   "20% uniform) or the original code's 256^3 grid bins.")
-@click.option("--watertight-offset", type=float, default=0.003, show_default=True,
-              help="Offset of the watertight surface (normalized units; the original's "
-                   "0.003 isosurface).")
-@click.option("--shard-size", type=int, default=128, show_default=True,
-              help="Objects per shard.")
-@click.option("--workers", type=int, default=0, help="Worker processes (0: one per core).")
+@_build_option("sdf_points")
+@_build_option("surface_points")
+@_build_option("iou_points")
+@_build_option("grid_resolution")
+@_build_option("sdf_layout")
+@_build_option("watertight_offset")
+@_build_option("shard_size")
+@_build_option("workers")
 @click.option("--executor", type=click.Choice(["local", "ray", "slurm"]), default="local",
-              show_default=True)
+              show_default=True, help="Who runs the work: this machine, a Ray cluster, or "
+                                      "SLURM array jobs.")
 @click.option("--limit", type=int, default=None, help="Build at most N objects.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@_build_option("seed")
 @click.option("--stages", default="geometry,render", show_default=True,
               help="Comma-separated stages to run: geometry, render.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto",
-              show_default=True, help="Render device.")
+@_build_option("device")
 @click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
 @click.option("--merge-only", is_flag=True,
               help="Only merge the shards of finished SLURM tasks into the index.")
@@ -194,7 +265,7 @@ def _pop_executor_options(opts: dict) -> dict | None:
               help="Try again the objects whose failures are remembered (input failures, "
                    "and crashes that reached 3 attempts).")
 @_executor_options
-@_run
+@_exit_codes
 def build(root, out, **opts):
     """Build a dataset from the meshes under ROOT into OUT (geometry, renders, shards).
 
@@ -202,12 +273,12 @@ def build(root, out, **opts):
     (one set per scene) -> HDF5 shards -> OUT/index.sqlite. Failures go to OUT/failures.jsonl and
     the build goes on; a rerun resumes and skips what is done.
     """
+    from .config import build_config
     from .pipeline import build_dataset
 
-    geometry = {"sdf_layout": opts.pop("sdf_layout"), "offset": opts.pop("watertight_offset")}
+    cfg = build_config(opts["profile"], **_given(opts, BUILD_OPTIONS))
     options = _pop_executor_options(opts)
-    return build_dataset(root, out, executor_options=options, echo=click.echo,
-                         geometry_overrides=geometry, **opts)
+    return build_dataset(root, out, cfg, executor_options=options, echo=click.echo, **opts)
 
 
 @main.command()
@@ -215,24 +286,30 @@ def build(root, out, **opts):
 @click.option("--scene", required=True, help="Scene preset name or TOML file.")
 @click.option("--name", default=None, help="Name of the new render set (default: the scene's).")
 @click.option("--subset", type=click.Choice(["train", "val", "test", "all"]), default="all",
-              show_default=True)
+              show_default=True, help="Which subset of the dataset's split to render.")
 @click.option("--samples", type=int, default=None, help="Cycles samples (default: the scene's).")
-@click.option("--backgrounds", type=click.Path(path_type=Path), default=None)
+@click.option("--backgrounds", type=click.Path(path_type=Path), default=None,
+              help="Folder of background photos (SUN397-style); default: the bundled ones.")
 @_profile_option
-@click.option("--workers", type=int, default=0)
-@click.option("--device", type=click.Choice(["auto", "cpu", "gpu"]), default="auto")
-@click.option("--executor", type=click.Choice(["local", "ray", "slurm"]), default="local")
-@click.option("--ray-address", default=None)
+@_build_option("workers")
+@_build_option("device")
+@click.option("--executor", type=click.Choice(["local", "ray", "slurm"]), default="local",
+              show_default=True, help="Who runs the work: this machine, a Ray cluster, or "
+                                      "SLURM array jobs.")
+@click.option("--ray-address", default=None, help="Ray cluster to join (or RAY_ADDRESS).")
 @click.option("--retry-failed", is_flag=True,
               help="Try again the objects whose render failures are remembered.")
 @_executor_options
-@_run
+@_exit_codes
 def render(out, **opts):
     """(Re)render an existing dataset with a scene, reusing its geometry and poses."""
+    from .config import build_config
     from .pipeline import render_dataset
 
+    # how this machine runs it (workers, device); what is rendered comes from the dataset
+    run = build_config(**_given(opts, ("workers", "device")))
     options = _pop_executor_options(opts)
-    return render_dataset(out, executor_options=options, echo=click.echo, **opts)
+    return render_dataset(out, run, executor_options=options, echo=click.echo, **opts)
 
 
 # --------------------------------------------------------------------------- checks
@@ -242,7 +319,7 @@ def render(out, **opts):
               help="Depth pixels per view back-projected onto the mesh.")
 @click.option("--workers", type=int, default=0,
               help="Processes checking shards in parallel (0: one per core).")
-@_run
+@_exit_codes
 def verify(out, pixels, workers):
     """Check a dataset: checksums, schema, shapes, NaNs, mask vs depth, depth vs mesh."""
     from .shards.verify import print_report, verify_report
@@ -264,7 +341,7 @@ def verify(out, pixels, workers):
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option("--index", "as_index", is_flag=True,
               help="Print the whole index as one JSON object (the form of schema 1's index).")
-@_run
+@_exit_codes
 def inspect(out, uid, preview, as_json, as_index):
     """Counts per split and category, sizes and failures of a dataset."""
     from .shards.inspect import inspect_dataset
@@ -278,7 +355,7 @@ def inspect(out, uid, preview, as_json, as_index):
 
 @main.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@_run
+@_exit_codes
 def migrate(out):
     """Convert a dataset of schema shapegen/1 (a JSON index) to shapegen/2 (index.sqlite),
     once, atomically; the old index file is kept beside it, renamed with the suffix
@@ -301,7 +378,7 @@ def migrate(out):
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Split file.")
 @click.option("--categories", type=click.Path(path_type=Path), default=None,
               help="objaverse: an LVIS-style category file {category: [uid, ...]}.")
-@_run
+@_exit_codes
 def split(root, source, preset, out, categories):
     """Write a split file (the original project's JSON form) for the models under ROOT."""
     from .sources import discover
@@ -336,7 +413,7 @@ def split(root, source, preset, out, categories):
                    "(bounding-box centre at the origin, longest side 1).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-@_run
+@_exit_codes
 def metrics(pred_mesh, gt_mesh, as_json, **opts):
     """Chamfer distance, normal consistency, F-scores and IoU of PRED_MESH against GT_MESH."""
     from .eval.cli import metrics_command
@@ -352,7 +429,7 @@ def metrics(pred_mesh, gt_mesh, as_json, **opts):
 @click.option("--limit", type=int, default=None, help="At most N objects.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True)
-@_run
+@_exit_codes
 def floor(out, as_json, **opts):
     """The sampling floor: each surface scored against a second sampling of itself."""
     from .eval.cli import floor_command
@@ -375,79 +452,50 @@ _common_train = [
                  help="paper (the default): the original's regime; small: batch 8, 1000 "
                       "steps, validation every 500 steps on 64 objects x 2048 points. "
                       "Options given explicitly win."),
-    click.option("--subset", default="train", show_default=True),
-    click.option("--steps", type=int, default=None,
-                 help="Stop after N steps (default: no limit; Ctrl-C stops and saves)."),
-    click.option("--epochs", type=int, default=None, help="Stop after N epochs."),
-    click.option("--batch-size", type=int, default=None,
-                 help="Global batch (default 128, as the original; split over torchrun's "
-                      "processes)."),
-    click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-                 show_default=True),
-    click.option("--workers", type=int, default=2, show_default=True,
-                 help="DataLoader worker processes (0: load in the training process)."),
-    click.option("--seed", type=int, default=0, show_default=True),
-    click.option("--threads", type=int, default=0, show_default=True,
-                 help="torch threads of the training process (0: torch's default)."),
-    click.option("--amp/--no-amp", default=False, show_default=True,
-                 help="Mixed precision (float16 autocast, gradient scaler) on CUDA; the "
-                      "default is float32, as the original trained. No effect on the CPU."),
-    click.option("--image-size", type=int, default=224, show_default=True,
-                 help="Side the input image is resized to (px)."),
-    click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate."),
-    click.option("--log-every", type=int, default=10, show_default=True,
-                 help="Write a log.jsonl line every N steps."),
-    click.option("--val-every", type=int, default=None,
-                 help="Validate (loss and IoU; best.pt by IoU) every N steps (default: every "
-                      "epoch; 0: never)."),
-    click.option("--val-objects", type=int, default=None,
-                 help="At most N val objects per validation (default: all)."),
-    click.option("--val-points", type=int, default=None,
-                 help="SDF samples per val object (default 0: all stored samples)."),
-    click.option("--checkpoint-every", type=int, default=None,
-                 help="Write checkpoint.pt every N steps (default 500; also at each "
-                      "validation and at the end)."),
+    *[_train_option(n) for n in ("subset", "steps", "epochs", "batch_size", "device",
+                                 "workers", "seed", "threads")],
+    _train_option("amp", "--amp/--no-amp"),
+    *[_train_option(n) for n in ("image_size", "lr", "log_every", "val_every", "val_objects",
+                                 "val_points", "checkpoint_every")],
+]
+
+#: `train sdfnet`'s own options that set a TrainConfig value
+_sdfnet_train = [
+    _train_option("input_kind", "--input"),
+    _train_option("coords"),
+    _train_option("rep"),
 ]
 
 
-def _with(options):
-    def deco(fn):
-        for opt in reversed(options):
-            fn = opt(fn)
-        return fn
-    return deco
+def _train_settings(opts: dict) -> dict:
+    """The parsed `train` options with the TrainConfig settings left out where not given
+    on the command line (a preset's value or TrainConfig's default applies)."""
+    names = [f.name for f in dataclasses.fields(TrainConfig) if f.name in opts]
+    return {**opts, **_given(opts, names)}
 
 
 @train.command("estimator")
-@_with(_common_train)
-@_run
+@_add_options(_common_train)
+@_exit_codes
 def train_estimator(out, **opts):
     """Train the 2.5D sketch estimator (RGB -> depth and normals, MSE)."""
     from .sdfnet.cli import train_estimator_command
 
-    return train_estimator_command(out, echo=click.echo, **opts)
+    return train_estimator_command(out, echo=click.echo, **_train_settings(opts))
 
 
 @train.command("sdfnet")
-@_with(_common_train)
-@click.option("--input", "input_kind", type=click.Choice(["img", "est", "gt"]), default="img",
-              show_default=True)
-@click.option("--coords", type=click.Choice(["oc", "2dof", "3dof"]), default="3dof",
-              show_default=True)
-@click.option("--rep", type=click.Choice(["sdf", "occ"]), default="sdf", show_default=True)
-@click.option("--estimator", type=click.Path(path_type=Path), default=None,
-              help="Run directory of a trained estimator (for --input est).")
-@click.option("--points", type=int, default=2048, show_default=True,
-              help="SDF points per object per step.")
-@click.option("--depth-8bit/--depth-float", "depth_8bit", default=True, show_default=True,
-              help="For --input gt/est: normalized depth through 8 bits before resizing, as "
-                   "the original loader read its depth files; --depth-float keeps floats.")
-@_run
+@_add_options(_common_train)
+@_add_options(_sdfnet_train)
+@_train_option("estimator", type=click.Path(path_type=Path))
+@_train_option("points")
+@_train_option("depth_8bit", "--depth-8bit/--depth-float")
+@_exit_codes
 def train_sdfnet(out, **opts):
     """Train SDFNet (or the OccNet VC baseline with --rep occ)."""
     from .sdfnet.cli import train_sdfnet_command
 
-    return train_sdfnet_command(out, echo=click.echo, **opts)
+    return train_sdfnet_command(out, echo=click.echo, **_train_settings(opts))
 
 
 @main.command("eval")
@@ -488,7 +536,7 @@ def train_sdfnet(out, **opts):
 @click.option("--report", type=click.Path(path_type=Path), default=None,
               help="Also write a JSON file with the means per category and seen/unseen class.")
 @click.option("--json", "as_json", is_flag=True)
-@_run
+@_exit_codes
 def eval_(out, as_json, **opts):
     """Reconstruct each test object from one view and score it against its ground truth."""
     from .sdfnet.cli import eval_command
@@ -515,7 +563,7 @@ def eval_(out, as_json, **opts):
               help="Object pages: a sample stratified by category, split and failure "
                    "(default 5000; 0: every object). Counts, histograms and failures "
                    "cover every object whatever it is.")
-@_run
+@_exit_codes
 def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source, objects):
     """Write a static HTML site of dataset OUT: overview, failures, shard listings and a page
     per object (every view of each scene, a 3D view of the watertight and source meshes)."""
@@ -538,7 +586,7 @@ def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source, o
 @click.option("--subset", type=click.Choice(["train", "val", "test", "all"]), default="all",
               show_default=True)
 @click.option("--workers", type=int, default=0, help="Worker processes (0: one per core).")
-@_run
+@_exit_codes
 def export(out, layout, scene, dest, subset, workers):
     """Write one render set and the geometry of OUT in another code's on-disk layout; objects
     whose geometry or render failed are left out and listed in DIR/excluded.json."""
@@ -553,7 +601,7 @@ def export(out, layout, scene, dest, subset, workers):
 @main.command()
 @click.option("--out", type=click.Path(path_type=Path), default=Path("demo_out"),
               show_default=True)
-@_run
+@_exit_codes
 def demo(out):
     """Run the pipeline on the bundled sample meshes and photos."""
     from .pipeline.demo import run_demo

@@ -33,13 +33,18 @@ from .errors import ConfigError
 CODE_VERSIONS = {"geometry": 1, "render": 3}
 
 
-def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
-       choices: tuple | None = None, hash: bool = True, doc: str = "") -> Any:
-    """A dataclass field with validation metadata (range or choices) and a hash flag."""
-    meta = {"lo": lo, "hi": hi, "choices": choices, "hash": hash, "doc": doc}
+def setting(default: Any = dataclasses.MISSING, *, lo: float | None = None,
+            hi: float | None = None, choices: tuple | None = None, hash: bool = True,
+            stored: bool = True, doc: str = "", default_factory: Any = dataclasses.MISSING
+            ) -> Any:
+    """A dataclass field that is a setting: its default (the one place it is written), its
+    validation (range ``lo``..``hi`` or ``choices``), whether it enters the stage hash
+    (``hash``) and the dataset's index (``stored``: False for what belongs to the machine a
+    build ran on, not to the data), and ``doc``, the command line's help text for it."""
+    meta = {"lo": lo, "hi": hi, "choices": choices, "hash": hash, "stored": stored, "doc": doc}
     if isinstance(default, (list, dict, set)):
         raise TypeError("use tuples for defaults")
-    return field(default=default, metadata=meta)
+    return field(default=default, default_factory=default_factory, metadata=meta)
 
 
 # --------------------------------------------------------------------------- camera and poses
@@ -47,25 +52,26 @@ def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
 class CameraConfig:
     """Pinhole camera looking at the origin (paper, supplement: 'Camera Parameters')."""
 
-    distance: float = _f(2.75, lo=0.5, hi=100.0,
-                         doc="camera distance from the origin in normalized units (longest side "
-                             "1); the original's 2.2 to an object of longest side 0.8 is 2.75")
-    focal_length_mm: float = _f(50.0, lo=1.0, hi=1000.0, doc="lens focal length (mm)")
-    sensor_mm: float = _f(32.0, lo=1.0, hi=200.0, doc="sensor width (mm), square images")
-    resolution: int = _f(256, lo=8, hi=8192, doc="image width = height (pixels)")
+    distance: float = setting(2.75, lo=0.5, hi=100.0,
+                              doc="camera distance from the origin in normalized units (longest side "
+                                  "1); the original's 2.2 to an object of longest side 0.8 is 2.75")
+    focal_length_mm: float = setting(50.0, lo=1.0, hi=1000.0, doc="lens focal length (mm)")
+    sensor_mm: float = setting(32.0, lo=1.0, hi=200.0, doc="sensor width (mm), square images")
+    resolution: int = setting(256, lo=8, hi=8192, doc="image size: width = height (px)")
 
 
 @dataclass(frozen=True)
 class PoseConfig:
     """Viewer-centred poses: 2-DOF (azimuth, elevation) or 3-DOF (object rotation first)."""
 
-    dof: int = _f(3, choices=(2, 3), doc="2: views only; 3: a random object rotation first")
-    views: int = _f(25, lo=1, hi=10000, doc="views per object")
-    elevation_range: tuple[float, float] = _f((-50.0, 50.0), lo=-90.0, hi=90.0)
-    azimuth_range: tuple[float, float] = _f((0.0, 360.0), lo=-360.0, hi=720.0)
-    rotation: str = _f("uniform", choices=("uniform", "original"),
-                       doc="3-DOF object rotation: uniform over SO(3), or the original's "
-                           "azimuth [0,360) about +y then elevation [-90,90] about +x")
+    dof: int = setting(3, choices=(2, 3), doc="2: azimuth/elevation views; 3: a random object rotation first")
+    views: int = setting(25, lo=1, hi=10000, doc="views per object")
+    elevation_range: tuple[float, float] = setting((-50.0, 50.0), lo=-90.0, hi=90.0)
+    azimuth_range: tuple[float, float] = setting((0.0, 360.0), lo=-360.0, hi=720.0)
+    rotation: str = setting("uniform", choices=("uniform", "original"),
+                            doc="3-DOF object rotation: uniform over all rotations, or the "
+                                "original's (azimuth [0, 360) about +y, then elevation "
+                                "[-90, 90] about +x; what --profile paper sets)")
 
 
 # --------------------------------------------------------------------------- geometry
@@ -79,25 +85,34 @@ GLTF_MAX_FACES = 5_000_000
 class GeometryConfig:
     """Watertight surface and the samples taken from it (issue 3)."""
 
-    watertight: str = _f("udf", choices=("udf", "alpha_wrap", "none"),
-                         doc="udf: offset surface of the unsigned distance; alpha_wrap: "
-                             "pymeshlab's alpha wrap; none: use the mesh as is (must be closed)")
-    offset: float = _f(0.003, lo=0.0005, hi=0.05, doc="offset of the watertight surface")
-    grid_resolution: int = _f(256, lo=32, hi=1024, doc="marching-cubes cells along the box")
-    face_budget: int = _f(100_000, lo=1000, hi=10_000_000, doc="simplify above this many faces")
-    sdf_points: int = _f(100_000, lo=1, hi=100_000_000)
-    sdf_layout: str = _f("paper", choices=("paper", "sdfnet-code"),
-                         doc="paper: 50% |sdf|<0.03, 30% <0.1, 20% uniform; sdfnet-code: the "
-                             "original code's 256^3 grid bins")
-    surface_points: int = _f(100_000, lo=1, hi=100_000_000)
-    iou_points: int = _f(100_000, lo=1, hi=100_000_000)
-    gltf_face_limit: int = _f(GLTF_FACE_LIMIT, lo=1000, hi=100_000_000,
-                              doc="glTF scenes with more faces are simplified to this many "
-                                  "(quadric) for the watertight step; normalization and "
-                                  "renders keep the whole scene")
-    gltf_max_faces: int = _f(GLTF_MAX_FACES, lo=1000, hi=1_000_000_000,
-                             doc="glTF scenes with more faces fail as an input error before "
-                                 "they are loaded (memory)")
+    watertight: str = setting("udf", choices=("udf", "alpha_wrap", "none"),
+                              doc="udf: offset surface of the unsigned distance; alpha_wrap: "
+                                  "pymeshlab's alpha wrap; none: use the mesh as is (must be closed)")
+    offset: float = setting(0.003, lo=0.0005, hi=0.05,
+                            doc="offset of the watertight surface (normalized units; the "
+                                "original's 0.003 isosurface)")
+    grid_resolution: int = setting(256, lo=32, hi=1024,
+                                   doc="marching-cubes resolution of the watertight surface "
+                                       "(cells along the box)")
+    face_budget: int = setting(100_000, lo=1000, hi=10_000_000, doc="simplify above this many faces")
+    sdf_points: int = setting(100_000, lo=1, hi=100_000_000,
+                              doc="SDF samples stored per object (sdf_points, sdf_values)")
+    sdf_layout: str = setting("paper", choices=("paper", "sdfnet-code"),
+                              doc="SDF samples: the paper's (50% within 0.03 of the surface, "
+                                  "30% within 0.1, 20% uniform) or the original code's 256^3 "
+                                  "grid bins")
+    surface_points: int = setting(100_000, lo=1, hi=100_000_000,
+                                  doc="points (with normals) sampled on the watertight surface "
+                                      "per object")
+    iou_points: int = setting(100_000, lo=1, hi=100_000_000,
+                              doc="points for volumetric IoU per object, with their occupancy")
+    gltf_face_limit: int = setting(GLTF_FACE_LIMIT, lo=1000, hi=100_000_000,
+                                   doc="glTF scenes with more faces are simplified to this many "
+                                       "(quadric) for the watertight step; normalization and "
+                                       "renders keep the whole scene")
+    gltf_max_faces: int = setting(GLTF_MAX_FACES, lo=1000, hi=1_000_000_000,
+                                  doc="glTF scenes with more faces fail as an input error before "
+                                      "they are loaded (memory)")
 
     def unused_fields(self) -> set[str]:
         """The glTF limits at their defaults are left out of the hash: they change nothing
@@ -114,21 +129,21 @@ class MaterialConfig:
     uniform, saturation [0.5, 1), lightness [0.4, 0.6), drawn per object) with the specular and
     roughness ranges below, as the original's ABC renders (``add_principled_material``)."""
 
-    mode: str = _f("original", choices=("lambertian", "original", "random_color"))
-    color: tuple[float, float, float] = _f((0.8, 0.8, 0.8), lo=0.0, hi=1.0,
-                                           doc="base colour of the lambertian material")
-    specular_ior_level_range: tuple[float, float] = _f((0.5, 0.5), lo=0.0, hi=1.0,
-                                                       doc="Principled 'Specular IOR Level', "
-                                                           "drawn per object")
-    roughness_range: tuple[float, float] = _f((0.5, 0.5), lo=0.0, hi=1.0,
-                                              doc="Principled roughness, drawn per object")
-    pbr: str = _f("keep", choices=("keep", "jitter"),
-                  doc="mode 'original' on glTF objects: keep their PBR materials as they are, "
-                      "or jitter specular and roughness as ShapeNet's")
-    alpha_threshold: float = _f(0.5, lo=0.0, hi=1.0,
-                                doc="glTF objects: a surface enters the mask, depth and normals "
-                                    "where its alpha is at least this (0: wherever there is "
-                                    "geometry, as for OBJ sources)")
+    mode: str = setting("original", choices=("lambertian", "original", "random_color"))
+    color: tuple[float, float, float] = setting((0.8, 0.8, 0.8), lo=0.0, hi=1.0,
+                                                doc="base colour of the lambertian material")
+    specular_ior_level_range: tuple[float, float] = setting((0.5, 0.5), lo=0.0, hi=1.0,
+                                                            doc="Principled 'Specular IOR Level', "
+                                                                "drawn per object")
+    roughness_range: tuple[float, float] = setting((0.5, 0.5), lo=0.0, hi=1.0,
+                                                   doc="Principled roughness, drawn per object")
+    pbr: str = setting("keep", choices=("keep", "jitter"),
+                       doc="mode 'original' on glTF objects: keep their PBR materials as they are, "
+                           "or jitter specular and roughness as ShapeNet's")
+    alpha_threshold: float = setting(0.5, lo=0.0, hi=1.0,
+                                     doc="glTF objects: a surface enters the mask, depth and normals "
+                                         "where its alpha is at least this (0: wherever there is "
+                                         "geometry, as for OBJ sources)")
 
     def unused_fields(self) -> set[str]:
         """Fields that cannot change the renders in this mode (left out of the hash); ``pbr``
@@ -160,27 +175,27 @@ class LightConfig:
     ``light_jitter`` (SceneConfig) decides how the lamps are drawn per view.
     """
 
-    types: tuple[str, ...] = _f(("AREA",), choices=("AREA", "POINT"))
-    frame_distance: float = _f(2.2, lo=0.01, hi=100.0,
-                               doc="the camera's distance in the frame the light positions are "
-                                   "given in (the original's 2.2)")
-    area_location: tuple[float, float, float] = _f((0.0, 0.0, 3.5), lo=-100.0, hi=100.0)
-    area_size: float = _f(10.0, lo=0.01, hi=100.0)
-    area_strength_range: tuple[float, float] = _f((400.0, 400.0), lo=0.0, hi=1e6,
-                                                  doc="watts, drawn per view")
-    point_locations: tuple[tuple[float, float, float], ...] = _f(
+    types: tuple[str, ...] = setting(("AREA",), choices=("AREA", "POINT"))
+    frame_distance: float = setting(2.2, lo=0.01, hi=100.0,
+                                    doc="the camera's distance in the frame the light positions are "
+                                        "given in (the original's 2.2)")
+    area_location: tuple[float, float, float] = setting((0.0, 0.0, 3.5), lo=-100.0, hi=100.0)
+    area_size: float = setting(10.0, lo=0.01, hi=100.0)
+    area_strength_range: tuple[float, float] = setting((400.0, 400.0), lo=0.0, hi=1e6,
+                                                       doc="watts, drawn per view")
+    point_locations: tuple[tuple[float, float, float], ...] = setting(
         ((2.5, 2.5, 3.0), (-2.5, 2.5, 3.0), (2.5, -2.5, 3.0), (-2.5, -2.5, 3.0)),
         lo=-100.0, hi=100.0, doc="one corner is drawn per view")
-    point_jitter: float = _f(0.5, lo=0.0, hi=10.0, doc="uniform jitter of the point light")
-    point_strength_range: tuple[float, float] = _f((150.0, 300.0), lo=0.0, hi=1e6)
-    point_size_range: tuple[float, float] = _f((0.05, 0.1), lo=0.0, hi=10.0,
-                                               doc="soft-shadow radius of the point light")
-    temperature_range: tuple[float, float] = _f((6000.0, 6000.0), lo=1000.0, hi=20000.0,
-                                                doc="colour temperature (K), drawn per view")
-    ambient: float = _f(0.0509, lo=0.0, hi=100.0,
-                        doc="grey world light from all sides (the world colour of the original's "
-                            "empty_scene.blend, read with bpy 5.0.1); the film is transparent, "
-                            "so it never shows")
+    point_jitter: float = setting(0.5, lo=0.0, hi=10.0, doc="uniform jitter of the point light")
+    point_strength_range: tuple[float, float] = setting((150.0, 300.0), lo=0.0, hi=1e6)
+    point_size_range: tuple[float, float] = setting((0.05, 0.1), lo=0.0, hi=10.0,
+                                                    doc="soft-shadow radius of the point light")
+    temperature_range: tuple[float, float] = setting((6000.0, 6000.0), lo=1000.0, hi=20000.0,
+                                                     doc="colour temperature (K), drawn per view")
+    ambient: float = setting(0.0509, lo=0.0, hi=100.0,
+                             doc="grey world light from all sides (the world colour of the original's "
+                                 "empty_scene.blend, read with bpy 5.0.1); the film is transparent, "
+                                 "so it never shows")
 
     def unused_fields(self) -> set[str]:
         """Fields of light types that are never drawn (left out of the hash)."""
@@ -199,19 +214,19 @@ class SceneCameraConfig:
     empty_scene.blend's 50 mm lens); 0 keeps the build's (``--resolution`` and the 50 mm
     default)."""
 
-    focal_length_mm: float = _f(0.0, lo=0.0, hi=1000.0, doc="0: the build's lens")
-    resolution: int = _f(0, lo=0, hi=8192, doc="0: the build's image size")
+    focal_length_mm: float = setting(0.0, lo=0.0, hi=1000.0, doc="0: the build's lens")
+    resolution: int = setting(0, lo=0, hi=8192, doc="0: the build's image size")
 
 
 @dataclass(frozen=True)
 class BackgroundConfig:
     """What lies behind the object: a flat colour, or random crops of photos (SUN-style)."""
 
-    mode: str = _f("color", choices=("color", "photos"))
-    color: tuple[float, float, float] = _f((1.0, 1.0, 1.0), lo=0.0, hi=1.0)
-    directory: str = _f("", doc="folder of photos; empty: --backgrounds, else the bundled ones")
-    min_crop: float = _f(0.5, lo=0.05, hi=1.0, doc="smallest crop side, as a share of the "
-                                                   "photo's shorter side")
+    mode: str = setting("color", choices=("color", "photos"))
+    color: tuple[float, float, float] = setting((1.0, 1.0, 1.0), lo=0.0, hi=1.0)
+    directory: str = setting("", doc="folder of photos; empty: --backgrounds, else the bundled ones")
+    min_crop: float = setting(0.5, lo=0.05, hi=1.0, doc="smallest crop side, as a share of the "
+                                                        "photo's shorter side")
 
     def unused_fields(self) -> set[str]:
         return {"directory", "min_crop"} if self.mode == "color" else {"color"}
@@ -221,29 +236,29 @@ class BackgroundConfig:
 class CyclesConfig:
     """Cycles settings (original: 25 samples, 2 bounces, denoising on, transparent film)."""
 
-    samples: int = _f(25, lo=1, hi=100_000)
-    max_bounces: int = _f(2, lo=0, hi=1024)
-    diffuse_bounces: int = _f(2, lo=0, hi=1024)
-    glossy_bounces: int = _f(2, lo=0, hi=1024)
-    transmission_bounces: int = _f(2, lo=0, hi=1024)
-    transparent_max_bounces: int = _f(2, lo=0, hi=1024)
-    denoise: bool = _f(True)
-    denoiser_quality: str = _f("FAST", choices=("HIGH", "BALANCED", "FAST"),
-                               doc="OIDN quality; FAST costs a fraction of HIGH on the CPU")
-    denoise_prefilter: str = _f("FAST", choices=("NONE", "FAST", "ACCURATE"))
-    denoise_guides: str = _f("RGB_ALBEDO_NORMAL", choices=("RGB", "RGB_ALBEDO",
-                                                           "RGB_ALBEDO_NORMAL"),
-                             doc="OIDN guide passes")
-    adaptive_threshold: float = _f(0.0, lo=0.0, hi=1.0, doc="0 turns adaptive sampling off")
-    adaptive_min_samples: int = _f(0, lo=0, hi=100_000,
-                                   doc="samples every pixel takes before adaptive sampling may "
-                                       "stop it; 0: Cycles' own choice")
-    pixel_filter_width: float = _f(1.5, lo=0.01, hi=10.0)
-    light_tree: bool = _f(False, doc="Cycles' light tree: with the one or two lamps of a scene "
-                                     "it only costs time (about 10 %)")
-    crop_to_object: bool = _f(True, doc="trace and denoise only the object's projected "
-                                        "bounding box (plus a margin) of each view; the film "
-                                        "is transparent, so nothing else shows")
+    samples: int = setting(25, lo=1, hi=100_000)
+    max_bounces: int = setting(2, lo=0, hi=1024)
+    diffuse_bounces: int = setting(2, lo=0, hi=1024)
+    glossy_bounces: int = setting(2, lo=0, hi=1024)
+    transmission_bounces: int = setting(2, lo=0, hi=1024)
+    transparent_max_bounces: int = setting(2, lo=0, hi=1024)
+    denoise: bool = setting(True)
+    denoiser_quality: str = setting("FAST", choices=("HIGH", "BALANCED", "FAST"),
+                                    doc="OIDN quality; FAST costs a fraction of HIGH on the CPU")
+    denoise_prefilter: str = setting("FAST", choices=("NONE", "FAST", "ACCURATE"))
+    denoise_guides: str = setting("RGB_ALBEDO_NORMAL", choices=("RGB", "RGB_ALBEDO",
+                                                                "RGB_ALBEDO_NORMAL"),
+                                  doc="OIDN guide passes")
+    adaptive_threshold: float = setting(0.0, lo=0.0, hi=1.0, doc="0 turns adaptive sampling off")
+    adaptive_min_samples: int = setting(0, lo=0, hi=100_000,
+                                        doc="samples every pixel takes before adaptive sampling may "
+                                            "stop it; 0: Cycles' own choice")
+    pixel_filter_width: float = setting(1.5, lo=0.01, hi=10.0)
+    light_tree: bool = setting(False, doc="Cycles' light tree: with the one or two lamps of a scene "
+                                          "it only costs time (about 10 %)")
+    crop_to_object: bool = setting(True, doc="trace and denoise only the object's projected "
+                                             "bounding box (plus a margin) of each view; the film "
+                                             "is transparent, so nothing else shows")
 
     def unused_fields(self) -> set[str]:
         """adaptive_min_samples without adaptive sampling, or at 0 (Cycles' own choice, what
@@ -258,8 +273,8 @@ class CyclesConfig:
 class SceneConfig:
     """A render condition (Basic, LRBg, or a user's own), as in ``blender_scenes/*.toml``."""
 
-    name: str = _f("custom", hash=False)
-    description: str = _f("", hash=False)
+    name: str = setting("custom", hash=False)
+    description: str = setting("", hash=False)
     material: MaterialConfig = field(default_factory=MaterialConfig, metadata={"hash": True})
     lights: LightConfig = field(default_factory=LightConfig, metadata={"hash": True})
     background: BackgroundConfig = field(default_factory=BackgroundConfig,
@@ -267,19 +282,19 @@ class SceneConfig:
     cycles: CyclesConfig = field(default_factory=CyclesConfig, metadata={"hash": True})
     camera: SceneCameraConfig = field(default_factory=SceneCameraConfig,
                                       metadata={"hash": True})
-    albedo: bool = _f(False, doc="also write the albedo (diffuse colour) pass")
-    shading: str = _f("smooth", choices=("smooth", "flat"),
-                      doc="smooth: as the original (custom normals cleared, normals made "
-                          "consistent outward, smooth shading with edges sharper than "
-                          "smooth_angle kept sharp); flat: the faces' own normals")
-    smooth_angle: float = _f(30.0, lo=0.0, hi=180.0,
-                             doc="degrees; edges between faces further apart stay sharp (the "
-                                 "2.79 OBJ importer's auto smooth, 30); 180: smooth everywhere")
-    light_jitter: str = _f("corrected", choices=("corrected", "original"),
-                           doc="corrected: per view one light type is drawn and only that lamp "
-                               "is on, each type with its own strength range; original: the "
-                               "original's jitter (one type drawn, applied to every lamp, the "
-                               "point strength range for both), for exact reproduction")
+    albedo: bool = setting(False, doc="also write the albedo (diffuse colour) pass")
+    shading: str = setting("smooth", choices=("smooth", "flat"),
+                           doc="smooth: as the original (custom normals cleared, normals made "
+                               "consistent outward, smooth shading with edges sharper than "
+                               "smooth_angle kept sharp); flat: the faces' own normals")
+    smooth_angle: float = setting(30.0, lo=0.0, hi=180.0,
+                                  doc="degrees; edges between faces further apart stay sharp (the "
+                                      "2.79 OBJ importer's auto smooth, 30); 180: smooth everywhere")
+    light_jitter: str = setting("corrected", choices=("corrected", "original"),
+                                doc="corrected: per view one light type is drawn and only that lamp "
+                                    "is on, each type with its own strength range; original: the "
+                                    "original's jitter (one type drawn, applied to every lamp, the "
+                                    "point strength range for both), for exact reproduction")
 
     def unused_fields(self) -> set[str]:
         return {"smooth_angle"} if self.shading == "flat" else set()
@@ -297,26 +312,54 @@ class SceneConfig:
 class RenderWorkerConfig:
     """How a persistent render worker runs (not what it renders: never hashed)."""
 
-    recycle_every: int = _f(50, lo=1, hi=1_000_000, hash=False,
-                            doc="start a fresh Blender process after this many objects")
-    memory_limit_mb: int = _f(4000, lo=100, hi=10_000_000, hash=False,
-                              doc="... or when the process grew past this")
-    timeout_s: float = _f(600.0, lo=1.0, hi=1e6, hash=False,
-                          doc="per object; the process is killed and replaced after it")
-    threads: int = _f(0, lo=0, hi=4096, hash=False, doc="Cycles threads, 0: every core")
+    recycle_every: int = setting(50, lo=1, hi=1_000_000, hash=False,
+                                 doc="start a fresh Blender process after this many objects")
+    memory_limit_mb: int = setting(4000, lo=100, hi=10_000_000, hash=False,
+                                   doc="... or when the process grew past this")
+    timeout_s: float = setting(600.0, lo=1.0, hi=1e6, hash=False,
+                               doc="per object; the process is killed and replaced after it")
+    threads: int = setting(0, lo=0, hi=4096, hash=False, doc="Cycles threads, 0: every core")
+
+
+#: The environment variable that chooses `BuildConfig.geometry_threads`' default: a property
+#: of the machine (as OMP_NUM_THREADS is), so a cluster's set-up can fix it for every build.
+GEOMETRY_THREADS_ENV = "SHAPEGEN_GEOMETRY_THREADS"
+
+
+def geometry_threads_default() -> int:
+    """SHAPEGEN_GEOMETRY_THREADS where set (an integer >= 1), else 0 (the executor's share of
+    the cores); a value that is not is a ConfigError naming the variable, raised when the
+    config is made, so a bad setting fails once, before any object."""
+    env = os.environ.get(GEOMETRY_THREADS_ENV, "").strip()
+    if not env:
+        return 0
+    try:
+        n = int(env)
+    except ValueError:
+        raise ConfigError(f"{GEOMETRY_THREADS_ENV}={env!r} is not an integer") from None
+    if n < 1:
+        raise ConfigError(f"{GEOMETRY_THREADS_ENV}={env!r} must be >= 1")
+    return n
 
 
 @dataclass(frozen=True)
 class BuildConfig:
     """Everything `shapegen build` needs beside the source tree."""
 
-    seed: int = _f(0, lo=0, hi=2**63 - 1)
+    seed: int = setting(0, lo=0, hi=2**63 - 1,
+                        doc="seed of the build's random draws (poses, lights, samples)")
     geometry: GeometryConfig = field(default_factory=GeometryConfig, metadata={"hash": True})
     camera: CameraConfig = field(default_factory=CameraConfig, metadata={"hash": True})
     poses: PoseConfig = field(default_factory=PoseConfig, metadata={"hash": True})
-    shard_size: int = _f(128, lo=1, hi=1_000_000, hash=False)
-    workers: int = _f(0, lo=0, hi=4096, hash=False, doc="0: one per core")
-    device: str = _f("auto", choices=("auto", "cpu", "gpu"), hash=False)
+    shard_size: int = setting(128, lo=1, hi=1_000_000, hash=False, doc="objects per shard")
+    workers: int = setting(0, lo=0, hi=4096, hash=False,
+                           doc="worker processes (0: one per core)")
+    device: str = setting("auto", choices=("auto", "cpu", "gpu"), hash=False,
+                          doc="render device")
+    geometry_threads: int = setting(default_factory=geometry_threads_default, lo=0, hi=4096, hash=False, stored=False,
+                                    doc="threads of each geometry process's distance queries "
+                                        "(0: the executor's share of the cores; the outputs "
+                                        "are the same for any number)")
     render_worker: RenderWorkerConfig = field(default_factory=RenderWorkerConfig,
                                               metadata={"hash": False})
 
@@ -386,11 +429,78 @@ def profile_pose_mode(profile: str | None, pose_mode: str | None) -> str:
     return want
 
 
+# --------------------------------------------------------------------------- build options
+#: `shapegen build`'s options that set a BuildConfig value: option name -> field path. The
+#: command line's options are made from these fields (type, choices, default, the field's
+#: doc as help), so each default is written once, in the dataclass.
+BUILD_OPTIONS = {
+    "dof": "poses.dof", "pose_mode": "poses.rotation", "views": "poses.views",
+    "resolution": "camera.resolution", "sdf_points": "geometry.sdf_points",
+    "surface_points": "geometry.surface_points", "iou_points": "geometry.iou_points",
+    "grid_resolution": "geometry.grid_resolution", "sdf_layout": "geometry.sdf_layout",
+    "watertight_offset": "geometry.offset", "shard_size": "shard_size", "workers": "workers",
+    "seed": "seed", "device": "device",
+}
+
+
+def setting_field(cls: type, path: str) -> tuple[dataclasses.Field, Any]:
+    """The dataclass field at ``path`` ('geometry.offset': nested with dots) of config class
+    ``cls`` -> (the field, its type hint); KeyError for a path that names no field."""
+    head, _, rest = path.partition(".")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hint = typing.get_type_hints(cls)[head]
+    if rest:
+        return setting_field(hint, rest)
+    return fields[head], hint
+
+
+def setting_default(f: dataclasses.Field) -> Any:
+    """A field's default value (its factory's, where it has one)."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory()
+
+
+def profile_build(cfg: BuildConfig, profile: str | None) -> BuildConfig:
+    """The build config under ``profile`` (None: unchanged): ``paper`` sets every value in
+    ``PAPER_BUILD`` whatever ``cfg`` says, as `profile_scene` does for a scene."""
+    _check_profile(profile)
+    if profile is None:
+        return cfg
+    return replace_checked(cfg, f"--profile {profile}", **PAPER_BUILD)
+
+
+def build_config(profile: str | None = None, **options: Any) -> BuildConfig:
+    """A BuildConfig from `shapegen build`'s option names (``views=2``,
+    ``watertight_offset=0.005``: the keys of BUILD_OPTIONS; the others keep the dataclass
+    defaults), each validated as a preset value is (ConfigError names the key and value),
+    under ``profile`` (`profile_build`). An option that contradicts the profile is a
+    ConfigError naming both (a profile that silently lost a choice would not reproduce)."""
+    _check_profile(profile)
+    unknown = sorted(set(options) - set(BUILD_OPTIONS))
+    if unknown:
+        raise ConfigError(f"unknown build option '{unknown[0]}' "
+                          f"(known: {', '.join(sorted(BUILD_OPTIONS))})")
+    wants = PAPER_BUILD if profile is not None else {}
+    for name, value in options.items():
+        want = wants.get(BUILD_OPTIONS[name], value)
+        if value != want:
+            flag = f"--{name.replace('_', '-')}"
+            raise ConfigError(f"{flag} {value} contradicts --profile {profile} (which sets "
+                              f"{flag} {want}); drop one of them")
+    cfg = replace_checked(BuildConfig(), "command line",
+                          **{BUILD_OPTIONS[k]: v for k, v in options.items()})
+    return profile_build(cfg, profile)
+
+
 # --------------------------------------------------------------------------- hashing
 def to_dict(obj: Any) -> Any:
-    """Plain JSON-able form of a config dataclass (tuples become lists)."""
+    """Plain JSON-able form of a config dataclass (tuples become lists), as the index stores
+    it: fields marked ``stored=False`` (the machine's, e.g. the geometry thread count) are
+    left out, so the same data built on two machines has the same index."""
     if dataclasses.is_dataclass(obj):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if f.metadata.get("stored", True)}
     if isinstance(obj, (tuple, list)):
         return [to_dict(v) for v in obj]
     return obj
@@ -541,16 +651,16 @@ def _checked(obj: Any, where: str, key: str, value: Any, prefix: str = "") -> An
 # --------------------------------------------------------------------------- split presets
 @dataclass(frozen=True)
 class SubsetFractions:
-    train: float = _f(0.7, lo=0.0, hi=1.0)
-    val: float = _f(0.1, lo=0.0, hi=1.0)
-    test: float = _f(0.2, lo=0.0, hi=1.0)
+    train: float = setting(0.7, lo=0.0, hi=1.0)
+    val: float = setting(0.1, lo=0.0, hi=1.0)
+    test: float = setting(0.2, lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)
 class SubsetCounts:
-    train: int = _f(0, lo=0, hi=10**9)
-    val: int = _f(0, lo=0, hi=10**9)
-    test: int = _f(0, lo=0, hi=10**9)
+    train: int = setting(0, lo=0, hi=10**9)
+    val: int = setting(0, lo=0, hi=10**9)
+    test: int = setting(0, lo=0, hi=10**9)
 
 
 @dataclass(frozen=True)
@@ -561,14 +671,14 @@ class SplitPreset:
     ones all to test; kind "counts": every model pooled and cut by ``counts``.
     """
 
-    name: str = _f("custom")
-    kind: str = _f("categories", choices=("categories", "counts"))
-    source: str = _f("shapenet", choices=("shapenet", "abc", "folder", "objaverse"),
-                     doc="the source layout the preset is meant for")
+    name: str = setting("custom")
+    kind: str = setting("categories", choices=("categories", "counts"))
+    source: str = setting("shapenet", choices=("shapenet", "abc", "folder", "objaverse"),
+                          doc="the source layout the preset is meant for")
     fractions: SubsetFractions = field(default_factory=SubsetFractions)
     counts: SubsetCounts = field(default_factory=SubsetCounts)
-    seen: tuple[str, ...] = _f(())
-    unseen: tuple[str, ...] = _f(())
+    seen: tuple[str, ...] = setting(())
+    unseen: tuple[str, ...] = setting(())
 
 
 def splits_dir() -> Path:
@@ -664,6 +774,7 @@ __all__ = [
     "load_scene", "scene_to_toml", "scenes_dir", "preset_names", "SplitPreset",
     "SubsetFractions", "SubsetCounts", "load_split_preset", "splits_dir",
     "split_preset_names", "PROFILES", "PAPER_SCENE", "PAPER_BUILD", "profile_scene",
-    "profile_pose_mode",
+    "profile_pose_mode", "profile_build", "BUILD_OPTIONS", "build_config", "setting",
+    "setting_field", "setting_default", "GEOMETRY_THREADS_ENV", "geometry_threads_default",
 ]
 

@@ -63,9 +63,16 @@ def fixtures_dir() -> Path:
 TINY_MODELS = ("03797390/f7fe99a57f62e816c4f5edb6ec6503e9",   # mug (unseen class: test)
                "04379243/120a3539deb2490aed22a3276032af87",   # textured table (train)
                "04256520/756f665c27b349f705d26c901a1a5fe2")   # textured sofa (train)
-TINY_BUILD = dict(source="shapenet", views=2, resolution=32, samples=2, sdf_points=4000,
-                  surface_points=2000, iou_points=2000, grid_resolution=64, shard_size=2,
-                  workers=2, seed=0, dof="3")
+#: Its settings (`config.build_config`'s option names) and the run's own arguments.
+TINY_SETTINGS = dict(views=2, resolution=32, sdf_points=4000, surface_points=2000,
+                     iou_points=2000, grid_resolution=64, shard_size=2, workers=2, seed=0, dof=3)
+TINY_RUN = dict(source="shapenet", samples=2)
+
+
+def tiny_config(**changes):
+    """TINY_SETTINGS with ``changes`` (the same option names) as a BuildConfig."""
+    from shapegen_data.config import build_config
+    return build_config(**{**TINY_SETTINGS, **changes})
 
 
 def make_tree(dst: Path, models=TINY_MODELS, root: Path = SHAPENET) -> Path:
@@ -95,7 +102,7 @@ def tiny_dataset(tmp_path_factory, worker_id) -> Path:
     with FileLock(str(shared / "tiny_dataset.lock")):
         if not (out / ".complete").exists():
             tree = make_tree(shared / "tiny_tree")
-            code = build_dataset(tree, out, echo=lambda s: None, **TINY_BUILD)
+            code = build_dataset(tree, out, tiny_config(), echo=lambda s: None, **TINY_RUN)
             assert code == 0, f"tiny build failed: {(out / 'failures.jsonl').read_text()}"
             (out / ".complete").write_text("")
     return out

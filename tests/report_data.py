@@ -6,7 +6,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from conftest import BROKEN, TINY_BUILD, TINY_MODELS, _shared_tmp, make_tree
+from conftest import BROKEN, TINY_MODELS, TINY_RUN, _shared_tmp, make_tree, tiny_config
 
 #: The object whose geometry fails (an OBJ without faces) in ``dataset_with_failure``.
 BROKEN_UID = "04379243_deadbeef"
@@ -27,7 +27,7 @@ def dataset_with_failure(tmp_path_factory, worker_id) -> Path:
             bad = tree / "04379243" / "deadbeef" / "models"
             bad.mkdir(parents=True, exist_ok=True)
             shutil.copy(BROKEN / "obj_empty.obj", bad / "model_normalized.obj")
-            code = build_dataset(tree, out, echo=lambda s: None, **TINY_BUILD)
+            code = build_dataset(tree, out, tiny_config(), echo=lambda s: None, **TINY_RUN)
             assert code == 1, "the broken model should have failed"
             (out / ".complete").write_text("")
     return out
@@ -39,7 +39,7 @@ def demo_dataset(tmp_path_factory, worker_id) -> Path:
     from filelock import FileLock
 
     from shapegen_data.pipeline import build_dataset
-    from shapegen_data.pipeline.demo import DEMO_BUILD, SAMPLES
+    from shapegen_data.pipeline.demo import DEMO_BUILD, DEMO_SAMPLES, SAMPLES
     from shapegen_data.sources import discover
     from shapegen_data.splits import make_split, write_split
 
@@ -50,9 +50,9 @@ def demo_dataset(tmp_path_factory, worker_id) -> Path:
             root = SAMPLES / "shapenet" / "ShapeNetCore.v2"
             split_file = shared / "demo_split.json"
             write_split(make_split(discover(root, "shapenet"), "shapenet-13-42"), split_file)
-            code = build_dataset(root, out, source="shapenet", split=str(split_file),
-                                 echo=lambda s: None, backgrounds=SAMPLES / "backgrounds",
-                                 **DEMO_BUILD)
+            code = build_dataset(root, out, DEMO_BUILD, source="shapenet",
+                                 split=str(split_file), samples=DEMO_SAMPLES,
+                                 backgrounds=SAMPLES / "backgrounds", echo=lambda s: None)
             assert code == 0, (out / "failures.jsonl").read_text()
             (out / ".complete").write_text("")
     return out

@@ -16,7 +16,8 @@ import h5py
 import numpy as np
 from click.testing import CliRunner
 
-from conftest import BACKGROUNDS, BROKEN, REPO, TINY_BUILD, TINY_MODELS, make_tree
+from conftest import (BACKGROUNDS, BROKEN, REPO, TINY_MODELS, TINY_RUN, TINY_SETTINGS,
+                      make_tree, tiny_config)
 from shapegen_data.cli import main
 from shapegen_data.fileio import file_sha256
 from shapegen_data.pipeline import build_dataset
@@ -104,12 +105,12 @@ def test_reader_gives_contract_shapes(tiny_dataset):
     ds = open_dataset(tiny_dataset)
     uid = ds.uids[0]
     g = ds.geometry(uid)
-    assert g["sdf_points"].shape == (TINY_BUILD["sdf_points"], 3)
+    assert g["sdf_points"].shape == (TINY_SETTINGS["sdf_points"], 3)
     assert g["sdf_values"].dtype == np.float32 and g["mesh_faces"].dtype == np.int32
     assert set(g["attrs"]) >= {"dataset", "category", "source_path", "source_sha256",
                                "norm_center", "norm_scale"}
     v = ds.view(uid, "lrbg", 1)
-    r = TINY_BUILD["resolution"]
+    r = TINY_SETTINGS["resolution"]
     assert v["rgb"].shape == (r, r, 3) and v["rgb"].dtype == np.uint8
     assert v["depth"].shape == (r, r) and v["mask"].dtype == bool
     assert np.array_equal(v["mask"], v["depth"] > 0)
@@ -169,7 +170,7 @@ def test_inspect_counts_and_preview(tiny_dataset, tmp_path):
     assert info["render_sets"] == {"basic": 3, "lrbg": 3}
     from PIL import Image
     im = np.asarray(Image.open(png))
-    assert im.shape[0] > 32 and im.shape[1] == 4 * TINY_BUILD["resolution"]
+    assert im.shape[0] > 32 and im.shape[1] == 4 * TINY_SETTINGS["resolution"]
     assert im.std() > 10  # not a blank sheet
 
 
@@ -178,7 +179,7 @@ def test_rerun_does_nothing_and_changes_nothing(tiny_dataset, tmp_path):
     before = {p: file_sha256(p) for p in ds.rglob("*.h5")}
     lines = []
     tree = Path(read_index(ds)["root"])
-    assert build_dataset(tree, ds, echo=lines.append, **TINY_BUILD) == 0
+    assert build_dataset(tree, ds, tiny_config(), echo=lines.append, **TINY_RUN) == 0
     assert any(l.startswith("geometry: 0 built, 3 already done") for l in lines), lines
     assert any(l.startswith("lrbg: 0 built, 3 already done") for l in lines), lines
     assert {p: file_sha256(p) for p in ds.rglob("*.h5")} == before
@@ -194,8 +195,8 @@ def test_changed_scene_rerenders_only_that_scene(tiny_dataset, tmp_path):
     mine.write_text(text.replace("area_strength_range = [300.0, 650.0]",
                                  "area_strength_range = [700.0, 900.0]"))
     lines = []
-    code = build_dataset(tree, ds, echo=lines.append, **{**TINY_BUILD, "scenes": ("basic",
-                                                                                   str(mine))})
+    code = build_dataset(tree, ds, tiny_config(), echo=lines.append,
+                         **{**TINY_RUN, "scenes": ("basic", str(mine))})
     assert code == 0
     assert any(l.startswith("geometry: 0 built") for l in lines), lines
     assert any(l.startswith("basic: 0 built") for l in lines), lines
@@ -215,7 +216,7 @@ def test_changed_sdf_settings_recompute_only_geometry(tiny_dataset, tmp_path):
     tree = Path(read_index(ds)["root"])
     renders_before = {p: file_sha256(p) for p in (ds / "renders").rglob("*.h5")}
     lines = []
-    code = build_dataset(tree, ds, echo=lines.append, **{**TINY_BUILD, "sdf_points": 3000})
+    code = build_dataset(tree, ds, tiny_config(sdf_points=3000), echo=lines.append, **TINY_RUN)
     assert code == 0
     assert any(l.startswith("geometry: 3 built") for l in lines), lines
     assert any(l.startswith("basic: 0 built") for l in lines), lines

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from conftest import TINY_BUILD, make_tree
+from conftest import TINY_RUN, make_tree, tiny_config
 from shapegen_data.cli import main
 from shapegen_data.fileio import file_sha256
 from shapegen_data.pipeline import build_dataset
@@ -23,7 +23,8 @@ pytestmark = pytest.mark.slow  # builds a dataset with Cycles renders
 
 MUG = "03797390/f7fe99a57f62e816c4f5edb6ec6503e9"      # 456 faces: the one edited
 TABLE = "04379243/120a3539deb2490aed22a3276032af87"    # 196 faces: left alone
-BUILD = {**TINY_BUILD, "scenes": ("basic",), "shard_size": 1}  # one object per shard
+CONFIG = tiny_config(shard_size=1)  # one object per shard
+BUILD = {**TINY_RUN, "scenes": ("basic",)}
 
 
 def _stretch_x(obj: Path, factor: float) -> None:
@@ -51,7 +52,7 @@ def _object_files(out: Path, uid: str) -> dict[str, bytes]:
 def test_an_edit_seen_first_by_render_is_rebuilt_by_the_next_build(tmp_path):
     tree = make_tree(tmp_path / "tree", (MUG, TABLE))
     out = tmp_path / "out"
-    assert build_dataset(tree, out, echo=lambda s: None, **BUILD) == 0
+    assert build_dataset(tree, out, CONFIG, echo=lambda s: None, **BUILD) == 0
     ds = open_dataset(out)
     mug, table = (next(u for u in ds.uids if m.split("/")[1] in u) for m in (MUG, TABLE))
     old_sha = ds.info(mug)["source_sha256"]
@@ -77,7 +78,7 @@ def test_an_edit_seen_first_by_render_is_rebuilt_by_the_next_build(tmp_path):
     assert len(table_files) == 3
 
     lines: list[str] = []
-    assert build_dataset(tree, out, echo=lines.append, **BUILD) == 0
+    assert build_dataset(tree, out, CONFIG, echo=lines.append, **BUILD) == 0
     assert any(l.startswith("geometry: 1 built, 1 already done") for l in lines), lines
     assert any(l.startswith("basic: 1 built, 1 already done") for l in lines), lines
     ds = open_dataset(out)

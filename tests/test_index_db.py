@@ -270,9 +270,10 @@ def test_the_local_pool_writes_the_next_shard_while_the_last_one_commits(tmp_pat
         real(state, stage, res)
 
     monkeypatch.setattr(build_mod, "merge_unit", held)
-    code = build_mod.build_dataset(tree, out, source="shapenet", stages="geometry",
-                                   sdf_points=500, surface_points=300, iou_points=300,
-                                   grid_resolution=32, shard_size=1, workers=1,
+    from shapegen_data.config import build_config
+    cfg = build_config(sdf_points=500, surface_points=300, iou_points=300, grid_resolution=32,
+                       shard_size=1, workers=1)
+    code = build_mod.build_dataset(tree, out, cfg, source="shapenet", stages="geometry",
                                    echo=lambda s: None)
     assert code == 0
     assert seen == {"second_written_first": True, "thread": "shapegen-commit"}

@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 import pytest
 
+from shapegen_data.config import build_config, replace
 from shapegen_data.pipeline import build_dataset
 from shapegen_data.shards import open_dataset
 from shapegen_data.shards.verify import verify_dataset
@@ -27,8 +28,10 @@ from test_build import _assert_same_arrays
 pytestmark = pytest.mark.slow  # starts four Ray nodes and builds 200 objects twice
 
 N_OBJECTS = 200
-GEOMETRY = dict(source="folder", stages="geometry", sdf_points=200, surface_points=100,
-                iou_points=100, grid_resolution=32, shard_size=4, seed=5)
+SHARD_SIZE = 4
+CONFIG = build_config(sdf_points=200, surface_points=100, iou_points=100, grid_resolution=32,
+                      shard_size=SHARD_SIZE, seed=5)
+GEOMETRY = dict(source="folder", stages="geometry")
 
 
 def _boxes(root: Path, n: int) -> Path:
@@ -48,7 +51,8 @@ def test_four_nodes_two_removed_partway_build_every_object_once(tmp_path, caplog
     from ray.cluster_utils import Cluster
     tree = _boxes(tmp_path / "tree", N_OBJECTS)
     ref = tmp_path / "local"
-    assert build_dataset(tree, ref, workers=2, echo=lambda s: None, **GEOMETRY) == 0
+    assert build_dataset(tree, ref, replace(CONFIG, workers=2), echo=lambda s: None,
+                         **GEOMETRY) == 0
 
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
     out = tmp_path / "ray"
@@ -74,13 +78,13 @@ def test_four_nodes_two_removed_partway_build_every_object_once(tmp_path, caplog
         t = threading.Thread(target=remover, daemon=True)
         t.start()
         with caplog.at_level(logging.INFO, logger="shapegen_data.pipeline.ray_executor"):
-            code = build_dataset(tree, out, executor="ray", ray_address=cluster.address,
-                                 echo=lambda s: None, **GEOMETRY)
+            code = build_dataset(tree, out, CONFIG, executor="ray",
+                                 ray_address=cluster.address, echo=lambda s: None, **GEOMETRY)
         t.join(timeout=60)
     finally:
         cluster.shutdown()
     assert code == 0, (out / "failures.jsonl").read_text()
-    units = N_OBJECTS // GEOMETRY["shard_size"]
+    units = N_OBJECTS // SHARD_SIZE
     assert len(removed) == 2 and removed[-1] < units, removed  # both went mid-build
     # a bounded window: never every unit in flight at once (2 per CPU of 4 nodes at most)
     peak = [int(x) for x in re.findall(r"geometry: \d+ units, at most (\d+) in flight",

@@ -312,10 +312,11 @@ def test_abc_renders_carry_the_50_mm_lens_in_their_K(tmp_path):
     from shapegen_data.shards import open_dataset
     from conftest import ABC
     out = tmp_path / "abc"
-    code = build_dataset(ABC, out, source="abc", scenes=("abc-basic",), limit=1, views=1,
-                         resolution=32, samples=1, sdf_points=500, surface_points=500,
-                         iou_points=500, grid_resolution=32, workers=1, dof="2",
-                         echo=lambda s: None)
+    from shapegen_data.config import build_config
+    cfg = build_config(views=1, resolution=32, sdf_points=500, surface_points=500,
+                       iou_points=500, grid_resolution=32, workers=1, dof=2)
+    code = build_dataset(ABC, out, cfg, source="abc", scenes=("abc-basic",), limit=1,
+                         samples=1, echo=lambda s: None)
     assert code == 0, (out / "failures.jsonl").read_text()
     ds = open_dataset(out)
     view = ds.view(ds.uids[0], "abc-basic", 0)

@@ -15,14 +15,16 @@ from pathlib import Path
 import pytest
 
 from conftest import make_tree
+from shapegen_data.config import build_config
 from shapegen_data.pipeline import build_dataset
 from shapegen_data.shards import open_dataset, read_index
 from shapegen_data.shards.verify import verify_dataset
 from test_build import _assert_same_arrays
 
-SMALL = dict(source="shapenet", scenes=("basic",), views=2, resolution=32, samples=2,
-             sdf_points=3000, surface_points=1000, iou_points=1000, grid_resolution=64,
-             shard_size=1, workers=2, seed=3, dof="3")
+CONFIG = build_config(views=2, resolution=32, sdf_points=3000, surface_points=1000,
+                      iou_points=1000, grid_resolution=64, shard_size=1, workers=2, seed=3,
+                      dof=3)
+SMALL = dict(source="shapenet", scenes=("basic",), samples=2)
 
 
 pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
@@ -32,14 +34,14 @@ def local_reference(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("scaleout")
     tree = make_tree(tmp / "tree")
     out = tmp / "local"
-    assert build_dataset(tree, out, echo=lambda s: None, **SMALL) == 0
+    assert build_dataset(tree, out, CONFIG, echo=lambda s: None, **SMALL) == 0
     return tree, out
 
 
 def test_slurm_local_executor_matches_local(local_reference, tmp_path):
     tree, ref = local_reference
     out = tmp_path / "slurm"
-    code = build_dataset(tree, out, executor="slurm", echo=lambda s: None,
+    code = build_dataset(tree, out, CONFIG, executor="slurm", echo=lambda s: None,
                          executor_options={"cluster": "local", "poll_s": 0.5}, **SMALL)
     assert code == 0
     _assert_same_arrays(ref, out)
@@ -222,7 +224,7 @@ def test_ray_build_whose_cluster_is_stopped_exits_1_then_local_rerun_completes(
     assert index["shards"], "the shards finished before the stop are listed"
     for s in index["shards"]:
         assert (out / s["path"]).is_file()
-    assert build_dataset(tree, out, echo=lambda s: None, **SMALL) == 0
+    assert build_dataset(tree, out, CONFIG, echo=lambda s: None, **SMALL) == 0
     _assert_same_arrays(ref, out)
     assert verify_dataset(out) == []
 
@@ -244,8 +246,8 @@ def test_cpu_ray_cluster_gets_a_render_actor_on_every_node(local_reference, tmp_
         assert len(nodes) == 2
         out = tmp_path / "two-nodes"
         with caplog.at_level(logging.INFO, logger="shapegen_data.pipeline.ray_executor"):
-            code = build_dataset(tree, out, executor="ray", ray_address=cluster.address,
-                                 echo=lambda s: None, **SMALL)
+            code = build_dataset(tree, out, CONFIG, executor="ray",
+                                 ray_address=cluster.address, echo=lambda s: None, **SMALL)
         assert code == 0
         seen = set(re.findall(r"render actor on node (\w+)", caplog.text))
         assert seen == nodes

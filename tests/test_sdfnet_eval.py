@@ -55,7 +55,7 @@ def test_a_model_fitted_to_one_object_reconstructs_it(tmp_path):
     box = SyntheticDataset(1, views=4, resolution=64, splits=("test",))
     cfg = TrainConfig(task="sdfnet", renders="basic", subset="test", steps=100, batch_size=4,
                       input_kind="gt", coords="oc", image_size=64, points=256, lr=2e-3,
-                      log_every=10, val_every=0, checkpoint_every=1000)
+                      log_every=10, val_every=0, checkpoint_every=1000, workers=0)
     train(cfg, tmp_path / "run", echo=lambda *_: None, progress=False, reader=box)
     res = evaluate(tmp_path / "run", box, subset="test", resolution=32, device="cpu",
                    pred_points=20_000, iou_points=4000, progress=False)

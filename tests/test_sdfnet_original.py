@@ -87,7 +87,7 @@ def test_the_trainer_defaults_are_the_originals_float32_and_8_bit_depth(tmp_path
     assert params["amp"].default is False and params["depth_8bit"].default is True
     box = SyntheticDataset(1, views=2, resolution=40, seed=5)
     t = Trainer(TrainConfig(renders="basic", input_kind="gt", image_size=32, batch_size=1,
-                            points=64, device="cpu", val_every=0), tmp_path / "run",
+                            points=64, device="cpu", val_every=0, workers=0), tmp_path / "run",
                 reader=box)
     item = t._dataset(t.uids, 0)[(0, 0)]
     view = box.view("box000", "basic", int(item["view"]))
@@ -100,7 +100,7 @@ def test_validation_draws_a_seeded_random_view_per_object_per_epoch(tmp_path):
     torch.manual_seed(0)
     data = SyntheticDataset(4, views=5, resolution=32, seed=6, splits=("train", "val"))
     cfg = TrainConfig(renders="basic", input_kind="gt", image_size=32, batch_size=2,
-                      points=64, device="cpu", val_points=256, seed=1)
+                      points=64, device="cpu", val_points=256, seed=1, workers=0)
     t = Trainer(cfg, tmp_path / "run", reader=data)
     assert len(t.uids) == 2 and len(t.val_uids) == 2  # one epoch is one step of 2
     assert t.val_keys(1) == t.val_keys(1) and t.val_keys(1) != t.val_keys(2)

@@ -30,7 +30,7 @@ def boxes():
 def small(**kw) -> TrainConfig:
     base = dict(task="sdfnet", renders="basic", steps=6, batch_size=2, input_kind="gt",
                 coords="3dof", image_size=32, points=128, lr=1e-3, log_every=1, val_every=0,
-                checkpoint_every=1000)
+                checkpoint_every=1000, workers=0)
     base.update(kw)
     return TrainConfig(**base)
 

@@ -23,12 +23,11 @@ from typing import Callable
 from tqdm import tqdm
 
 from .. import __version__
-from ..config import (BuildConfig, CameraConfig, PoseConfig, RenderWorkerConfig, SceneConfig,
-                      from_dict, geometry_key, load_scene, profile_pose_mode, profile_scene,
-                      render_key, replace, replace_checked, stable_hash, to_dict)
+from ..config import (BuildConfig, CameraConfig, PoseConfig, SceneConfig, from_dict,
+                      geometry_key, load_scene, profile_build, profile_pose_mode,
+                      profile_scene, render_key, replace, replace_checked, stable_hash, to_dict)
 from ..errors import InputError
 from ..fileio import file_sha256
-from ..geometry.distance import default_threads as geometry_threads
 from ..render.backgrounds import bundled_backgrounds, resolve_backgrounds
 from ..shards.index import DatasetState
 from ..shards.schema import GEOMETRY_DIR, INDEX, RENDERS_DIR
@@ -270,41 +269,25 @@ def _parse_stages(stages: str) -> set[str]:
     return out
 
 
-def build_dataset(root, out, *, source="shapenet", split=None, subset="all", scenes=(),
-                  dof="3", pose_mode=None, views=25, resolution=256, samples=None,
-                  backgrounds=None,
-                  sdf_points=100_000, surface_points=100_000, iou_points=100_000,
-                  grid_resolution=256, shard_size=128, workers=0, executor="local",
-                  limit=None, seed=0, stages="geometry,render", device="auto",
-                  ray_address=None, merge_only=False, retry_failed=False, categories=None,
-                  echo: Callable[[str], None] | None = None,
-                  geometry_overrides: dict | None = None, executor_options: dict | None = None,
-                  render_worker: RenderWorkerConfig | None = None,
-                  profile: str | None = None) -> int:
+def build_dataset(root, out, cfg: BuildConfig | None = None, *, source="shapenet", split=None,
+                  subset="all", scenes=(), samples=None, backgrounds=None, categories=None,
+                  profile: str | None = None, limit=None, stages="geometry,render",
+                  executor="local", ray_address=None, executor_options: dict | None = None,
+                  merge_only=False, retry_failed=False,
+                  echo: Callable[[str], None] | None = None) -> int:
     """Build (or resume) the dataset at ``out`` from the tree at ``root``; -> exit status.
-    ``render_worker``: how the render workers run (recycling, memory, timeout, threads).
-    ``profile``: "paper" for every original choice (config.PAPER_SCENE, PAPER_BUILD; photo
-    scenes need ``backgrounds``); ``pose_mode`` None: the profile's, else "uniform";
-    ``categories``: an LVIS-style category file for the objaverse source."""
+
+    ``cfg``: every setting of the build (None: BuildConfig's defaults; `config.build_config`
+    makes one from the command line's option names). The rest says what to build from and
+    how to run it: ``scenes`` (preset names or TOML files; default basic and lrbg),
+    ``samples`` (Cycles samples over the scenes' own), ``profile`` ("paper": every original
+    choice, config.PAPER_SCENE over the scenes and PAPER_BUILD over ``cfg``; photo scenes
+    need ``backgrounds``), ``categories`` (an LVIS-style category file for the objaverse
+    source)."""
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
     todo = _parse_stages(stages)
-    try:  # a bad setting fails here, once, not as a failure of every object
-        geometry_threads()
-    except ValueError as e:
-        raise InputError(str(e)) from e
-    # every value validated as a preset value is (ConfigError names the key and the value)
-    cfg = replace_checked(
-        BuildConfig(), "command line", seed=seed, shard_size=shard_size, workers=workers,
-        device=device, **{"geometry.sdf_points": sdf_points,
-                          "geometry.surface_points": surface_points,
-                          "geometry.iou_points": iou_points,
-                          "geometry.grid_resolution": grid_resolution,
-                          "camera.resolution": resolution, "poses.dof": int(dof),
-                          "poses.views": views,
-                          "poses.rotation": profile_pose_mode(profile, pose_mode)},
-        **{f"geometry.{k}": v for k, v in (geometry_overrides or {}).items()},
-        **({"render_worker": render_worker} if render_worker is not None else {}))
+    cfg = profile_build(BuildConfig() if cfg is None else cfg, profile)
     # the profile first, so --samples (a size, like --views) still wins over the scene's count
     scene_cfgs = [_with_samples(profile_scene(load_scene(s), profile), samples)
                   for s in (scenes or ("basic", "lrbg"))]
@@ -365,16 +348,18 @@ def build_dataset(root, out, *, source="shapenet", split=None, subset="all", sce
         return _summarize(reports, state, time.perf_counter() - t0, echo, warnings)
 
 
-def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgrounds=None,
-                   workers=0, device="auto", executor="local", ray_address=None,
+def render_dataset(out, run: BuildConfig | None = None, *, scene, name=None, subset="all",
+                   samples=None, backgrounds=None, executor="local", ray_address=None,
                    retry_failed=False, echo: Callable[[str], None] | None = None,
-                   executor_options: dict | None = None,
-                   render_worker: RenderWorkerConfig | None = None,
-                   profile: str | None = None) -> int:
+                   executor_options: dict | None = None, profile: str | None = None) -> int:
     """Render the objects of an existing dataset with ``scene`` into ``renders/<name>``,
     with the poses of its existing render sets (paired data); geometry is untouched.
-    ``profile``: as for `build_dataset`; "paper" also needs the dataset's poses to be the
-    original's (2-DOF, or 3-DOF built with the original rotation)."""
+    ``run``: how this machine runs it, its ``workers``, ``device``, ``render_worker`` and
+    ``geometry_threads`` (None: BuildConfig's defaults); what is rendered (camera, poses,
+    seed) comes from the dataset's index. ``profile``: as for `build_dataset`; "paper" also
+    needs the dataset's poses to be the original's (2-DOF, or 3-DOF built with the original
+    rotation)."""
+    run = BuildConfig() if run is None else run
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
     scene_cfg = _with_samples(profile_scene(load_scene(scene), profile), samples)
@@ -384,8 +369,9 @@ def render_dataset(out, *, scene, name=None, subset="all", samples=None, backgro
         state.remove_stale_temporaries()
         index = state.index
         where = f"{Path(out) / INDEX}"
-        cfg = replace(from_dict(BuildConfig, index["config"], where), workers=workers,
-                      device=device, render_worker=render_worker or RenderWorkerConfig())
+        cfg = replace(from_dict(BuildConfig, index["config"], where), workers=run.workers,
+                      device=run.device, render_worker=run.render_worker,
+                      geometry_threads=run.geometry_threads)
         # Poses come from the render sets already there (a later `build --stages geometry`
         # with other pose options rewrites the config, not those sets).
         existing = [e for n, e in sorted(index["renders"].items()) if n != name and "poses" in e]

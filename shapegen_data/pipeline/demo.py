@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from ..config import build_config
 from ..report import write_report
 from ..shards.inspect import write_preview
 from ..shards.schema import INDEX
@@ -21,8 +22,9 @@ from .build import build_dataset
 SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 
 #: Small enough for a few minutes on two cores; every other value is the paper's default.
-DEMO_BUILD = dict(views=6, resolution=128, samples=8, sdf_points=20_000,
-                  surface_points=20_000, iou_points=20_000, grid_resolution=128)
+DEMO_BUILD = build_config(views=6, resolution=128, sdf_points=20_000, surface_points=20_000,
+                          iou_points=20_000, grid_resolution=128)
+DEMO_SAMPLES = 8  # Cycles samples, over the scenes' own
 
 
 def run_demo(out: Path, echo: Callable[[str], None] = print) -> int:
@@ -41,8 +43,9 @@ def run_demo(out: Path, echo: Callable[[str], None] = print) -> int:
         echo(f"== {source}: {len(records)} sample models, split {preset} {counts} "
              f"-> {split_file}")
         ds = out / source
-        code = build_dataset(root, ds, source=source, split=str(split_file), echo=echo,
-                             backgrounds=SAMPLES / "backgrounds", **DEMO_BUILD)
+        code = build_dataset(root, ds, DEMO_BUILD, source=source, split=str(split_file),
+                             samples=DEMO_SAMPLES, backgrounds=SAMPLES / "backgrounds",
+                             echo=echo)
         status = max(status, code)
         problems = verify_dataset(ds)
         for p in problems:

@@ -49,10 +49,9 @@ class LocalExecutor:
 
     def _geometry_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            # Each process's distance queries get their share of the cores, not all of them
-            # (the outputs are the same for any thread count).
-            threads = os.environ.get("SHAPEGEN_GEOMETRY_THREADS") or \
-                str(max(1, cpu_count() // self.workers))
+            # Each process's distance queries get the config's thread count, else their
+            # share of the cores, not all of them (the outputs are the same for any count).
+            threads = str(self.cfg.geometry_threads or max(1, cpu_count() // self.workers))
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                              initializer=_set_geometry_threads,
                                              initargs=(threads,))

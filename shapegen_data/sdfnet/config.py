@@ -13,8 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
-
+from ..config import setting
 from ..errors import InputError
 
 #: Options that fix what a run computes; a resume must not change them.
@@ -38,31 +37,49 @@ class TrainConfig:
     of each val object's stored SDF samples (the original's ``num_points=-1``).
     """
 
-    task: str = "sdfnet"            # "sdfnet" or "estimator"
-    dataset: str = ""               # the dataset folder OUT
-    renders: str = "lrbg"
-    subset: str = "train"
-    steps: int | None = None
-    epochs: int | None = None
-    batch_size: int = 128
-    seed: int = 0
-    input_kind: str = "img"         # img | gt | est (sdfnet only)
-    coords: str = "3dof"            # oc | 2dof | 3dof (sdfnet only)
-    rep: str = "sdf"                # sdf | occ (sdfnet only)
-    estimator: str | None = None    # estimator run directory, for input est
-    image_size: int = 224
-    points: int = 2048
-    lr: float = 1e-4
-    workers: int = 0
-    device: str = "auto"
-    threads: int = 0                # torch threads of the training process (0: torch's default)
-    amp: bool = False               # float16 autocast on CUDA (original: float32); none on CPU
-    depth_8bit: bool = True         # gt/est depth through 8 bits before resizing, as the original
-    log_every: int = 10
-    val_every: int | None = None
-    val_objects: int | None = None
-    val_points: int = 0
-    checkpoint_every: int = 500
+    task: str = setting("sdfnet", choices=("sdfnet", "estimator"), doc="what is trained")
+    dataset: str = setting("", doc="the dataset folder OUT")
+    renders: str = setting("lrbg", doc="render set to train on (e.g. lrbg)")
+    subset: str = setting("train", doc="subset of the dataset's split to train on")
+    steps: int | None = setting(None, doc="stop after N steps (default: no limit; Ctrl-C "
+                                          "stops and saves)")
+    epochs: int | None = setting(None, doc="stop after N epochs")
+    batch_size: int = setting(128, doc="global batch, as the original (split over torchrun's "
+                                       "processes)")
+    seed: int = setting(0, doc="random seed of the run")
+    input_kind: str = setting("img", choices=("img", "est", "gt"),
+                              doc="the network's input: the image, the estimator's 2.5D sketches "
+                                  "of it, or the true depth and normals")
+    coords: str = setting("3dof", choices=("oc", "2dof", "3dof"),
+                          doc="the network's frame: object-centred, or viewer-centred (2-DOF, "
+                              "3-DOF)")
+    rep: str = setting("sdf", choices=("sdf", "occ"),
+                       doc="signed distances (SDFNet) or occupancy (the OccNet VC baseline)")
+    estimator: str | None = setting(None, doc="run directory of a trained estimator (for "
+                                              "--input est)")
+    image_size: int = setting(224, doc="side the input image is resized to (px)")
+    points: int = setting(2048, doc="SDF points per object per step")
+    lr: float = setting(1e-4, doc="Adam learning rate")
+    workers: int = setting(2, doc="DataLoader worker processes (0: load in the training "
+                                  "process)")
+    device: str = setting("auto", choices=("auto", "cpu", "cuda"),
+                          doc="training device (auto: CUDA where there is one, else the CPU)")
+    threads: int = setting(0, doc="threads of torch in the training process (0: torch's "
+                                  "default)")
+    amp: bool = setting(False, doc="mixed precision (float16 autocast, gradient scaler) on "
+                                   "CUDA; the default is float32, as the original trained. No "
+                                   "effect on the CPU")
+    depth_8bit: bool = setting(True, doc="for --input gt/est: normalized depth through 8 bits "
+                                         "before resizing, as the original loader read its "
+                                         "depth files; --depth-float keeps floats")
+    log_every: int = setting(10, doc="write a log.jsonl line every N steps")
+    val_every: int | None = setting(None, doc="validate (loss and IoU; best.pt by IoU) every N "
+                                              "steps (default: every epoch; 0: never)")
+    val_objects: int | None = setting(None, doc="at most N val objects per validation "
+                                                "(default: all)")
+    val_points: int = setting(0, doc="SDF samples per val object (0: all stored samples)")
+    checkpoint_every: int = setting(500, doc="write checkpoint.pt every N steps (also at each "
+                                             "validation and at the end)")
 
 
 #: Named option sets (``--preset``); options given explicitly win over the preset's.
@@ -90,8 +107,9 @@ def config_from_dict(d: dict) -> TrainConfig:
     return TrainConfig(**{k: v for k, v in d.items() if k in fields})
 
 
-def resolve_device(name: str) -> torch.device:
+def resolve_device(name: str) -> "torch.device":
     """``auto``: CUDA when present, else the CPU; ``cuda`` without a GPU is an InputError."""
+    import torch  # here, so the command line reads TrainConfig without loading torch
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
@@ -101,8 +119,9 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def describe_device(device: torch.device) -> str:
+def describe_device(device: "torch.device") -> str:
     """'cpu (N threads)' or the CUDA device's name."""
+    import torch
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     return f"cpu ({torch.get_num_threads()} torch threads)"
