@@ -274,7 +274,7 @@ def build(root, out, **opts):
     the build goes on; a rerun resumes and skips what is done.
     """
     from .config import build_config
-    from .pipeline import build_dataset
+    from .pipeline.build import build_dataset
 
     cfg = build_config(opts["profile"], **_given(opts, BUILD_OPTIONS))
     options = _pop_executor_options(opts)

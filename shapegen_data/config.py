@@ -559,8 +559,8 @@ def _check_value(where: str, key: str, value: Any, tp: Any, meta: dict) -> Any:
         if len(value) != len(args):
             raise bad(f"expected a list of {len(args)} values")
         items = tuple(_check_value(where, key, v, a, meta) for v, a in zip(value, args))
-        if len(items) == 2 and all(isinstance(i, (int, float)) for i in items) \
-                and key.endswith("_range") and items[0] > items[1]:
+        if (len(items) == 2 and all(isinstance(i, (int, float)) for i in items)
+                and key.endswith("_range") and items[0] > items[1]):
             raise bad("a range's low end is above its high end")
         return items
     if tp is bool:

@@ -157,8 +157,8 @@ def run_stage(state: DatasetState, stage: Stage, records: list[Record], cfg: Bui
             report.reasons[_reason(known["error"])] += 1
             continue
         norm = (None, None)
-        if entry.get("norm_center") is not None and entry.get("geometry_key") == \
-                stable_hash(geo_key, entry["source_sha256"]):
+        if (entry.get("norm_center") is not None
+                and entry.get("geometry_key") == stable_hash(geo_key, entry["source_sha256"])):
             norm = (tuple(entry["norm_center"]), entry["norm_scale"])
         pending.append(ObjectSpec(uid=rec.uid, dataset=rec.dataset, category=rec.category,
                                   path=str(rec.path), rel_path=rec.rel_path,
@@ -380,8 +380,8 @@ def render_dataset(out, run: BuildConfig | None = None, *, scene, name=None, sub
             cfg = replace(cfg, seed=int(e.get("seed", cfg.seed)),
                           camera=from_dict(CameraConfig, e["camera"], where),
                           poses=from_dict(PoseConfig, e["poses"], where))
-        if profile is not None and cfg.poses.dof == 3 \
-                and cfg.poses.rotation != profile_pose_mode(profile, None):
+        if (profile is not None and cfg.poses.dof == 3
+                and cfg.poses.rotation != profile_pose_mode(profile, None)):
             raise InputError(f"--profile {profile}: {out} was posed with --pose-mode "
                              f"{cfg.poses.rotation}; rebuild it with --profile {profile} for "
                              f"the original's poses")
