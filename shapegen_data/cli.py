@@ -471,7 +471,8 @@ def _train_settings(opts: dict) -> dict:
     """The parsed `train` options with the TrainConfig settings left out where not given
     on the command line (a preset's value or TrainConfig's default applies)."""
     names = [f.name for f in dataclasses.fields(TrainConfig) if f.name in opts]
-    return {**opts, **_given(opts, names)}
+    given = _given(opts, names)  # first: it takes the settings out of opts
+    return {**opts, **given}
 
 
 @train.command("estimator")

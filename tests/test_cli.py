@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import click
 import pytest
 from click.testing import CliRunner
 
@@ -40,6 +41,80 @@ def test_wrong_layout_exits_2(tmp_path):
     r = CliRunner().invoke(main, ["split", str(SHAPENET), "--source", "abc", "--preset",
                                   "abc-30k", "--out", str(tmp_path / "s.json")])
     assert r.exit_code == 2 and "not an ABC tree" in r.output
+
+
+# --------------------------------------------------------------------------- options
+def _options(cmd):
+    return {p.name: p for p in cmd.params if isinstance(p, click.Option)}
+
+
+def test_config_options_are_made_from_the_dataclass_fields():
+    """One home per default: every option of build, render and train that sets a config value
+    has its field's default (choices as their text) and the field's doc as its help, and
+    every option of those commands has a help text."""
+    import dataclasses
+
+    from shapegen_data.config import BUILD_OPTIONS, BuildConfig, setting_default, setting_field
+    from shapegen_data.sdfnet.config import TrainConfig
+
+    train = main.commands["train"].commands
+    commands = {"build": main.commands["build"], "render": main.commands["render"],
+                "train estimator": train["estimator"], "train sdfnet": train["sdfnet"]}
+    made = 0
+    for label, cmd in commands.items():
+        opts = _options(cmd)
+        for name, opt in opts.items():
+            assert opt.help, f"{label} --{name} has no help text"
+            if label.startswith("train"):
+                fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+                f = fields.get(name) if name not in ("renders", "preset") else None
+            else:
+                f = setting_field(BuildConfig, BUILD_OPTIONS[name])[0] \
+                    if name in BUILD_OPTIONS else None
+            if f is None:
+                continue
+            made += 1
+            want = setting_default(f)
+            assert opt.default == (str(want) if f.metadata.get("choices") else want), \
+                (label, name)
+            assert opt.show_default
+            doc = f.metadata["doc"]
+            assert opt.help.lower().startswith(doc[:30].lower()), (label, name)
+    assert made >= len(BUILD_OPTIONS) + 2 + 2 * 16
+    # the train command line's --workers is TrainConfig's (they had two defaults, 2 and 0)
+    assert _options(train["sdfnet"])["workers"].default == TrainConfig().workers == 2
+
+
+def test_a_build_option_reaches_its_config_field_before_any_work(tmp_path):
+    """--watertight-offset lands on geometry.offset and is validated there, as a preset
+    value: a bad one is exit 2 naming the key, and nothing is written."""
+    r = CliRunner().invoke(main, ["build", str(SHAPENET), "--out", str(tmp_path / "o"),
+                                  "--watertight-offset", "1.0"])
+    assert r.exit_code == 2 and "geometry.offset" in r.output and "out of range" in r.output
+    r = CliRunner().invoke(main, ["build", str(SHAPENET), "--out", str(tmp_path / "o"),
+                                  "--profile", "paper", "--pose-mode", "uniform"])
+    assert r.exit_code == 2 and "contradicts --profile paper" in r.output, r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_train_options_left_out_keep_the_presets_values(tmp_path):
+    """A train option not given on the command line leaves the preset's value (or
+    TrainConfig's default) in place, though the option shows that default; one given wins."""
+    pytest.importorskip("torch")
+    from shapegen_data.sdfnet.checkpoint import load_checkpoint
+    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+
+    ds = SyntheticDataset(2, views=2, resolution=32, sdf_points=500).write(tmp_path / "ds")
+    run = tmp_path / "run"
+    r = CliRunner().invoke(main, ["train", "sdfnet", str(ds), "--renders", "basic", "--out",
+                                  str(run), "--preset", "small", "--steps", "1", "--input",
+                                  "gt", "--image-size", "32", "--points", "64", "--workers",
+                                  "0", "--device", "cpu", "--val-every", "0"])
+    assert r.exit_code == 0, r.output
+    cfg = load_checkpoint(run)["config"]
+    assert cfg["batch_size"] == 8 and cfg["val_objects"] == 64  # the preset's
+    assert cfg["steps"] == 1 and cfg["workers"] == 0 and cfg["val_every"] == 0  # given
+    assert cfg["lr"] == 1e-4 and cfg["coords"] == "3dof"  # TrainConfig's
 
 
 # --------------------------------------------------------------------------- start-up

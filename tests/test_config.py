@@ -182,3 +182,55 @@ def test_paper_profile_and_explicit_flags():
     got = c.profile_scene(mine, "paper")
     assert got.lights == mine.lights and got.cycles.samples == 64
     assert c.profile_scene(mine, None) is mine
+
+
+# --------------------------------------------------------------------------- build options
+def test_build_config_sets_the_named_options_and_leaves_the_rest_at_the_defaults():
+    """`build_config` takes the command line's option names; each lands on its field (the
+    watertight offset on geometry.offset, like its siblings), validated as a preset value;
+    every other field keeps the dataclass default (the one place defaults are written)."""
+    cfg = c.build_config(views=2, watertight_offset=0.005, sdf_layout="sdfnet-code", dof=2,
+                         shard_size=4)
+    assert (cfg.poses.views, cfg.geometry.offset, cfg.geometry.sdf_layout, cfg.poses.dof,
+            cfg.shard_size) == (2, 0.005, "sdfnet-code", 2, 4)
+    base = c.BuildConfig()
+    back = c.replace(cfg, **{"poses.views": base.poses.views, "poses.dof": base.poses.dof,
+                             "geometry.offset": base.geometry.offset, "shard_size": 128,
+                             "geometry.sdf_layout": base.geometry.sdf_layout})
+    assert back == base
+    assert c.build_config() == base
+    with pytest.raises(ConfigError, match=r"geometry\.offset.*out of range"):
+        c.build_config(watertight_offset=1.0)
+    with pytest.raises(ConfigError, match="unknown build option 'offset'"):
+        c.build_config(offset=0.01)
+
+
+def test_build_config_under_the_paper_profile():
+    """The profile's build values are set; an option that contradicts one is an error naming
+    both, the same value is fine."""
+    assert c.build_config("paper").poses.rotation == "original"
+    assert c.build_config("paper", pose_mode="original", views=3).poses.views == 3
+    with pytest.raises(ConfigError, match="--pose-mode uniform contradicts --profile paper"):
+        c.build_config("paper", pose_mode="uniform")
+    assert c.profile_build(c.BuildConfig(), "paper") == c.build_config("paper")
+    assert c.profile_build(c.BuildConfig(), None) == c.BuildConfig()
+
+
+def test_geometry_threads_default_comes_from_the_environment_and_stays_out_of_the_index(
+        monkeypatch):
+    """SHAPEGEN_GEOMETRY_THREADS only chooses the field's default (0: the executor's share of
+    the cores); the value is the machine's, so neither the index's config nor the hash
+    holds it, and a config read back from an index takes this machine's default."""
+    monkeypatch.delenv(c.GEOMETRY_THREADS_ENV, raising=False)
+    assert c.BuildConfig().geometry_threads == 0
+    monkeypatch.setenv(c.GEOMETRY_THREADS_ENV, "3")
+    cfg = c.BuildConfig()
+    assert cfg.geometry_threads == 3
+    assert c.replace(cfg, geometry_threads=1).geometry_threads == 1
+    assert "geometry_threads" not in c.to_dict(cfg)
+    assert c.stable_hash(cfg) == c.stable_hash(c.replace(cfg, geometry_threads=1))
+    assert c.from_dict(c.BuildConfig, c.to_dict(cfg), "index").geometry_threads == 3
+    for bad in ("0", "zero"):
+        monkeypatch.setenv(c.GEOMETRY_THREADS_ENV, bad)
+        with pytest.raises(ConfigError, match=f"SHAPEGEN_GEOMETRY_THREADS='{bad}'"):
+            c.BuildConfig()

@@ -214,3 +214,22 @@ def test_offset_surface_refuses_the_distance_of_another_mesh(watertight_mug):
     other = D.MeshDistance(v[:-1], f[:10])
     with pytest.raises(ValueError, match="another mesh"):
         offset_surface(v, f, 0.01, 32, distance=other)
+
+
+def test_the_local_executor_gives_its_geometry_processes_the_configs_thread_count(
+        monkeypatch):
+    """The thread count travels in the config (SHAPEGEN_GEOMETRY_THREADS only chose its
+    default): the config's value is what the spawned geometry processes get, and 0 gives
+    each of them its share of the cores."""
+    import os
+
+    from shapegen_data.config import BuildConfig, replace
+    from shapegen_data.pipeline.executors import LocalExecutor, cpu_count
+
+    monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", "5")
+    cfg = BuildConfig()
+    assert cfg.geometry_threads == 5
+    for threads, want in ((3, "3"), (0, str(cpu_count()))):
+        with LocalExecutor(replace(cfg, workers=1, geometry_threads=threads)) as ex:
+            got = ex._geometry_pool().submit(os.getenv, "SHAPEGEN_GEOMETRY_THREADS").result()
+        assert got == want, threads
