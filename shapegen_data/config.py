@@ -53,8 +53,9 @@ class CameraConfig:
     """Pinhole camera looking at the origin (paper, supplement: 'Camera Parameters')."""
 
     distance: float = setting(2.75, lo=0.5, hi=100.0,
-                              doc="camera distance from the origin in normalized units (longest side "
-                                  "1); the original's 2.2 to an object of longest side 0.8 is 2.75")
+                              doc="camera distance from the origin in normalized units (longest "
+                                  "side 1); the original's 2.2 to an object of longest side 0.8 is "
+                                  "2.75")
     focal_length_mm: float = setting(50.0, lo=1.0, hi=1000.0, doc="lens focal length (mm)")
     sensor_mm: float = setting(32.0, lo=1.0, hi=200.0, doc="sensor width (mm), square images")
     resolution: int = setting(256, lo=8, hi=8192, doc="image size: width = height (px)")
@@ -64,7 +65,8 @@ class CameraConfig:
 class PoseConfig:
     """Viewer-centred poses: 2-DOF (azimuth, elevation) or 3-DOF (object rotation first)."""
 
-    dof: int = setting(3, choices=(2, 3), doc="2: azimuth/elevation views; 3: a random object rotation first")
+    dof: int = setting(3, choices=(2, 3), doc="2: azimuth/elevation views; 3: a random object "
+                                              "rotation first")
     views: int = setting(25, lo=1, hi=10000, doc="views per object")
     elevation_range: tuple[float, float] = setting((-50.0, 50.0), lo=-90.0, hi=90.0)
     azimuth_range: tuple[float, float] = setting((0.0, 360.0), lo=-360.0, hi=720.0)
@@ -87,14 +89,16 @@ class GeometryConfig:
 
     watertight: str = setting("udf", choices=("udf", "alpha_wrap", "none"),
                               doc="udf: offset surface of the unsigned distance; alpha_wrap: "
-                                  "pymeshlab's alpha wrap; none: use the mesh as is (must be closed)")
+                                  "pymeshlab's alpha wrap; none: use the mesh as is (must be "
+                                  "closed)")
     offset: float = setting(0.003, lo=0.0005, hi=0.05,
                             doc="offset of the watertight surface (normalized units; the "
                                 "original's 0.003 isosurface)")
     grid_resolution: int = setting(256, lo=32, hi=1024,
                                    doc="marching-cubes resolution of the watertight surface "
                                        "(cells along the box)")
-    face_budget: int = setting(100_000, lo=1000, hi=10_000_000, doc="simplify above this many faces")
+    face_budget: int = setting(100_000, lo=1000, hi=10_000_000, doc="simplify above this many "
+                                                                    "faces")
     sdf_points: int = setting(100_000, lo=1, hi=100_000_000,
                               doc="SDF samples stored per object (sdf_points, sdf_values)")
     sdf_layout: str = setting("paper", choices=("paper", "sdfnet-code"),
@@ -141,9 +145,9 @@ class MaterialConfig:
                        doc="mode 'original' on glTF objects: keep their PBR materials as they are, "
                            "or jitter specular and roughness as ShapeNet's")
     alpha_threshold: float = setting(0.5, lo=0.0, hi=1.0,
-                                     doc="glTF objects: a surface enters the mask, depth and normals "
-                                         "where its alpha is at least this (0: wherever there is "
-                                         "geometry, as for OBJ sources)")
+                                     doc="glTF objects: a surface enters the mask, depth and "
+                                         "normals where its alpha is at least this (0: wherever "
+                                         "there is geometry, as for OBJ sources)")
 
     def unused_fields(self) -> set[str]:
         """Fields that cannot change the renders in this mode (left out of the hash); ``pbr``
@@ -177,8 +181,8 @@ class LightConfig:
 
     types: tuple[str, ...] = setting(("AREA",), choices=("AREA", "POINT"))
     frame_distance: float = setting(2.2, lo=0.01, hi=100.0,
-                                    doc="the camera's distance in the frame the light positions are "
-                                        "given in (the original's 2.2)")
+                                    doc="the camera's distance in the frame the light positions "
+                                        "are given in (the original's 2.2)")
     area_location: tuple[float, float, float] = setting((0.0, 0.0, 3.5), lo=-100.0, hi=100.0)
     area_size: float = setting(10.0, lo=0.01, hi=100.0)
     area_strength_range: tuple[float, float] = setting((400.0, 400.0), lo=0.0, hi=1e6,
@@ -193,9 +197,9 @@ class LightConfig:
     temperature_range: tuple[float, float] = setting((6000.0, 6000.0), lo=1000.0, hi=20000.0,
                                                      doc="colour temperature (K), drawn per view")
     ambient: float = setting(0.0509, lo=0.0, hi=100.0,
-                             doc="grey world light from all sides (the world colour of the original's "
-                                 "empty_scene.blend, read with bpy 5.0.1); the film is transparent, "
-                                 "so it never shows")
+                             doc="grey world light from all sides (the world colour of the "
+                                 "original's empty_scene.blend, read with bpy 5.0.1); the film is "
+                                 "transparent, so it never shows")
 
     def unused_fields(self) -> set[str]:
         """Fields of light types that are never drawn (left out of the hash)."""
@@ -224,7 +228,8 @@ class BackgroundConfig:
 
     mode: str = setting("color", choices=("color", "photos"))
     color: tuple[float, float, float] = setting((1.0, 1.0, 1.0), lo=0.0, hi=1.0)
-    directory: str = setting("", doc="folder of photos; empty: --backgrounds, else the bundled ones")
+    directory: str = setting("", doc="folder of photos; empty: --backgrounds, else the bundled "
+                                     "ones")
     min_crop: float = setting(0.5, lo=0.05, hi=1.0, doc="smallest crop side, as a share of the "
                                                         "photo's shorter side")
 
@@ -251,11 +256,11 @@ class CyclesConfig:
                                   doc="OIDN guide passes")
     adaptive_threshold: float = setting(0.0, lo=0.0, hi=1.0, doc="0 turns adaptive sampling off")
     adaptive_min_samples: int = setting(0, lo=0, hi=100_000,
-                                        doc="samples every pixel takes before adaptive sampling may "
-                                            "stop it; 0: Cycles' own choice")
+                                        doc="samples every pixel takes before adaptive sampling "
+                                            "may stop it; 0: Cycles' own choice")
     pixel_filter_width: float = setting(1.5, lo=0.01, hi=10.0)
-    light_tree: bool = setting(False, doc="Cycles' light tree: with the one or two lamps of a scene "
-                                          "it only costs time (about 10 %)")
+    light_tree: bool = setting(False, doc="Cycles' light tree: with the one or two lamps of a "
+                                          "scene it only costs time (about 10 %)")
     crop_to_object: bool = setting(True, doc="trace and denoise only the object's projected "
                                              "bounding box (plus a margin) of each view; the film "
                                              "is transparent, so nothing else shows")
@@ -289,12 +294,13 @@ class SceneConfig:
                                "smooth_angle kept sharp); flat: the faces' own normals")
     smooth_angle: float = setting(30.0, lo=0.0, hi=180.0,
                                   doc="degrees; edges between faces further apart stay sharp (the "
-                                      "2.79 OBJ importer's auto smooth, 30); 180: smooth everywhere")
+                                      "2.79 OBJ importer's auto smooth, 30); 180: smooth "
+                                      "everywhere")
     light_jitter: str = setting("corrected", choices=("corrected", "original"),
-                                doc="corrected: per view one light type is drawn and only that lamp "
-                                    "is on, each type with its own strength range; original: the "
-                                    "original's jitter (one type drawn, applied to every lamp, the "
-                                    "point strength range for both), for exact reproduction")
+                                doc="corrected: per view one light type is drawn and only that "
+                                    "lamp is on, each type with its own strength range; original: "
+                                    "the original's jitter (one type drawn, applied to every lamp, "
+                                    "the point strength range for both), for exact reproduction")
 
     def unused_fields(self) -> set[str]:
         return {"smooth_angle"} if self.shading == "flat" else set()
@@ -356,10 +362,11 @@ class BuildConfig:
                            doc="worker processes (0: one per core)")
     device: str = setting("auto", choices=("auto", "cpu", "gpu"), hash=False,
                           doc="render device")
-    geometry_threads: int = setting(default_factory=geometry_threads_default, lo=0, hi=4096, hash=False, stored=False,
-                                    doc="threads of each geometry process's distance queries "
-                                        "(0: the executor's share of the cores; the outputs "
-                                        "are the same for any number)")
+    geometry_threads: int = setting(default_factory=geometry_threads_default, lo=0, hi=4096,
+                                    hash=False, stored=False,
+                                    doc="threads of each geometry process's distance queries (0: "
+                                        "the executor's share of the cores; the outputs are the "
+                                        "same for any number)")
     render_worker: RenderWorkerConfig = field(default_factory=RenderWorkerConfig,
                                               metadata={"hash": False})
 
