@@ -203,9 +203,7 @@ def _executor_options(fn):
                      help="local: run the array tasks as processes on this machine (to try "
                           "a SLURM set-up without a cluster)."),
     ]
-    for o in reversed(opts):
-        fn = o(fn)
-    return fn
+    return _add_options(opts)(fn)
 
 
 def _pop_executor_options(opts: dict) -> dict | None:
@@ -307,9 +305,9 @@ def render(out, **opts):
     from .pipeline import render_dataset
 
     # how this machine runs it (workers, device); what is rendered comes from the dataset
-    run = build_config(**_given(opts, ("workers", "device")))
+    machine = build_config(**_given(opts, ("workers", "device")))
     options = _pop_executor_options(opts)
-    return render_dataset(out, run, executor_options=options, echo=click.echo, **opts)
+    return render_dataset(out, machine, executor_options=options, echo=click.echo, **opts)
 
 
 # --------------------------------------------------------------------------- checks

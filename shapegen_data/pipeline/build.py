@@ -348,18 +348,18 @@ def build_dataset(root, out, cfg: BuildConfig | None = None, *, source="shapenet
         return _summarize(reports, state, time.perf_counter() - t0, echo, warnings)
 
 
-def render_dataset(out, run: BuildConfig | None = None, *, scene, name=None, subset="all",
+def render_dataset(out, machine: BuildConfig | None = None, *, scene, name=None, subset="all",
                    samples=None, backgrounds=None, executor="local", ray_address=None,
                    retry_failed=False, echo: Callable[[str], None] | None = None,
                    executor_options: dict | None = None, profile: str | None = None) -> int:
     """Render the objects of an existing dataset with ``scene`` into ``renders/<name>``,
     with the poses of its existing render sets (paired data); geometry is untouched.
-    ``run``: how this machine runs it, its ``workers``, ``device``, ``render_worker`` and
-    ``geometry_threads`` (None: BuildConfig's defaults); what is rendered (camera, poses,
-    seed) comes from the dataset's index. ``profile``: as for `build_dataset`; "paper" also
-    needs the dataset's poses to be the original's (2-DOF, or 3-DOF built with the original
-    rotation)."""
-    run = BuildConfig() if run is None else run
+    ``machine``: how this machine runs it, its ``workers``, ``device``, ``render_worker``
+    and ``geometry_threads`` (None: BuildConfig's defaults); what is rendered (camera,
+    poses, seed) comes from the dataset's index. ``profile``: as for `build_dataset`;
+    "paper" also needs the dataset's poses to be the original's (2-DOF, or 3-DOF built with
+    the original rotation)."""
+    machine = BuildConfig() if machine is None else machine
     echo = echo or (lambda s: print(s, file=sys.stderr))
     t0 = time.perf_counter()
     scene_cfg = _with_samples(profile_scene(load_scene(scene), profile), samples)
@@ -369,9 +369,10 @@ def render_dataset(out, run: BuildConfig | None = None, *, scene, name=None, sub
         state.remove_stale_temporaries()
         index = state.index
         where = f"{Path(out) / INDEX}"
-        cfg = replace(from_dict(BuildConfig, index["config"], where), workers=run.workers,
-                      device=run.device, render_worker=run.render_worker,
-                      geometry_threads=run.geometry_threads)
+        cfg = replace(from_dict(BuildConfig, index["config"], where),
+                      workers=machine.workers, device=machine.device,
+                      render_worker=machine.render_worker,
+                      geometry_threads=machine.geometry_threads)
         # Poses come from the render sets already there (a later `build --stages geometry`
         # with other pose options rewrites the config, not those sets).
         existing = [e for n, e in sorted(index["renders"].items()) if n != name and "poses" in e]
