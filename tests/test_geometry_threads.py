@@ -224,12 +224,12 @@ def test_the_local_executor_gives_its_geometry_processes_the_configs_thread_coun
     import os
 
     from shapegen_data.config import BuildConfig, replace
-    from shapegen_data.pipeline.executors import LocalExecutor, cpu_count
+    from shapegen_data.pipeline.executors import cpu_count, make_executor
 
     monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", "5")
     cfg = BuildConfig()
     assert cfg.geometry_threads == 5
     for threads, want in ((3, "3"), (0, str(cpu_count()))):
-        with LocalExecutor(replace(cfg, workers=1, geometry_threads=threads)) as ex:
+        with make_executor("local", replace(cfg, workers=1, geometry_threads=threads)) as ex:
             got = ex._geometry_pool().submit(os.getenv, "SHAPEGEN_GEOMETRY_THREADS").result()
         assert got == want, threads

@@ -60,17 +60,19 @@ def _set_geometry_threads(threads: str) -> None:
 
 class LocalExecutor:
     """Process pool for geometry, persistent Blender workers for rendering, on this machine.
-    ``workers``: geometry processes (0: one per core)."""
+    ``workers``: geometry processes (0: one per core); ``geometry_threads``: each process's
+    distance-query threads (0: its share of the cores)."""
 
-    def __init__(self, workers: int = 0):
+    def __init__(self, workers: int = 0, geometry_threads: int = 0):
         self.workers = workers or cpu_count()
+        self.geometry_threads = geometry_threads
         self._pool: ProcessPoolExecutor | None = None
 
     def _geometry_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
             # Each process's distance queries get the config's thread count, else their
             # share of the cores, not all of them (the outputs are the same for any count).
-            threads = str(self.cfg.geometry_threads or max(1, cpu_count() // self.workers))
+            threads = str(self.geometry_threads or max(1, cpu_count() // self.workers))
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                              initializer=_set_geometry_threads,
                                              initargs=(threads,))
@@ -170,9 +172,9 @@ def make_executor(name: str, cfg: BuildConfig, ray_address: str | None = None,
                   **options: Any) -> Executor:
     """The executor called ``name`` ('local', 'ray' or 'slurm'); ``options`` are its own
     keyword arguments (an unknown one is an error, not ignored). Of ``cfg`` only the local
-    executor's process count is read here: every other setting travels in the units."""
+    executor's process and thread counts are read here: every other setting travels in the units."""
     if name == "local":
-        return LocalExecutor(cfg.workers, **options)
+        return LocalExecutor(cfg.workers, geometry_threads=cfg.geometry_threads, **options)
     if name == "ray":
         return RayExecutor(ray_address=ray_address, **options)
     if name == "slurm":
