@@ -14,6 +14,12 @@ Layouts (issue 3):
   SDFNET_BINS with SDFNET_FRACTIONS, drawn uniformly without replacement inside each bin,
   shortfalls rolled into the next bin. Bins are found by interval bounds on octree blocks
   (sdf is 1-Lipschitz), so only nodes near a bin edge are evaluated one by one.
+
+Both layouts return their rows in one uniformly random order (:func:`shuffle_rows`, the last
+draw of the object's "sdf" stream), so any n consecutive stored rows, taken at a uniform
+offset, are a uniform random n-subset: a reader draws a training sample's points with one
+short contiguous read instead of reading all N (``Dataset.sdf``). ``sample_sdf``'s info says
+so with ``sdf_order = "shuffled"``, which the geometry stage stores as a group attribute.
 """
 
 from __future__ import annotations
@@ -27,6 +33,11 @@ CUBE_HALF = 0.6  # half side of the cube of uniform samples (side 1.2)
 NEAR_BAND = 0.03
 FAR_BAND = 0.1
 PAPER_FRACTIONS = (0.5, 0.3, 0.2)  # |sdf| < 0.03, 0.03 <= |sdf| < 0.1, uniform
+#: The geometry group attribute recording the stored order of the SDF samples, and its value
+#: for rows in uniformly random order. Groups without it (none are known to differ, but
+#: nothing promised it) are read as if in any order: a reader then draws from all rows.
+SDF_ORDER_ATTR = "sdf_order"
+SDF_ORDER_SHUFFLED = "shuffled"
 
 SDFNET_GRID_NODES = 256
 SDFNET_POINTS = 32_768
@@ -42,6 +53,14 @@ def split_counts(n: int, fractions) -> list[int]:
     order = np.argsort(-(raw - counts), kind="stable")
     counts[order[:short]] += 1
     return [int(c) for c in counts]
+
+
+def shuffle_rows(rng: np.random.Generator, points: np.ndarray, values: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(points, values) with their rows in one uniformly random order (rng.permutation):
+    the stored order of SDF samples (SDF_ORDER_SHUFFLED), pairs kept together."""
+    order = rng.permutation(len(points))
+    return points[order], values[order]
 
 
 def _draw_surface(sdf: MeshDistance, vertices: np.ndarray, faces: np.ndarray, k: int,
@@ -107,8 +126,8 @@ def sample_sdf_paper(sdf: MeshDistance, vertices: np.ndarray, faces: np.ndarray,
              sample_uniform(sdf, n_uni, rng)]
     p = np.concatenate([x[0] for x in parts])
     v = np.concatenate([x[1] for x in parts])
-    order = rng.permutation(len(p))
-    return p[order], v[order].astype(np.float32)
+    p, v = shuffle_rows(rng, p, v)
+    return p, v.astype(np.float32)
 
 
 def _bin_of(values: np.ndarray) -> np.ndarray:
@@ -180,19 +199,23 @@ def sample_sdf_sdfnet_code(sdf: MeshDistance, n: int, rng: np.random.Generator,
         idx.append(origins[sel][blk] + off)
     ijk = np.concatenate(idx)
     p32, val = _f32_signed(sdf, -CUBE_HALF + ijk * spacing)
-    order = rng.permutation(len(p32))
+    p32, val = shuffle_rows(rng, p32, val)
     info = {f"sdfnet_bin{b}_nodes": int(counts[b]) for b in range(nbins)}
-    return p32[order], val[order].astype(np.float32), info
+    return p32, val.astype(np.float32), info
 
 
 def sample_sdf(layout: str, sdf: MeshDistance, vertices: np.ndarray, faces: np.ndarray, n: int,
                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, dict]:
-    """SDF samples in the given layout ("paper" or "sdfnet-code") -> (points, values, info)."""
+    """SDF samples in the given layout ("paper" or "sdfnet-code") -> (points (n, 3) f32,
+    values (n,) f32, info), rows in uniformly random order; info (stored as group
+    attributes) has ``sdf_order = "shuffled"`` and the layout's own entries."""
+    order = {SDF_ORDER_ATTR: SDF_ORDER_SHUFFLED}
     if layout == "paper":
         p, v = sample_sdf_paper(sdf, vertices, faces, n, rng)
-        return p, v, {}
+        return p, v, order
     if layout == "sdfnet-code":
-        return sample_sdf_sdfnet_code(sdf, n, rng)
+        p, v, info = sample_sdf_sdfnet_code(sdf, n, rng)
+        return p, v, {**info, **order}
     raise ValueError(f"unknown sdf layout {layout!r}")
 
 
@@ -229,6 +252,7 @@ def _uniform_cube(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 __all__ = ["CUBE_HALF", "NEAR_BAND", "FAR_BAND", "PAPER_FRACTIONS", "SDFNET_BINS",
-           "SDFNET_FRACTIONS", "SDFNET_GRID_NODES", "SDFNET_POINTS", "split_counts",
+           "SDFNET_FRACTIONS", "SDFNET_GRID_NODES", "SDFNET_POINTS", "SDF_ORDER_ATTR",
+           "SDF_ORDER_SHUFFLED", "shuffle_rows", "split_counts",
            "sample_band", "sample_uniform", "sample_sdf_paper", "grid_bin_blocks",
            "sample_sdf_sdfnet_code", "sample_sdf", "sample_iou_points"]

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..errors import InputError, ShardError
 from . import db
+from ..geometry.sampling import SDF_ORDER_ATTR, SDF_ORDER_SHUFFLED
 from .schema import (INDEX, INDEX_V1, RENDER_IMAGES, VIEW_META,
                      VIEW_META_PER_OBJECT, VIEW_META_PER_VIEW, object_group)
 
@@ -97,6 +98,79 @@ def _attrs(obj: h5py.HLObject) -> dict[str, Any]:
 ENTRY_CACHE = 4096
 #: Render groups whose metadata and dataset handles a reader keeps (a few KB each).
 RENDER_CACHE = 4096
+#: Geometry groups whose SDF datasets (handles, length, order, file offsets) a reader keeps.
+SDF_CACHE = 4096
+
+
+class _SdfArrays:
+    """One object's ``sdf_points`` (N, 3) and ``sdf_values`` (N,) in an open shard: the
+    dataset handles, N, whether the rows are stored in uniformly random order (the group's
+    ``sdf_order`` attribute), and, where HDF5 keeps a dataset as one plain run of
+    native-order bytes (contiguous, unfiltered: how the writer stores float arrays), the
+    file descriptor and byte offset that let a row window be read with ``os.preadv``
+    straight into the caller's array, without HDF5's per-call selection overhead."""
+
+    __slots__ = ("group", "points", "values", "total", "shuffled", "fd", "raw")
+
+    def __init__(self, group: h5py.Group):
+        self.group = group
+        self.points, self.values = group["sdf_points"], group["sdf_values"]
+        self.total = int(self.points.shape[0])
+        if self.values.shape[0] != self.total or self.points.shape[1:] != (3,):
+            raise ShardError(f"{group.file.filename}: {group.name} sdf_points "
+                             f"{self.points.shape} and sdf_values {self.values.shape} differ")
+        order = group.attrs.get(SDF_ORDER_ATTR)
+        if isinstance(order, bytes):
+            order = order.decode()
+        self.shuffled = order == SDF_ORDER_SHUFFLED
+        self.fd = _vfd(group.file)
+        self.raw = tuple(_raw_offset(d) if self.fd is not None else None
+                         for d in (self.points, self.values))
+
+    def read(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rows start, start + 1, ... (mod N), n <= N of them: points (n, 3) f32, values
+        (n,) f32; at most two contiguous reads per array (the window may wrap)."""
+        first = min(n, self.total - start)
+        out = []
+        for d, raw in zip((self.points, self.values), self.raw):
+            a = np.empty((n,) + d.shape[1:], dtype=np.float32)
+            for lo, hi, src in ((0, first, start), (first, n, 0)):
+                if hi > lo:
+                    if raw is None:
+                        d.read_direct(a, np.s_[src:src + hi - lo], np.s_[lo:hi])
+                    else:
+                        self._pread(a[lo:hi], raw + src * a.strides[0])
+            out.append(a)
+        return out[0], out[1]
+
+    def _pread(self, a: np.ndarray, offset: int) -> None:
+        got = os.preadv(self.fd, [memoryview(a).cast("B")], offset)
+        if got != a.nbytes:
+            raise ShardError(f"{self.group.file.filename}: {self.group.name} SDF samples end "
+                             f"early (read {got} of {a.nbytes} bytes at {offset}): truncated?")
+
+
+def _vfd(f: h5py.File) -> int | None:
+    """The OS file descriptor HDF5 reads ``f`` through (its default sec2 driver), else None."""
+    if f.driver != "sec2":
+        return None
+    try:
+        fd = f.id.get_vfd_handle()
+    except Exception:  # a driver without one: read through HDF5
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
+
+
+def _raw_offset(d: h5py.Dataset) -> int | None:
+    """Byte offset in its file of ``d``'s data where it is one plain run of native float32
+    (contiguous, no filters, no external storage), else None (then HDF5 reads it)."""
+    if d.chunks is not None or d.compression is not None or d.external \
+            or d.dtype != np.dtype("=f4"):
+        return None
+    off = d.id.get_offset()
+    if off is None or d.id.get_storage_size() != d.size * 4:
+        return None
+    return int(off)
 
 
 class _RenderObject:
@@ -184,6 +258,7 @@ class Dataset:
         self._files: OrderedDict[str, h5py.File] = OrderedDict()
         self._entries: OrderedDict[str, dict] = OrderedDict()
         self._renders: OrderedDict[tuple[str, str], _RenderObject] = OrderedDict()
+        self._sdfs: OrderedDict[tuple[str, str], _SdfArrays] = OrderedDict()
         self._uids: list[str] | None = None
         try:
             meta = db.read_meta(self._connection())
@@ -205,7 +280,7 @@ class Dataset:
     def _check_pid(self) -> None:
         if os.getpid() != self._pid:  # inherited across a fork: never reuse those handles
             self._files, self._entries, self._conn = OrderedDict(), OrderedDict(), None
-            self._renders = OrderedDict()
+            self._renders, self._sdfs = OrderedDict(), OrderedDict()
             self._pid = os.getpid()
 
     def _cursor(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
@@ -331,6 +406,8 @@ class Dataset:
             old.close()
             for key in [k for k in self._renders if k[0] == gone]:
                 del self._renders[key]  # its handles closed with the file
+            for key in [k for k in self._sdfs if k[0] == gone]:
+                del self._sdfs[key]
         return f
 
     def _group(self, rel: str | None, uid: str, what: str) -> h5py.Group:
@@ -365,8 +442,25 @@ class Dataset:
             self._renders.popitem(last=False)
         return r
 
+    def _sdf_arrays(self, uid: str) -> _SdfArrays:
+        """The cached SDF datasets of ``uid`` (attributes and offsets read once per open
+        shard)."""
+        self._check_pid()
+        rel = self.info(uid).get("geometry")
+        key = (rel or "", uid)
+        s = self._sdfs.get(key)
+        if s is not None and s.group.id.valid:
+            self._sdfs.move_to_end(key)
+            return s
+        s = _SdfArrays(self._group(rel, uid, "geometry"))
+        self._sdfs[key] = s
+        while len(self._sdfs) > SDF_CACHE:
+            self._sdfs.popitem(last=False)
+        return s
+
     def close(self) -> None:
         self._renders.clear()
+        self._sdfs.clear()
         for f in self._files.values():
             if f.id.valid:
                 f.close()
@@ -379,7 +473,7 @@ class Dataset:
         state = self.__dict__.copy()
         # each process opens its own handles and its own index connection
         state["_files"], state["_conn"], state["_entries"] = OrderedDict(), None, OrderedDict()
-        state["_renders"] = OrderedDict()
+        state["_renders"], state["_sdfs"] = OrderedDict(), OrderedDict()
         state["_uids"] = None  # read again where asked for, not shipped to every worker
         return state
 
@@ -437,15 +531,23 @@ class Dataset:
 
     def sdf(self, uid: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """n SDF samples drawn at random (without replacement where there are enough):
-        points (n, 3) f32 in the normalized object frame, values (n,) f32, negative inside."""
-        g = self._geometry_group(uid)
-        pts, vals = g["sdf_points"], g["sdf_values"]
-        total = pts.shape[0]
+        points (n, 3) f32 in the normalized object frame, values (n,) f32, negative inside.
+
+        Samples stored in random order (the group's ``sdf_order = "shuffled"``, every
+        geometry stage's output) are read as a window of n consecutive rows, wrapping at the
+        end, from a uniform random offset: each draw is a uniform random n-subset, and it
+        reads n rows, not N. Other groups (written before the attribute) and n >= N draw
+        from all N rows, read whole (n > N: with replacement)."""
+        s = self._sdf_arrays(uid)
+        total = s.total
         if total == 0:
-            raise ShardError(f"{uid}: no SDF samples")
+            raise ShardError(f"{self.root / self.info(uid)['geometry']}: {uid} has no SDF "
+                             "samples")
+        if s.shuffled and n < total:
+            return s.read(int(rng.integers(total)), n)
         idx = rng.choice(total, size=n, replace=n > total)
         # One contiguous read of each array beats h5py's point selection by far.
-        return pts[()][idx], vals[()][idx]
+        return s.points[()][idx], s.values[()][idx]
 
 
 def open_dataset(out: str | Path) -> Dataset:
