@@ -154,7 +154,51 @@ def test_views_are_chunked_one_per_chunk(dataset):
         for name in ("rgb", "depth", "normal", "mask"):
             d = f["objects/a"][name]
             assert d.chunks == (1,) + d.shape[1:]
-            assert d.compression == "gzip"
+        for name in ("depth", "normal", "mask"):  # half zeros: gzip pays
+            assert f["objects/a"][name].compression == "gzip"
+        # the fixture's rgb is uniform noise, which gzip cannot shrink: stored raw
+        assert f["objects/a/rgb"].compression is None
+
+
+def test_an_image_that_compresses_is_stored_with_gzip(tmp_path):
+    rng = np.random.default_rng(4)
+    flat = _render(rng)
+    flat["rgb"][:] = 255  # a plain background
+    flat["rgb"][:, 4:9, 4:9] = rng.integers(0, 255, (4, 5, 5, 3), dtype=np.uint8)
+    w = ShardWriter(tmp_path / "s.h5", kind="render", key="k", per_view=True)
+    w.add("a", flat, {})
+    w.close()
+    with h5py.File(tmp_path / "s.h5") as f:
+        assert f["objects/a/rgb"].compression == "gzip"
+        assert np.array_equal(f["objects/a/rgb"][()], flat["rgb"])
+
+
+def test_direct_chunk_reads_equal_hdf5s(dataset, tmp_path):
+    """The reader decodes view chunks itself (raw, gzip, gzip + shuffle); every view of
+    every image array equals HDF5's own read, and a filter it does not decode (lzf) or a
+    layout other than one view per chunk goes through HDF5 with the same result."""
+    out, _, ren = dataset
+    ds = open_dataset(out)
+    r = ds._render_object("a", "basic")
+    assert all(r.direct(k) is not None for k in ("rgb", "depth", "normal", "mask"))
+    for i in range(4):
+        v = ds.view("a", "basic", i)
+        for k in ("rgb", "depth", "normal", "mask"):
+            assert v[k].dtype == ren["a"][k].dtype and np.array_equal(v[k], ren["a"][k][i]), k
+    ds.close()
+    with h5py.File(out / "renders/basic/shard-00000.h5", "a") as f:
+        g = f["objects/b"]
+        for k, opts in (("normal", dict(chunks=(1, 16, 16, 3), compression="lzf")),
+                        ("depth", dict(chunks=(2, 16, 16), compression="gzip"))):
+            del g[k]
+            g.create_dataset(k, data=ren["b"][k], **opts)
+    ds = open_dataset(out)
+    r = ds._render_object("b", "basic")
+    assert r.direct("normal") is None and r.direct("depth") is None
+    for i in range(4):
+        v = ds.view("b", "basic", i)
+        for k in ("rgb", "depth", "normal", "mask"):
+            assert np.array_equal(v[k], ren["b"][k][i]), k
 
 
 def test_sdf_samples_come_from_the_stored_arrays(dataset):

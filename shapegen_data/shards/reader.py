@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import zlib
 from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
@@ -131,10 +132,17 @@ class _SdfArrays:
         """Rows start, start + 1, ... (mod N), n <= N of them: points (n, 3) f32, values
         (n,) f32; at most two contiguous reads per array (the window may wrap)."""
         first = min(n, self.total - start)
+        parts = ((0, first, start), (first, n, 0))
+        for raw, row in zip(self.raw, (12, 4)):  # the disk fetches all the pieces at once
+            if raw is not None:
+                for lo, hi, src in parts:
+                    if hi > lo:
+                        os.posix_fadvise(self.fd, raw + src * row, (hi - lo) * row,
+                                         os.POSIX_FADV_WILLNEED)
         out = []
         for d, raw in zip((self.points, self.values), self.raw):
             a = np.empty((n,) + d.shape[1:], dtype=np.float32)
-            for lo, hi, src in ((0, first, start), (first, n, 0)):
+            for lo, hi, src in parts:
                 if hi > lo:
                     if raw is None:
                         d.read_direct(a, np.s_[src:src + hi - lo], np.s_[lo:hi])
@@ -173,16 +181,92 @@ def _raw_offset(d: h5py.Dataset) -> int | None:
     return int(off)
 
 
+#: HDF5's filter ids (H5Z_FILTER_DEFLATE, H5Z_FILTER_SHUFFLE): the writer's pipeline, which
+#: the reader decodes itself; a dataset with any other filter is read through HDF5.
+_DEFLATE, _SHUFFLE = 1, 2
+
+
+class _ViewChunks:
+    """Reads view i of a dataset stored one view per chunk straight from the file: the
+    chunk's place from HDF5's chunk index (kept per view), its bytes with ``os.pread``, gzip
+    undone with zlib and the byte shuffle with numpy. HDF5's own read of one chunk costs a
+    selection, a filter pipeline and copies besides the inflate (about twice the inflate
+    alone for the normals); ``prefetch`` lets the disk fetch a view's chunks at once."""
+
+    __slots__ = ("dset", "fd", "filters", "shape", "dtype", "places")
+
+    def __init__(self, dset: h5py.Dataset, fd: int, filters: tuple[int, ...]):
+        self.dset, self.fd, self.filters = dset, fd, filters
+        self.shape, self.dtype = dset.shape[1:], dset.dtype
+        self.places: dict[int, tuple[int, int, int] | None] = {}
+
+    @classmethod
+    def of(cls, dset: h5py.Dataset, fd: int | None) -> "_ViewChunks | None":
+        """The direct reader of ``dset``, or None where HDF5 must read it (not one view per
+        chunk, another filter, a foreign byte order, no file descriptor)."""
+        if fd is None or dset.chunks != (1,) + dset.shape[1:] or dset.external \
+                or not dset.dtype.isnative or dset.dtype.kind not in "biuf":
+            return None
+        plist = dset.id.get_create_plist()
+        filters = tuple(plist.get_filter(k)[0] for k in range(plist.get_nfilters()))
+        if any(f not in (_DEFLATE, _SHUFFLE) for f in filters):
+            return None
+        return cls(dset, fd, filters)
+
+    def place(self, i: int) -> tuple[int, int, int] | None:
+        """(byte offset, stored bytes, filter mask) of view i's chunk; None if unwritten."""
+        if i not in self.places:
+            info = self.dset.id.get_chunk_info_by_coord((i,) + (0,) * len(self.shape))
+            self.places[i] = None if info.byte_offset is None else (
+                int(info.byte_offset), int(info.size), int(info.filter_mask))
+        return self.places[i]
+
+    def prefetch(self, i: int) -> None:
+        where = self.place(i)
+        if where is not None:
+            os.posix_fadvise(self.fd, where[0], where[1], os.POSIX_FADV_WILLNEED)
+
+    def read(self, i: int) -> np.ndarray:
+        where = self.place(i)
+        if where is None:  # never written: HDF5 gives the fill value
+            return self.dset[i]
+        offset, size, skipped = where
+        data = os.pread(self.fd, size, offset)
+        name = f"{self.dset.file.filename}: {self.dset.name} view {i}"
+        if len(data) != size:
+            raise ShardError(f"{name}: chunk ends early (read {len(data)} of {size} bytes at "
+                             f"{offset}): truncated?")
+        # the pipeline runs in order when writing; undo it backwards, skipping the filters
+        # HDF5 left out for this chunk (a bit per filter in the mask)
+        for k in reversed(range(len(self.filters))):
+            if skipped >> k & 1:
+                continue
+            if self.filters[k] == _DEFLATE:
+                try:
+                    data = zlib.decompress(data)
+                except zlib.error as e:
+                    raise ShardError(f"{name}: corrupt gzip chunk ({e})") from None
+            else:
+                item = self.dtype.itemsize
+                data = np.frombuffer(data, np.uint8).reshape(item, -1).T.tobytes()
+        want = int(np.prod(self.shape)) * self.dtype.itemsize
+        if len(data) != want:
+            raise ShardError(f"{name}: chunk decodes to {len(data)} bytes, not {want}")
+        return np.frombuffer(data, self.dtype).reshape(self.shape).copy()
+
+
 class _RenderObject:
     """One object's render group in an open shard: its per-view metadata read once (the
     compound ``view_meta`` in one read; a shard written before it, from its separate
     datasets), and its image datasets opened as asked for."""
 
-    __slots__ = ("group", "meta", "shared", "views", "images", "_datasets")
+    __slots__ = ("group", "meta", "shared", "views", "images", "_datasets", "_direct", "_fd")
 
     def __init__(self, group: h5py.Group):
         self.group = group
         self._datasets: dict[str, h5py.Dataset] = {}
+        self._direct: dict[str, _ViewChunks | None] = {}
+        self._fd = _vfd(group.file)
         names = set(group.keys())
         self.images = tuple(k for k in RENDER_IMAGES if k in names)
         if VIEW_META in names:
@@ -197,6 +281,21 @@ class _RenderObject:
             self.meta = {k: group[k][()] for k in VIEW_META_PER_VIEW if k in names}
             self.shared = {k: group[k][()] for k in VIEW_META_PER_OBJECT if k in names}
             self.views = int(self.dataset("rgb").shape[0])
+
+    def direct(self, name: str) -> "_ViewChunks | None":
+        """The direct chunk reader of image dataset ``name`` (None: read through HDF5)."""
+        if name not in self._direct:
+            self._direct[name] = _ViewChunks.of(self.dataset(name), self._fd)
+        return self._direct[name]
+
+    def read_views(self, i: int, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """View i of each image dataset in ``fields``: the disk is asked for all their
+        chunks first, so its reads overlap instead of following one another."""
+        direct = {k: self.direct(k) for k in fields}
+        for r in direct.values():
+            if r is not None:
+                r.prefetch(i)
+        return {k: self.dataset(k)[i] if r is None else r.read(i) for k, r in direct.items()}
 
     def dataset(self, name: str) -> h5py.Dataset:
         d = self._datasets.get(name)
@@ -522,7 +621,7 @@ class Dataset:
         i = i % n
         if fields is None:
             fields = r.images
-        out = {k: r.dataset(k)[i] for k in fields}
+        out = r.read_views(i, tuple(fields))
         for k, v in r.meta.items():
             out[k] = v[i].copy()  # the caller's own: the cache stays as read
         for k, v in r.shared.items():

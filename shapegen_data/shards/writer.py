@@ -2,7 +2,10 @@
 into place when complete, so a shard on disk under its final name is always whole.
 
 Views are chunked one per chunk (reading one view reads about one view's bytes) and
-compressed with gzip (shuffled), which every HDF5 reader decodes; float point arrays are
+compressed with gzip (shuffled), which every HDF5 reader decodes, where that saves at least a
+third of the bytes (depth, normals, masks, plain backgrounds); an array that hardly
+compresses (RGB over photographs saves about a fifth) is stored raw, since decoding it would
+cost a reader more than the bytes it saves; float point arrays are
 stored contiguous and uncompressed, so a training sample reads them in one go. A render
 group also holds its per-view metadata (poses, angles, lights, K) gathered in one compound
 dataset, ``view_meta``, beside the separate datasets the schema names. Files carry
@@ -16,6 +19,7 @@ import json
 import os
 import shutil
 import socket
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +37,8 @@ COMPRESSION_LEVEL = 3
 #: does not report a full disk as an error it can recover from (it fails on close, or
 #: crashes), so the writer refuses to start an object that might not fit.
 RESERVE_BYTES = 64 << 20
+#: A per-view array is compressed when gzip keeps at most this share of its first view.
+GZIP_KEEPS_AT_MOST = 2 / 3
 
 
 def _attr_value(v: Any) -> Any:
@@ -45,12 +51,14 @@ def _attr_value(v: Any) -> Any:
 
 
 def _layout(arr: np.ndarray, per_view: bool) -> dict:
-    """h5py storage options: per-view arrays in chunks of one view, gzip-compressed (images,
-    depth and masks compress well); float point arrays contiguous and uncompressed, since
+    """h5py storage options: per-view arrays in chunks of one view, gzip-compressed where
+    that pays (_compresses: depth and masks compress well); float point arrays contiguous and uncompressed, since
     random floats hardly compress and training reads them whole (``Dataset.sdf``)."""
     if arr.ndim == 0 or arr.size == 0:
         return {}
     if per_view and arr.ndim >= 3:
+        if not _compresses(arr[0]):
+            return dict(chunks=(1,) + arr.shape[1:])
         return dict(chunks=(1,) + arr.shape[1:], compression=COMPRESSION,
                     compression_opts=COMPRESSION_LEVEL, shuffle=arr.dtype.itemsize > 1)
     if arr.dtype.kind == "f":
@@ -60,6 +68,14 @@ def _layout(arr: np.ndarray, per_view: bool) -> dict:
     rows = max(1, min(arr.shape[0], (256 << 10) // row))
     return dict(chunks=(rows,) + arr.shape[1:], compression=COMPRESSION,
                 compression_opts=COMPRESSION_LEVEL, shuffle=arr.dtype.itemsize > 1)
+
+
+def _compresses(view: np.ndarray) -> bool:
+    """Whether gzip (after HDF5's byte shuffle) keeps at most GZIP_KEEPS_AT_MOST of one
+    view's bytes: the same answer for the same pixels, so shards stay byte-identical."""
+    raw = np.ascontiguousarray(view).view(np.uint8).reshape(-1, view.dtype.itemsize)
+    packed = zlib.compress(np.ascontiguousarray(raw.T).tobytes(), COMPRESSION_LEVEL)
+    return len(packed) <= GZIP_KEEPS_AT_MOST * raw.size
 
 
 def view_meta(arrays: dict[str, np.ndarray]) -> np.ndarray | None:
