@@ -7,7 +7,9 @@ import h5py
 import numpy as np
 import pytest
 
+from shapegen_data.errors import ShardError
 from shapegen_data.shards import open_dataset
+from shapegen_data.shards import reader as reader_module
 from shapegen_data.shards.index import DatasetState
 from shapegen_data.shards.writer import ShardWriter
 
@@ -173,19 +175,23 @@ def test_an_image_that_compresses_is_stored_with_gzip(tmp_path):
         assert np.array_equal(f["objects/a/rgb"][()], flat["rgb"])
 
 
-def test_direct_chunk_reads_equal_hdf5s(dataset, tmp_path):
+def test_direct_chunk_reads_equal_hdf5s(dataset, monkeypatch):
     """The reader decodes view chunks itself (raw, gzip, gzip + shuffle); every view of
     every image array equals HDF5's own read, and a filter it does not decode (lzf) or a
     layout other than one view per chunk goes through HDF5 with the same result."""
     out, _, ren = dataset
-    ds = open_dataset(out)
-    r = ds._render_object("a", "basic")
-    assert all(r.direct(k) is not None for k in ("rgb", "depth", "normal", "mask"))
-    for i in range(4):
-        v = ds.view("a", "basic", i)
-        for k in ("rgb", "depth", "normal", "mask"):
-            assert v[k].dtype == ren["a"][k].dtype and np.array_equal(v[k], ren["a"][k][i]), k
-    ds.close()
+    assert reader_module._libdeflate is not None  # a declared dependency
+    for inflater in (reader_module._libdeflate, None):  # libdeflate, then zlib's fallback
+        monkeypatch.setattr(reader_module, "_libdeflate", inflater)
+        ds = open_dataset(out)
+        r = ds._render_object("a", "basic")
+        assert all(r.direct(k) is not None for k in ("rgb", "depth", "normal", "mask"))
+        for i in range(4):
+            v = ds.view("a", "basic", i)
+            for k in ("rgb", "depth", "normal", "mask"):
+                assert v[k].dtype == ren["a"][k].dtype, k
+                assert np.array_equal(v[k], ren["a"][k][i]), k
+        ds.close()
     with h5py.File(out / "renders/basic/shard-00000.h5", "a") as f:
         g = f["objects/b"]
         for k, opts in (("normal", dict(chunks=(1, 16, 16, 3), compression="lzf")),
@@ -199,6 +205,19 @@ def test_direct_chunk_reads_equal_hdf5s(dataset, tmp_path):
         v = ds.view("b", "basic", i)
         for k in ("rgb", "depth", "normal", "mask"):
             assert np.array_equal(v[k], ren["b"][k][i]), k
+
+
+def test_a_corrupt_view_chunk_is_an_error_naming_the_file(dataset):
+    out, _, _ = dataset
+    path = out / "renders/basic/shard-00000.h5"
+    with h5py.File(path) as f:
+        info = f["objects/a/depth"].id.get_chunk_info_by_coord((2, 0, 0))
+    with open(path, "r+b") as fh:  # garble view 2's gzip stream
+        fh.seek(info.byte_offset + 2)
+        fh.write(bytes(16))
+    ds = open_dataset(out)
+    with pytest.raises(ShardError, match=r"shard-00000\.h5.*objects/a/depth view 2"):
+        ds.view("a", "basic", 2, fields=("depth",))
 
 
 def test_sdf_samples_come_from_the_stored_arrays(dataset):

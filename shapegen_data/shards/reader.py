@@ -185,6 +185,32 @@ def _raw_offset(d: h5py.Dataset) -> int | None:
 #: the reader decodes itself; a dataset with any other filter is read through HDF5.
 _DEFLATE, _SHUFFLE = 1, 2
 
+try:  # libdeflate inflates a view's chunks 2-4x faster than zlib (the same bytes out)
+    import deflate as _libdeflate
+except ImportError:  # an environment without it (a bare GPU node): zlib, slower
+    _libdeflate = None
+
+
+def _inflate(data: bytes, size: int) -> bytes:
+    """The zlib stream ``data`` inflated; ``size``: the bytes it must yield."""
+    if _libdeflate is not None:
+        return _libdeflate.zlib_decompress(data, size)
+    return zlib.decompress(data, bufsize=size)
+
+
+class _Where:
+    """'file: dataset view i', formatted only when an error message asks for it."""
+
+    __slots__ = ("dset", "i")
+
+    def __init__(self, dset: h5py.Dataset, i: int):
+        self.dset, self.i = dset, i
+
+    def __str__(self) -> str:
+        return f"{self.dset.file.filename}: {self.dset.name} view {self.i}"
+
+    __format__ = lambda self, spec: format(str(self), spec)  # noqa: E731
+
 
 class _ViewChunks:
     """Reads view i of a dataset stored one view per chunk straight from the file: the
@@ -231,28 +257,43 @@ class _ViewChunks:
         if where is None:  # never written: HDF5 gives the fill value
             return self.dset[i]
         offset, size, skipped = where
+        name = _Where(self.dset, i)  # named only for an error (h5py's .file costs ~50 us)
+        want = int(np.prod(self.shape)) * self.dtype.itemsize
+        active = [f for k, f in enumerate(self.filters) if not skipped >> k & 1]
+        if not active and size == want:  # stored raw: straight into the caller's array
+            out = np.empty(self.shape, self.dtype)
+            got = os.preadv(self.fd, [memoryview(out.reshape(-1).view(np.uint8))], offset)
+            if got != size:
+                raise ShardError(f"{name}: chunk ends early (read {got} of {size} bytes at "
+                                 f"{offset}): truncated?")
+            return out
         data = os.pread(self.fd, size, offset)
-        name = f"{self.dset.file.filename}: {self.dset.name} view {i}"
         if len(data) != size:
             raise ShardError(f"{name}: chunk ends early (read {len(data)} of {size} bytes at "
                              f"{offset}): truncated?")
         # the pipeline runs in order when writing; undo it backwards, skipping the filters
         # HDF5 left out for this chunk (a bit per filter in the mask)
+        out = None
         for k in reversed(range(len(self.filters))):
             if skipped >> k & 1:
                 continue
             if self.filters[k] == _DEFLATE:
                 try:
-                    data = zlib.decompress(data)
-                except zlib.error as e:
+                    data = _inflate(data, want)
+                except Exception as e:  # zlib.error, deflate.DeflateError
                     raise ShardError(f"{name}: corrupt gzip chunk ({e})") from None
-            else:
+            elif len(data) == want:  # shuffle: byte j of every element, then byte j + 1
                 item = self.dtype.itemsize
-                data = np.frombuffer(data, np.uint8).reshape(item, -1).T.tobytes()
-        want = int(np.prod(self.shape)) * self.dtype.itemsize
+                planes = np.frombuffer(data, np.uint8).reshape(item, -1)
+                out = np.empty(self.shape, self.dtype)
+                rows = out.reshape(-1).view(np.uint8).reshape(-1, item)
+                for j in range(item):  # a plane at a time: far faster than one transpose
+                    rows[:, j] = planes[j]
         if len(data) != want:
             raise ShardError(f"{name}: chunk decodes to {len(data)} bytes, not {want}")
-        return np.frombuffer(data, self.dtype).reshape(self.shape).copy()
+        if out is None:
+            out = np.frombuffer(data, self.dtype).reshape(self.shape).copy()
+        return out
 
 
 class _RenderObject:

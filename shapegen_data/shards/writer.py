@@ -2,10 +2,11 @@
 into place when complete, so a shard on disk under its final name is always whole.
 
 Views are chunked one per chunk (reading one view reads about one view's bytes) and
-compressed with gzip (shuffled), which every HDF5 reader decodes, where that saves at least a
-third of the bytes (depth, normals, masks, plain backgrounds); an array that hardly
-compresses (RGB over photographs saves about a fifth) is stored raw, since decoding it would
-cost a reader more than the bytes it saves; float point arrays are
+compressed with gzip (shuffled), which every HDF5 reader decodes, where that saves at least
+two thirds of the bytes (depth, normals and masks keep under a fifth, RGB over a plain
+background about as little); other per-view arrays (RGB over photographs keeps half to
+four fifths) are stored raw: inflating a chunk costs a reader about 5 ms per MB it yields,
+more than reading the bytes it saved from a disk; float point arrays are
 stored contiguous and uncompressed, so a training sample reads them in one go. A render
 group also holds its per-view metadata (poses, angles, lights, K) gathered in one compound
 dataset, ``view_meta``, beside the separate datasets the schema names. Files carry
@@ -38,7 +39,7 @@ COMPRESSION_LEVEL = 3
 #: crashes), so the writer refuses to start an object that might not fit.
 RESERVE_BYTES = 64 << 20
 #: A per-view array is compressed when gzip keeps at most this share of its first view.
-GZIP_KEEPS_AT_MOST = 2 / 3
+GZIP_KEEPS_AT_MOST = 1 / 3
 
 
 def _attr_value(v: Any) -> Any:
