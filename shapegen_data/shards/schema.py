@@ -2,7 +2,15 @@
 definition of every shard dataset's shape and dtype, used by the writer, the reader and verify.
 
 Schema 2 changed the index only (``index.json`` became the SQLite database ``index.sqlite``);
-the shards' layout is that of schema 1, and their ``schema`` attribute still says so."""
+the shards' layout is that of schema 1, and their ``schema`` attribute still says so.
+
+A geometry group may also carry ``sdf_order = "shuffled"`` (every geometry stage's output
+since the attribute was added; ``geometry.sampling.SDF_ORDER_ATTR``): its ``sdf_points`` and
+``sdf_values`` rows are in one uniformly random order, so n consecutive rows from a uniform
+offset are a uniform random n-subset, which is how ``Dataset.sdf`` draws them. A group
+without it (written before) is drawn from all its rows. The samples' values and multiset are
+the same either way; storage options (chunking, compression) are the writer's and not part
+of the schema: readers must take what HDF5 reports."""
 
 from __future__ import annotations
 
