@@ -2,7 +2,8 @@
 content in the original per-file layout, read the original way; and bytes per object.
 
 A training sample = one random view's rgb, depth, normal and mask, plus 2,048 random SDF
-samples of the object (``--fields`` picks the image arrays: ``rgb,depth,mask`` is what the
+samples of the object (read as the trainer reads them: ``Dataset.sdf_draw`` before the view,
+its rows after) (``--fields`` picks the image arrays: ``rgb,depth,mask`` is what the
 trainer reads for its img input). The original layout (one folder per object): a PNG per
 view for the image, the normals and the segmentation, an EXR per view for depth, and one NPZ
 of SDF samples, each opened per sample.
@@ -145,6 +146,10 @@ def reopen_files(ds) -> None:
     ds._renders.clear()
 
 
+#: docs/REPRODUCE.md's derived (not measured) SDFNet training rate on one GPU with --amp.
+GPU_SAMPLES_PER_S = 1600
+
+
 def loader_rate(ds, root: Path, uids, args, cold: bool) -> None:
     """Items/s of the trainer's ViewDataset in this process (what one DataLoader worker
     makes: a random view at 224 px, 2,048 SDF points in the 3-DOF frame), for the img input
@@ -168,7 +173,9 @@ def loader_rate(ds, root: Path, uids, args, cold: bool) -> None:
     for kind, r in rounds.items():
         print(f"one loader worker, {kind} input: {np.median(r):.1f} items/s median "
               f"(min {min(r):.1f}, max {max(r):.1f}); a step at batch 128 taking T s needs "
-              f"128 / (T x {np.median(r):.1f}) such workers")
+              f"128 / (T x {np.median(r):.1f}) such workers: "
+              f"{np.ceil(GPU_SAMPLES_PER_S / np.median(r)):.0f} at {GPU_SAMPLES_PER_S:,} "
+              f"samples/s (T = {128 / GPU_SAMPLES_PER_S:.2f} s)")
 
 
 def main() -> None:
@@ -223,8 +230,12 @@ def main() -> None:
                 if args.reopen:
                     reopen_files(reader)
                 drop_cached([root / info["geometry"], root / info["renders"][args.scene]])
-            reader.view(u, args.scene, int(rng.integers(nviews[u])), fields=fields)
-            reader.sdf(u, 2048, rng)
+            v = int(rng.integers(nviews[u]))
+            # as the trainer's ViewDataset reads: the SDF rows chosen (and the disk asked for
+            # them) first, read after the view
+            draw = reader.sdf_draw(u, 2048, rng)
+            reader.view(u, args.scene, v, fields=fields)
+            draw.read()
 
         def orig_sample():
             u = uids[rng.integers(len(uids))]

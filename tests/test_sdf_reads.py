@@ -196,3 +196,21 @@ def test_a_pickled_reader_draws_the_same_rows(built):
     assert all(np.array_equal(a, b) for a, b in zip(first, again))
     ds.close()
     clone.close()
+
+
+def test_a_draw_in_two_halves_is_the_same_draw(built, tmp_path):
+    """sdf_draw (rows chosen, disk asked) then read() gives what sdf gives, and leaves the
+    generator where sdf leaves it: the trainer's items do not depend on which it calls."""
+    out, uid = built
+    v1 = tmp_path / "v1"
+    shutil.copytree(SCHEMA1, v1)
+    for ds, u in ((open_dataset(out), uid), (open_dataset(v1), open_dataset(v1).uids[0])):
+        for n in (500, 10 ** 6):
+            a, b = np.random.default_rng(21), np.random.default_rng(21)
+            one = ds.sdf(u, n, a)
+            draw = ds.sdf_draw(u, n, b)
+            if ds.scenes:  # a view read in between, as the trainer does
+                ds.view(u, ds.scenes[0], 0)
+            two = draw.read()
+            assert all(np.array_equal(x, y) for x, y in zip(one, two))
+            assert a.integers(1 << 30) == b.integers(1 << 30)

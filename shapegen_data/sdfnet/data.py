@@ -229,6 +229,13 @@ class ViewDataset(Dataset):
         normals = self.task == "estimator" or not rgb_in
         fields = ("depth", "mask") + (("rgb",) if rgb_in or not with_sdf else ()) + (
             ("normal",) if normals else ())
+        pending = None  # the SDF rows chosen first, so their disk reads overlap the view's
+        if self.task != "estimator" and with_sdf and self.n_points > 0:
+            if rng is None:
+                rng = np.random.default_rng((self.seed, self.stream, index))
+            draw = getattr(self.reader, "sdf_draw", None)
+            if callable(draw):
+                pending = draw(uid, self.n_points, rng)
         view = view_arrays(self.reader, uid, self.renders, v, fields)
         s = self.image_size
         out: dict[str, np.ndarray] = {"index": np.int64(index), "view": np.int64(v)}
@@ -259,7 +266,9 @@ class ViewDataset(Dataset):
             return out
         if rng is None:
             rng = np.random.default_rng((self.seed, self.stream, index))
-        if self.n_points > 0:
+        if pending is not None:
+            points, values = pending.read()
+        elif self.n_points > 0:
             points, values = self.reader.sdf(uid, self.n_points, rng)
         else:  # every stored sample, in stored order (validation, as the original's -1)
             g = geometry_arrays(self.reader, uid, ("sdf_points", "sdf_values"))

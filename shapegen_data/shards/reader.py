@@ -24,8 +24,8 @@ import h5py
 import numpy as np
 
 from ..errors import InputError, ShardError
-from . import db
 from ..geometry.sampling import SDF_ORDER_ATTR, SDF_ORDER_SHUFFLED
+from . import db
 from .schema import (INDEX, INDEX_V1, RENDER_IMAGES, VIEW_META,
                      VIEW_META_PER_OBJECT, VIEW_META_PER_VIEW, object_group)
 
@@ -133,12 +133,7 @@ class _SdfArrays:
         (n,) f32; at most two contiguous reads per array (the window may wrap)."""
         first = min(n, self.total - start)
         parts = ((0, first, start), (first, n, 0))
-        for raw, row in zip(self.raw, (12, 4)):  # the disk fetches all the pieces at once
-            if raw is not None:
-                for lo, hi, src in parts:
-                    if hi > lo:
-                        os.posix_fadvise(self.fd, raw + src * row, (hi - lo) * row,
-                                         os.POSIX_FADV_WILLNEED)
+        self.prefetch(start, n)
         out = []
         for d, raw in zip((self.points, self.values), self.raw):
             a = np.empty((n,) + d.shape[1:], dtype=np.float32)
@@ -150,6 +145,16 @@ class _SdfArrays:
                         self._pread(a[lo:hi], raw + src * a.strides[0])
             out.append(a)
         return out[0], out[1]
+
+    def prefetch(self, start: int, n: int) -> None:
+        """Ask the disk for the window's pieces at once (it reads them side by side)."""
+        first = min(n, self.total - start)
+        for raw, row in zip(self.raw, (12, 4)):
+            if raw is not None:
+                for lo, hi, src in ((0, first, start), (first, n, 0)):
+                    if hi > lo:
+                        os.posix_fadvise(self.fd, raw + src * row, (hi - lo) * row,
+                                         os.POSIX_FADV_WILLNEED)
 
     def _pread(self, a: np.ndarray, offset: int) -> None:
         got = os.preadv(self.fd, [memoryview(a).cast("B")], offset)
@@ -184,6 +189,8 @@ def _raw_offset(d: h5py.Dataset) -> int | None:
 #: HDF5's filter ids (H5Z_FILTER_DEFLATE, H5Z_FILTER_SHUFFLE): the writer's pipeline, which
 #: the reader decodes itself; a dataset with any other filter is read through HDF5.
 _DEFLATE, _SHUFFLE = 1, 2
+#: The pipelines decoded here, in HDF5's order (shuffle before deflate, as h5py writes them).
+_PIPELINES = ((), (_DEFLATE,), (_SHUFFLE,), (_SHUFFLE, _DEFLATE))
 
 try:  # libdeflate inflates a view's chunks 2-4x faster than zlib (the same bytes out)
     import deflate as _libdeflate
@@ -215,9 +222,10 @@ class _Where:
 class _ViewChunks:
     """Reads view i of a dataset stored one view per chunk straight from the file: the
     chunk's place from HDF5's chunk index (kept per view), its bytes with ``os.pread``, gzip
-    undone with zlib and the byte shuffle with numpy. HDF5's own read of one chunk costs a
-    selection, a filter pipeline and copies besides the inflate (about twice the inflate
-    alone for the normals); ``prefetch`` lets the disk fetch a view's chunks at once."""
+    undone with libdeflate (zlib without it) and the byte shuffle with numpy. HDF5's own read
+    of a chunk costs a selection, its zlib inflate and copies (about twice libdeflate's
+    inflate for the normals, ten times for a mask); ``prefetch`` lets the disk fetch a view's
+    chunks at once."""
 
     __slots__ = ("dset", "fd", "filters", "shape", "dtype", "places")
 
@@ -235,7 +243,7 @@ class _ViewChunks:
             return None
         plist = dset.id.get_create_plist()
         filters = tuple(plist.get_filter(k)[0] for k in range(plist.get_nfilters()))
-        if any(f not in (_DEFLATE, _SHUFFLE) for f in filters):
+        if filters not in _PIPELINES:
             return None
         return cls(dset, fd, filters)
 
@@ -669,6 +677,21 @@ class Dataset:
             out[k] = v.copy()
         return out
 
+    def sdf_draw(self, uid: str, n: int, rng: np.random.Generator) -> "SdfDraw":
+        """``sdf(uid, n, rng)`` in two halves: the rows are chosen now (the same draws from
+        ``rng``) and the disk asked for them; ``.read()`` returns them. A caller that reads a
+        view in between (the trainer) has the SDF rows' disk reads overlap its decoding."""
+        s = self._sdf_arrays(uid)
+        total = s.total
+        if total == 0:
+            raise ShardError(f"{self.root / self.info(uid)['geometry']}: {uid} has no SDF "
+                             "samples")
+        if s.shuffled and n < total:
+            start = int(rng.integers(total))
+            s.prefetch(start, n)
+            return SdfDraw(s, start, n, None)
+        return SdfDraw(s, 0, n, rng.choice(total, size=n, replace=n > total))
+
     def sdf(self, uid: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """n SDF samples drawn at random (without replacement where there are enough):
         points (n, 3) f32 in the normalized object frame, values (n,) f32, negative inside.
@@ -678,16 +701,25 @@ class Dataset:
         end, from a uniform random offset: each draw is a uniform random n-subset, and it
         reads n rows, not N. Other groups (written before the attribute) and n >= N draw
         from all N rows, read whole (n > N: with replacement)."""
-        s = self._sdf_arrays(uid)
-        total = s.total
-        if total == 0:
-            raise ShardError(f"{self.root / self.info(uid)['geometry']}: {uid} has no SDF "
-                             "samples")
-        if s.shuffled and n < total:
-            return s.read(int(rng.integers(total)), n)
-        idx = rng.choice(total, size=n, replace=n > total)
+        return self.sdf_draw(uid, n, rng).read()
+
+
+class SdfDraw:
+    """SDF rows chosen by ``Dataset.sdf_draw``, read by ``read()`` -> (points (n, 3) f32,
+    values (n,) f32): a window of n rows from ``start`` (``index`` None), or the rows
+    ``index`` of the whole arrays."""
+
+    __slots__ = ("_arrays", "_start", "_n", "_index")
+
+    def __init__(self, arrays: _SdfArrays, start: int, n: int, index: np.ndarray | None):
+        self._arrays, self._start, self._n, self._index = arrays, start, n, index
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        s = self._arrays
+        if self._index is None:
+            return s.read(self._start, self._n)
         # One contiguous read of each array beats h5py's point selection by far.
-        return s.points[()][idx], s.values[()][idx]
+        return s.points[()][self._index], s.values[()][self._index]
 
 
 def open_dataset(out: str | Path) -> Dataset:
@@ -696,5 +728,5 @@ def open_dataset(out: str | Path) -> Dataset:
     return Dataset(out)
 
 
-__all__ = ["open_dataset", "Dataset", "read_index", "is_dataset", "index_path",
+__all__ = ["open_dataset", "Dataset", "SdfDraw", "read_index", "is_dataset", "index_path",
            "require_dataset"]
