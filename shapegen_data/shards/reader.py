@@ -216,7 +216,8 @@ class _Where:
     def __str__(self) -> str:
         return f"{self.dset.file.filename}: {self.dset.name} view {self.i}"
 
-    __format__ = lambda self, spec: format(str(self), spec)  # noqa: E731
+    def __format__(self, spec: str) -> str:
+        return format(str(self), spec)
 
 
 class _ViewChunks:
