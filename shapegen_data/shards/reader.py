@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import zlib
 from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
@@ -23,6 +24,7 @@ import h5py
 import numpy as np
 
 from ..errors import InputError, ShardError
+from ..geometry.sampling import SDF_ORDER_ATTR, SDF_ORDER_SHUFFLED
 from . import db
 from .schema import (INDEX, INDEX_V1, RENDER_IMAGES, VIEW_META,
                      VIEW_META_PER_OBJECT, VIEW_META_PER_VIEW, object_group)
@@ -97,6 +99,210 @@ def _attrs(obj: h5py.HLObject) -> dict[str, Any]:
 ENTRY_CACHE = 4096
 #: Render groups whose metadata and dataset handles a reader keeps (a few KB each).
 RENDER_CACHE = 4096
+#: Geometry groups whose SDF datasets (handles, length, order, file offsets) a reader keeps.
+SDF_CACHE = 4096
+
+
+class _SdfArrays:
+    """One object's ``sdf_points`` (N, 3) and ``sdf_values`` (N,) in an open shard: the
+    dataset handles, N, whether the rows are stored in uniformly random order (the group's
+    ``sdf_order`` attribute), and, where HDF5 keeps a dataset as one plain run of
+    native-order bytes (contiguous, unfiltered: how the writer stores float arrays), the
+    file descriptor and byte offset that let a row window be read with ``os.preadv``
+    straight into the caller's array, without HDF5's per-call selection overhead."""
+
+    __slots__ = ("group", "points", "values", "total", "shuffled", "fd", "raw")
+
+    def __init__(self, group: h5py.Group):
+        self.group = group
+        self.points, self.values = group["sdf_points"], group["sdf_values"]
+        self.total = int(self.points.shape[0])
+        if self.values.shape[0] != self.total or self.points.shape[1:] != (3,):
+            raise ShardError(f"{group.file.filename}: {group.name} sdf_points "
+                             f"{self.points.shape} and sdf_values {self.values.shape} differ")
+        order = group.attrs.get(SDF_ORDER_ATTR)
+        if isinstance(order, bytes):
+            order = order.decode()
+        self.shuffled = order == SDF_ORDER_SHUFFLED
+        self.fd = _vfd(group.file)
+        self.raw = tuple(_raw_offset(d) if self.fd is not None else None
+                         for d in (self.points, self.values))
+
+    def read(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rows start, start + 1, ... (mod N), n <= N of them: points (n, 3) f32, values
+        (n,) f32; at most two contiguous reads per array (the window may wrap)."""
+        first = min(n, self.total - start)
+        parts = ((0, first, start), (first, n, 0))
+        self.prefetch(start, n)
+        out = []
+        for d, raw in zip((self.points, self.values), self.raw):
+            a = np.empty((n,) + d.shape[1:], dtype=np.float32)
+            for lo, hi, src in parts:
+                if hi > lo:
+                    if raw is None:
+                        d.read_direct(a, np.s_[src:src + hi - lo], np.s_[lo:hi])
+                    else:
+                        self._pread(a[lo:hi], raw + src * a.strides[0])
+            out.append(a)
+        return out[0], out[1]
+
+    def prefetch(self, start: int, n: int) -> None:
+        """Ask the disk for the window's pieces at once (it reads them side by side)."""
+        first = min(n, self.total - start)
+        for raw, row in zip(self.raw, (12, 4)):
+            if raw is not None:
+                for lo, hi, src in ((0, first, start), (first, n, 0)):
+                    if hi > lo:
+                        os.posix_fadvise(self.fd, raw + src * row, (hi - lo) * row,
+                                         os.POSIX_FADV_WILLNEED)
+
+    def _pread(self, a: np.ndarray, offset: int) -> None:
+        got = os.preadv(self.fd, [memoryview(a).cast("B")], offset)
+        if got != a.nbytes:
+            raise ShardError(f"{self.group.file.filename}: {self.group.name} SDF samples end "
+                             f"early (read {got} of {a.nbytes} bytes at {offset}): truncated?")
+
+
+def _vfd(f: h5py.File) -> int | None:
+    """The OS file descriptor HDF5 reads ``f`` through (its default sec2 driver), else None."""
+    if f.driver != "sec2":
+        return None
+    try:
+        fd = f.id.get_vfd_handle()
+    except Exception:  # a driver without one: read through HDF5
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
+
+
+def _raw_offset(d: h5py.Dataset) -> int | None:
+    """Byte offset in its file of ``d``'s data where it is one plain run of native float32
+    (contiguous, no filters, no external storage), else None (then HDF5 reads it)."""
+    if d.chunks is not None or d.compression is not None or d.external \
+            or d.dtype != np.dtype("=f4"):
+        return None
+    off = d.id.get_offset()
+    if off is None or d.id.get_storage_size() != d.size * 4:
+        return None
+    return int(off)
+
+
+#: HDF5's filter ids (H5Z_FILTER_DEFLATE, H5Z_FILTER_SHUFFLE): the writer's pipeline, which
+#: the reader decodes itself; a dataset with any other filter is read through HDF5.
+_DEFLATE, _SHUFFLE = 1, 2
+#: The pipelines decoded here, in HDF5's order (shuffle before deflate, as h5py writes them).
+_PIPELINES = ((), (_DEFLATE,), (_SHUFFLE,), (_SHUFFLE, _DEFLATE))
+
+try:  # libdeflate inflates a view's chunks 2-4x faster than zlib (the same bytes out)
+    import deflate as _libdeflate
+except ImportError:  # an environment without it (a bare GPU node): zlib, slower
+    _libdeflate = None
+
+
+def _inflate(data: bytes, size: int) -> bytes:
+    """The zlib stream ``data`` inflated; ``size``: the bytes it must yield."""
+    if _libdeflate is not None:
+        return _libdeflate.zlib_decompress(data, size)
+    return zlib.decompress(data, bufsize=size)
+
+
+class _Where:
+    """'file: dataset view i', formatted only when an error message asks for it."""
+
+    __slots__ = ("dset", "i")
+
+    def __init__(self, dset: h5py.Dataset, i: int):
+        self.dset, self.i = dset, i
+
+    def __str__(self) -> str:
+        return f"{self.dset.file.filename}: {self.dset.name} view {self.i}"
+
+    def __format__(self, spec: str) -> str:
+        return format(str(self), spec)
+
+
+class _ViewChunks:
+    """Reads view i of a dataset stored one view per chunk straight from the file: the
+    chunk's place from HDF5's chunk index (kept per view), its bytes with ``os.pread``, gzip
+    undone with libdeflate (zlib without it) and the byte shuffle with numpy. HDF5's own read
+    of a chunk costs a selection, its zlib inflate and copies (about twice libdeflate's
+    inflate for the normals, ten times for a mask); ``prefetch`` lets the disk fetch a view's
+    chunks at once."""
+
+    __slots__ = ("dset", "fd", "filters", "shape", "dtype", "places")
+
+    def __init__(self, dset: h5py.Dataset, fd: int, filters: tuple[int, ...]):
+        self.dset, self.fd, self.filters = dset, fd, filters
+        self.shape, self.dtype = dset.shape[1:], dset.dtype
+        self.places: dict[int, tuple[int, int, int] | None] = {}
+
+    @classmethod
+    def of(cls, dset: h5py.Dataset, fd: int | None) -> "_ViewChunks | None":
+        """The direct reader of ``dset``, or None where HDF5 must read it (not one view per
+        chunk, another filter, a foreign byte order, no file descriptor)."""
+        if fd is None or dset.chunks != (1,) + dset.shape[1:] or dset.external \
+                or not dset.dtype.isnative or dset.dtype.kind not in "biuf":
+            return None
+        plist = dset.id.get_create_plist()
+        filters = tuple(plist.get_filter(k)[0] for k in range(plist.get_nfilters()))
+        if filters not in _PIPELINES:
+            return None
+        return cls(dset, fd, filters)
+
+    def place(self, i: int) -> tuple[int, int, int] | None:
+        """(byte offset, stored bytes, filter mask) of view i's chunk; None if unwritten."""
+        if i not in self.places:
+            info = self.dset.id.get_chunk_info_by_coord((i,) + (0,) * len(self.shape))
+            self.places[i] = None if info.byte_offset is None else (
+                int(info.byte_offset), int(info.size), int(info.filter_mask))
+        return self.places[i]
+
+    def prefetch(self, i: int) -> None:
+        where = self.place(i)
+        if where is not None:
+            os.posix_fadvise(self.fd, where[0], where[1], os.POSIX_FADV_WILLNEED)
+
+    def read(self, i: int) -> np.ndarray:
+        where = self.place(i)
+        if where is None:  # never written: HDF5 gives the fill value
+            return self.dset[i]
+        offset, size, skipped = where
+        name = _Where(self.dset, i)  # named only for an error (h5py's .file costs ~50 us)
+        want = int(np.prod(self.shape)) * self.dtype.itemsize
+        active = [f for k, f in enumerate(self.filters) if not skipped >> k & 1]
+        if not active and size == want:  # stored raw: straight into the caller's array
+            out = np.empty(self.shape, self.dtype)
+            got = os.preadv(self.fd, [memoryview(out.reshape(-1).view(np.uint8))], offset)
+            if got != size:
+                raise ShardError(f"{name}: chunk ends early (read {got} of {size} bytes at "
+                                 f"{offset}): truncated?")
+            return out
+        data = os.pread(self.fd, size, offset)
+        if len(data) != size:
+            raise ShardError(f"{name}: chunk ends early (read {len(data)} of {size} bytes at "
+                             f"{offset}): truncated?")
+        # the pipeline runs in order when writing; undo it backwards, skipping the filters
+        # HDF5 left out for this chunk (a bit per filter in the mask)
+        out = None
+        for k in reversed(range(len(self.filters))):
+            if skipped >> k & 1:
+                continue
+            if self.filters[k] == _DEFLATE:
+                try:
+                    data = _inflate(data, want)
+                except Exception as e:  # zlib.error, deflate.DeflateError
+                    raise ShardError(f"{name}: corrupt gzip chunk ({e})") from None
+            elif len(data) == want:  # shuffle: byte j of every element, then byte j + 1
+                item = self.dtype.itemsize
+                planes = np.frombuffer(data, np.uint8).reshape(item, -1)
+                out = np.empty(self.shape, self.dtype)
+                rows = out.reshape(-1).view(np.uint8).reshape(-1, item)
+                for j in range(item):  # a plane at a time: far faster than one transpose
+                    rows[:, j] = planes[j]
+        if len(data) != want:
+            raise ShardError(f"{name}: chunk decodes to {len(data)} bytes, not {want}")
+        if out is None:
+            out = np.frombuffer(data, self.dtype).reshape(self.shape).copy()
+        return out
 
 
 class _RenderObject:
@@ -104,11 +310,13 @@ class _RenderObject:
     compound ``view_meta`` in one read; a shard written before it, from its separate
     datasets), and its image datasets opened as asked for."""
 
-    __slots__ = ("group", "meta", "shared", "views", "images", "_datasets")
+    __slots__ = ("group", "meta", "shared", "views", "images", "_datasets", "_direct", "_fd")
 
     def __init__(self, group: h5py.Group):
         self.group = group
         self._datasets: dict[str, h5py.Dataset] = {}
+        self._direct: dict[str, _ViewChunks | None] = {}
+        self._fd = _vfd(group.file)
         names = set(group.keys())
         self.images = tuple(k for k in RENDER_IMAGES if k in names)
         if VIEW_META in names:
@@ -123,6 +331,21 @@ class _RenderObject:
             self.meta = {k: group[k][()] for k in VIEW_META_PER_VIEW if k in names}
             self.shared = {k: group[k][()] for k in VIEW_META_PER_OBJECT if k in names}
             self.views = int(self.dataset("rgb").shape[0])
+
+    def direct(self, name: str) -> "_ViewChunks | None":
+        """The direct chunk reader of image dataset ``name`` (None: read through HDF5)."""
+        if name not in self._direct:
+            self._direct[name] = _ViewChunks.of(self.dataset(name), self._fd)
+        return self._direct[name]
+
+    def read_views(self, i: int, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """View i of each image dataset in ``fields``: the disk is asked for all their
+        chunks first, so its reads overlap instead of following one another."""
+        direct = {k: self.direct(k) for k in fields}
+        for r in direct.values():
+            if r is not None:
+                r.prefetch(i)
+        return {k: self.dataset(k)[i] if r is None else r.read(i) for k, r in direct.items()}
 
     def dataset(self, name: str) -> h5py.Dataset:
         d = self._datasets.get(name)
@@ -184,6 +407,7 @@ class Dataset:
         self._files: OrderedDict[str, h5py.File] = OrderedDict()
         self._entries: OrderedDict[str, dict] = OrderedDict()
         self._renders: OrderedDict[tuple[str, str], _RenderObject] = OrderedDict()
+        self._sdfs: OrderedDict[tuple[str, str], _SdfArrays] = OrderedDict()
         self._uids: list[str] | None = None
         try:
             meta = db.read_meta(self._connection())
@@ -205,7 +429,7 @@ class Dataset:
     def _check_pid(self) -> None:
         if os.getpid() != self._pid:  # inherited across a fork: never reuse those handles
             self._files, self._entries, self._conn = OrderedDict(), OrderedDict(), None
-            self._renders = OrderedDict()
+            self._renders, self._sdfs = OrderedDict(), OrderedDict()
             self._pid = os.getpid()
 
     def _cursor(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
@@ -331,6 +555,8 @@ class Dataset:
             old.close()
             for key in [k for k in self._renders if k[0] == gone]:
                 del self._renders[key]  # its handles closed with the file
+            for key in [k for k in self._sdfs if k[0] == gone]:
+                del self._sdfs[key]
         return f
 
     def _group(self, rel: str | None, uid: str, what: str) -> h5py.Group:
@@ -365,8 +591,25 @@ class Dataset:
             self._renders.popitem(last=False)
         return r
 
+    def _sdf_arrays(self, uid: str) -> _SdfArrays:
+        """The cached SDF datasets of ``uid`` (attributes and offsets read once per open
+        shard)."""
+        self._check_pid()
+        rel = self.info(uid).get("geometry")
+        key = (rel or "", uid)
+        s = self._sdfs.get(key)
+        if s is not None and s.group.id.valid:
+            self._sdfs.move_to_end(key)
+            return s
+        s = _SdfArrays(self._group(rel, uid, "geometry"))
+        self._sdfs[key] = s
+        while len(self._sdfs) > SDF_CACHE:
+            self._sdfs.popitem(last=False)
+        return s
+
     def close(self) -> None:
         self._renders.clear()
+        self._sdfs.clear()
         for f in self._files.values():
             if f.id.valid:
                 f.close()
@@ -379,7 +622,7 @@ class Dataset:
         state = self.__dict__.copy()
         # each process opens its own handles and its own index connection
         state["_files"], state["_conn"], state["_entries"] = OrderedDict(), None, OrderedDict()
-        state["_renders"] = OrderedDict()
+        state["_renders"], state["_sdfs"] = OrderedDict(), OrderedDict()
         state["_uids"] = None  # read again where asked for, not shipped to every worker
         return state
 
@@ -428,24 +671,56 @@ class Dataset:
         i = i % n
         if fields is None:
             fields = r.images
-        out = {k: r.dataset(k)[i] for k in fields}
+        out = r.read_views(i, tuple(fields))
         for k, v in r.meta.items():
             out[k] = v[i].copy()  # the caller's own: the cache stays as read
         for k, v in r.shared.items():
             out[k] = v.copy()
         return out
 
+    def sdf_draw(self, uid: str, n: int, rng: np.random.Generator) -> "SdfDraw":
+        """``sdf(uid, n, rng)`` in two halves: the rows are chosen now (the same draws from
+        ``rng``) and the disk asked for them; ``.read()`` returns them. A caller that reads a
+        view in between (the trainer) has the SDF rows' disk reads overlap its decoding."""
+        s = self._sdf_arrays(uid)
+        total = s.total
+        if total == 0:
+            raise ShardError(f"{self.root / self.info(uid)['geometry']}: {uid} has no SDF "
+                             "samples")
+        if s.shuffled and n < total:
+            start = int(rng.integers(total))
+            s.prefetch(start, n)
+            return SdfDraw(s, start, n, None)
+        return SdfDraw(s, 0, n, rng.choice(total, size=n, replace=n > total))
+
     def sdf(self, uid: str, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """n SDF samples drawn at random (without replacement where there are enough):
-        points (n, 3) f32 in the normalized object frame, values (n,) f32, negative inside."""
-        g = self._geometry_group(uid)
-        pts, vals = g["sdf_points"], g["sdf_values"]
-        total = pts.shape[0]
-        if total == 0:
-            raise ShardError(f"{uid}: no SDF samples")
-        idx = rng.choice(total, size=n, replace=n > total)
+        points (n, 3) f32 in the normalized object frame, values (n,) f32, negative inside.
+
+        Samples stored in random order (the group's ``sdf_order = "shuffled"``, every
+        geometry stage's output) are read as a window of n consecutive rows, wrapping at the
+        end, from a uniform random offset: each draw is a uniform random n-subset, and it
+        reads n rows, not N. Other groups (written before the attribute) and n >= N draw
+        from all N rows, read whole (n > N: with replacement)."""
+        return self.sdf_draw(uid, n, rng).read()
+
+
+class SdfDraw:
+    """SDF rows chosen by ``Dataset.sdf_draw``, read by ``read()`` -> (points (n, 3) f32,
+    values (n,) f32): a window of n rows from ``start`` (``index`` None), or the rows
+    ``index`` of the whole arrays."""
+
+    __slots__ = ("_arrays", "_start", "_n", "_index")
+
+    def __init__(self, arrays: _SdfArrays, start: int, n: int, index: np.ndarray | None):
+        self._arrays, self._start, self._n, self._index = arrays, start, n, index
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        s = self._arrays
+        if self._index is None:
+            return s.read(self._start, self._n)
         # One contiguous read of each array beats h5py's point selection by far.
-        return pts[()][idx], vals[()][idx]
+        return s.points[()][self._index], s.values[()][self._index]
 
 
 def open_dataset(out: str | Path) -> Dataset:
@@ -454,5 +729,5 @@ def open_dataset(out: str | Path) -> Dataset:
     return Dataset(out)
 
 
-__all__ = ["open_dataset", "Dataset", "read_index", "is_dataset", "index_path",
+__all__ = ["open_dataset", "Dataset", "SdfDraw", "read_index", "is_dataset", "index_path",
            "require_dataset"]
