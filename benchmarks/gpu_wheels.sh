@@ -22,7 +22,7 @@ dir=${1:?usage: gpu_wheels.sh DIR}
 mkdir -p "$dir"
 py=${GPU_WHEELS_PYTHON_VERSION:-3.11}
 pkgs=(trimesh scipy scikit-image lazy_loader packaging libigl manifold3d fast-simplification
-      pykdtree tomli-w)
+      pykdtree tomli-w deflate)
 python3 -m pip download -q --no-deps --only-binary=:all: --dest "$dir" \
   --python-version "$py" --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
