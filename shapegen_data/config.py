@@ -571,12 +571,16 @@ class SplitPreset:
     unseen: tuple[str, ...] = _f(())
 
 
+def _shipped_presets(kind: str) -> Path:
+    """``shapegen_data/presets/<kind>``: in a checkout (and an editable install) a link to the
+    top-level folder (``splits/``, ``blender_scenes/``), the one copy; a wheel or sdist holds
+    the linked files themselves (setuptools follows the link when it collects package data)."""
+    return Path(__file__).resolve().parent / "presets" / kind
+
+
 def splits_dir() -> Path:
     """Folder of the shipped split presets (``splits/`` of the checkout)."""
-    repo = Path(__file__).resolve().parents[1] / "splits"
-    if (repo / "shapenet-13-42.toml").is_file():
-        return repo
-    return Path(__file__).resolve().parent / "presets" / "splits"  # wheel install
+    return _shipped_presets("splits")
 
 
 def split_preset_names() -> list[str]:
@@ -631,10 +635,7 @@ def scenes_dir() -> Path:
     env = os.environ.get("SHAPEGEN_SCENES_DIR")
     if env:
         return Path(env)
-    repo = Path(__file__).resolve().parents[1] / "blender_scenes"
-    if repo.is_dir():
-        return repo
-    return Path(__file__).resolve().parent / "presets"  # wheel install: copied in at build
+    return _shipped_presets("scenes")
 
 
 def preset_names() -> list[str]:

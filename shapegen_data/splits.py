@@ -20,6 +20,7 @@ Split files use the original project's JSON form: ``{"train": {category: [ids]},
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -36,15 +37,29 @@ log = logging.getLogger(__name__)
 
 SUBSETS = ("train", "val", "test")
 
-_SHAPENET = load_split_preset("shapenet-13-42")
-#: The 13 seen (training) and 42 unseen (test) ShapeNetCore.v2 synsets, as the original code
-#: lists them (reference/shapenet_classes.json), read from splits/shapenet-13-42.toml.
-SHAPENET_SEEN_13 = _SHAPENET.seen
-SHAPENET_UNSEEN_42 = _SHAPENET.unseen
-#: The shipped presets, and each source's default.
-PRESETS = tuple(split_preset_names())
+#: Each source's default preset.
 DEFAULT_PRESET = {"shapenet": "shapenet-13-42", "abc": "abc-30k",
                   "objaverse": "objaverse-counts"}
+
+
+@functools.cache
+def _shapenet_preset() -> SplitPreset:
+    return load_split_preset("shapenet-13-42")
+
+
+def __getattr__(name: str):
+    """The preset-derived names, read from ``splits/`` when first asked for (not when this
+    module is imported): ``SHAPENET_SEEN_13`` and ``SHAPENET_UNSEEN_42``, the 13 seen
+    (training) and 42 unseen (test) ShapeNetCore.v2 synsets as the original code lists them
+    (reference/shapenet_classes.json), from splits/shapenet-13-42.toml; ``PRESETS``, the
+    names of the shipped split presets."""
+    if name == "SHAPENET_SEEN_13":
+        return _shapenet_preset().seen
+    if name == "SHAPENET_UNSEEN_42":
+        return _shapenet_preset().unseen
+    if name == "PRESETS":
+        return tuple(split_preset_names())
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _rank_key(preset: str, model_id: str) -> str:
@@ -75,7 +90,7 @@ def is_preset(split: str | Path) -> bool:
     """Whether ``split`` names a split preset (a shipped name or a .toml file) rather than
     a split file (JSON)."""
     s = str(split)
-    return s in PRESETS or s.endswith(".toml")
+    return s in split_preset_names() or s.endswith(".toml")
 
 
 def make_split(records: Iterable[Record], preset: str | Path | SplitPreset

@@ -1,4 +1,13 @@
-"""Shared test fixtures: paths to the developers' fixture meshes (../shared/fixtures)."""
+"""Shared test fixtures: the developers' fixture meshes and the original's reference files.
+
+Both live in ``shared/`` beside the checkout (``../shared/fixtures``, ``../shared/reference``,
+as CI lays them out; a worktree one folder deeper finds the nearest ``shared/`` above it);
+``SHAPEGEN_FIXTURES`` and ``SHAPEGEN_REFERENCE`` override (a path that is not a folder means:
+none). Where a file is absent, only the tests that ask for it are skipped: a test asks
+through a fixture (``shapenet``, ``abc_root``, ``broken_dir``, ``backgrounds_dir``,
+``fixtures_dir``, ``reference_dir``) or through :func:`fixture_path` in its body; the pure
+tests of the same module still run.
+"""
 
 from __future__ import annotations
 
@@ -11,30 +20,39 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _fixtures() -> Path | None:
-    """SHAPEGEN_FIXTURES if set (a path that is not a folder means: none), else
-    ../shared/fixtures beside the checkout."""
-    env = os.environ.get("SHAPEGEN_FIXTURES")
-    if env is not None:
-        return Path(env) if Path(env).is_dir() else None
-    for cand in (REPO.parent / "shared" / "fixtures", Path("/work/shared/fixtures")):
-        if cand.is_dir():
-            return cand
+def _shared(name: str, env: str) -> Path | None:
+    """``$env`` if set (a path that is not a folder means: none), else the nearest
+    ``shared/<name>`` in a folder above the checkout."""
+    if env in os.environ:
+        path = Path(os.environ[env])
+        return path if path.is_dir() else None
+    for up in REPO.parents:
+        if (up / "shared" / name).is_dir():
+            return up / "shared" / name
     return None
 
 
-#: The developers' fixture meshes (../shared/fixtures). Where they are absent the paths below
-#: point nowhere and every test that uses them is skipped (see pytest_collection_modifyitems);
-#: the tests that need none (pure functions, the merge logic, configs) still run.
-HAVE_FIXTURES = _fixtures() is not None
-FIXTURES = _fixtures() or REPO / ".no-fixtures"
+_FOUND = _shared("fixtures", "SHAPEGEN_FIXTURES")
+#: Where the fixture meshes are (or would be: a path inside the checkout that does not exist
+#: where they are absent, so the paths below can be written at import and point nowhere).
+FIXTURES = _FOUND or REPO / ".no-fixtures"
 SHAPENET = FIXTURES / "shapenet" / "ShapeNetCore.v2"
 ABC = FIXTURES / "abc"
 BROKEN = FIXTURES / "broken"
 BACKGROUNDS = FIXTURES / "backgrounds"
+REFERENCE = _shared("reference", "SHAPEGEN_REFERENCE") or REPO / ".no-reference"
 SAMPLES = REPO / "shapegen_data" / "samples"
-_FIXTURE_NAMES = ("FIXTURES", "SHAPENET", "ABC", "BROKEN", "BACKGROUNDS", "make_tree")
-_FIXTURE_FIXTURES = ("fixtures_dir", "tiny_dataset")
+
+
+def fixture_path(path: Path | str) -> Path:
+    """``path`` (absolute, or relative to the fixtures folder) where it exists; otherwise the
+    calling test is skipped, naming what is missing and the variable that points to it."""
+    path = Path(path)
+    path = path if path.is_absolute() else FIXTURES / path
+    if not path.exists():
+        var = "SHAPEGEN_REFERENCE" if path.is_relative_to(REFERENCE) else "SHAPEGEN_FIXTURES"
+        pytest.skip(f"{path} not found (set {var} to the shared folder that holds it)")
+    return path
 
 
 def pytest_collection_modifyitems(config, items):
@@ -42,20 +60,42 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "tiny_dataset" in getattr(item, "fixturenames", ()):
             item.add_marker(slow)
-    if HAVE_FIXTURES:
-        return
-    skip = pytest.mark.skip(reason="fixture meshes not found: set SHAPEGEN_FIXTURES to "
-                                   "shared/fixtures")
-    for item in items:
-        module = getattr(item, "module", None)
-        uses_paths = any(getattr(module, n, None) is globals()[n] for n in _FIXTURE_NAMES)
-        if uses_paths or set(getattr(item, "fixturenames", ())) & set(_FIXTURE_FIXTURES):
-            item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
-    return FIXTURES
+    """The fixture meshes' folder (shared/fixtures)."""
+    return fixture_path(FIXTURES)
+
+
+@pytest.fixture(scope="session")
+def shapenet() -> Path:
+    """The fixtures' ShapeNetCore.v2 tree (10 models, taxonomy.json)."""
+    return fixture_path(SHAPENET)
+
+
+@pytest.fixture(scope="session")
+def abc_root() -> Path:
+    """The fixtures' ABC tree (one chunk, 4 models)."""
+    return fixture_path(ABC)
+
+
+@pytest.fixture(scope="session")
+def broken_dir() -> Path:
+    """The fixtures' broken meshes (a folder-source tree of 12 files)."""
+    return fixture_path(BROKEN)
+
+
+@pytest.fixture(scope="session")
+def backgrounds_dir() -> Path:
+    """The fixtures' background photos (for LRBg)."""
+    return fixture_path(BACKGROUNDS)
+
+
+@pytest.fixture(scope="session")
+def reference_dir() -> Path:
+    """The original project's reference files (shared/reference: its JSONs, class lists)."""
+    return fixture_path(REFERENCE)
 
 
 # --------------------------------------------------------------------------- tiny datasets
@@ -69,7 +109,9 @@ TINY_BUILD = dict(source="shapenet", views=2, resolution=32, samples=2, sdf_poin
 
 
 def make_tree(dst: Path, models=TINY_MODELS, root: Path = SHAPENET) -> Path:
-    """Copy ShapeNet-layout models (with their textures) and taxonomy.json to ``dst``."""
+    """Copy ShapeNet-layout models (with their textures) and taxonomy.json to ``dst`` (the
+    calling test is skipped where ``root`` is absent)."""
+    root = fixture_path(root)
     for m in models:
         shutil.copytree(root / m, dst / m, dirs_exist_ok=True)
     if (root / "taxonomy.json").exists():
@@ -83,7 +125,7 @@ def _shared_tmp(tmp_path_factory, worker_id: str) -> Path:
 
 
 @pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory, worker_id) -> Path:
+def tiny_dataset(tmp_path_factory, worker_id, shapenet) -> Path:
     """A dataset of TINY_MODELS (geometry, basic and lrbg renders), built once per test run
     and shared by every xdist worker. Treat it as read-only: copy it before changing it."""
     from filelock import FileLock

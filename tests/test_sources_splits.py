@@ -1,17 +1,18 @@
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from conftest import ABC, BROKEN, SHAPENET
 from shapegen_data import splits
 from shapegen_data.errors import InputError
 from shapegen_data.sources import discover
 
 
-def test_shapenet_records():
-    recs = discover(SHAPENET, "shapenet")
+def test_shapenet_records(shapenet):
+    recs = discover(shapenet, "shapenet")
     assert len(recs) == 10
     by_cat = {r.category: r for r in recs}
     car = by_cat["02958343"]
@@ -22,29 +23,29 @@ def test_shapenet_records():
     assert len({r.uid for r in recs}) == len(recs)
 
 
-def test_shapenet_without_taxonomy_warns(tmp_path: Path, caplog):
+def test_shapenet_without_taxonomy_warns(shapenet, tmp_path: Path, caplog):
     dst = tmp_path / "sn"
     m = "03797390/f7fe99a57f62e816c4f5edb6ec6503e9"
-    shutil.copytree(SHAPENET / m, dst / m)
+    shutil.copytree(shapenet / m, dst / m)
     recs = discover(dst, "shapenet")
     assert recs[0].category_name == "03797390"
     assert "taxonomy.json" in caplog.text
 
 
-def test_unreadable_taxonomy_names_file(tmp_path: Path):
+def test_unreadable_taxonomy_names_file(shapenet, tmp_path: Path):
     dst = tmp_path / "sn"
     m = "03797390/f7fe99a57f62e816c4f5edb6ec6503e9"
-    shutil.copytree(SHAPENET / m, dst / m)
+    shutil.copytree(shapenet / m, dst / m)
     (dst / "taxonomy.json").write_text("{not json")
     with pytest.raises(InputError, match="taxonomy.json"):
         discover(dst, "shapenet")
 
 
-def test_abc_and_folder_records():
-    abc = discover(ABC, "abc")
+def test_abc_and_folder_records(abc_root, broken_dir):
+    abc = discover(abc_root, "abc")
     assert [r.model_id for r in abc] == ["00000003", "00000005", "00000655", "00004494"]
     assert all(r.uid.startswith("abc_") and r.category == "abc" for r in abc)
-    folder = discover(BROKEN, "folder")
+    folder = discover(broken_dir, "folder")
     assert len(folder) == 12
     sub = [r for r in folder if r.category == "missing_files_obj"]
     assert len(sub) == 2
@@ -60,22 +61,22 @@ def test_bad_roots_name_path_and_layout(tmp_path: Path, source):
         discover(tmp_path / "empty", source)
 
 
-def test_wrong_layout_message():
+def test_wrong_layout_message(shapenet, abc_root):
     with pytest.raises(InputError, match="not a ShapeNetCore.v2 tree"):
-        discover(ABC, "shapenet")
+        discover(abc_root, "shapenet")
     with pytest.raises(InputError, match="not an ABC tree"):
-        discover(SHAPENET, "abc")
+        discover(shapenet, "abc")
 
 
-def test_uids_stable_across_copies_and_order(tmp_path: Path):
+def test_uids_stable_across_copies_and_order(shapenet, tmp_path: Path):
     # Copy the tree in reverse order under another root: same uids, same records.
     dst = tmp_path / "copy"
-    dirs = sorted(p for p in SHAPENET.rglob("*") if p.is_file())
+    dirs = sorted(p for p in shapenet.rglob("*") if p.is_file())
     for p in reversed(dirs):
-        q = dst / p.relative_to(SHAPENET)
+        q = dst / p.relative_to(shapenet)
         q.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(p, q)
-    a = [(r.uid, r.rel_path) for r in discover(SHAPENET, "shapenet")]
+    a = [(r.uid, r.rel_path) for r in discover(shapenet, "shapenet")]
     b = [(r.uid, r.rel_path) for r in discover(dst, "shapenet")]
     assert a == b
 
@@ -90,8 +91,8 @@ def _subset_of(split: dict) -> dict[str, str]:
     return out
 
 
-def test_shapenet_preset_every_model_once_unseen_in_test():
-    recs = discover(SHAPENET, "shapenet")
+def test_shapenet_preset_every_model_once_unseen_in_test(shapenet):
+    recs = discover(shapenet, "shapenet")
     sp = splits.make_split(recs, "shapenet-13-42")
     assigned = _subset_of(sp)
     assert set(assigned) == {(r.category, r.model_id) for r in recs}
@@ -102,17 +103,17 @@ def test_shapenet_preset_every_model_once_unseen_in_test():
     assert len(splits.SHAPENET_SEEN_13) == 13 and len(splits.SHAPENET_UNSEEN_42) == 42
 
 
-def test_split_cli_same_file_for_copy_in_other_order(tmp_path: Path):
+def test_split_cli_same_file_for_copy_in_other_order(shapenet, tmp_path: Path):
     from click.testing import CliRunner
     from shapegen_data.cli import main
 
     dst = tmp_path / "copy"
-    for p in sorted((p for p in SHAPENET.rglob("*") if p.is_file()), reverse=True):
-        q = dst / p.relative_to(SHAPENET)
+    for p in sorted((p for p in shapenet.rglob("*") if p.is_file()), reverse=True):
+        q = dst / p.relative_to(shapenet)
         q.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(p, q)
     r = CliRunner()
-    a = r.invoke(main, ["split", str(SHAPENET), "--source", "shapenet", "--preset",
+    a = r.invoke(main, ["split", str(shapenet), "--source", "shapenet", "--preset",
                         "shapenet-13-42", "--out", str(tmp_path / "a.json")])
     b = r.invoke(main, ["split", str(dst), "--source", "shapenet", "--preset",
                         "shapenet-13-42", "--out", str(tmp_path / "b.json")])
@@ -155,8 +156,8 @@ def test_abc_preset_counts_and_order_independence():
     assert again == small
 
 
-def test_split_file_forms_and_missing_models(tmp_path: Path, caplog):
-    recs = discover(SHAPENET, "shapenet")
+def test_split_file_forms_and_missing_models(shapenet, tmp_path: Path, caplog):
+    recs = discover(shapenet, "shapenet")
     car = next(r for r in recs if r.category == "02958343")
     p = tmp_path / "orig.json"
     p.write_text(json.dumps({"train": {"02958343": [car.model_id, "not_on_disk"]},
@@ -178,17 +179,75 @@ def test_split_file_forms_and_missing_models(tmp_path: Path, caplog):
 def test_split_presets_are_data_files_in_splits_folder():
     from shapegen_data.config import load_split_preset, splits_dir
     repo = Path(__file__).resolve().parents[1]
-    assert splits_dir() == repo / "splits"
-    pkg = repo / "shapegen_data" / "presets" / "splits"  # what an installed package reads
-    for p in sorted((repo / "splits").glob("*.toml")):
-        assert (pkg / p.name).read_text() == p.read_text(), f"{pkg / p.name} differs"
-    sn = load_split_preset("shapenet-13-42")
-    ref = json.loads((repo.parent / "shared" / "reference" / "shapenet_classes.json")
-                     .read_text()) if (repo.parent / "shared" / "reference").is_dir() else None
-    if ref is not None:
-        assert list(sn.seen) == ref["seen_13"] and list(sn.unseen) == ref["unseen_42"]
+    assert splits_dir().resolve() == repo / "splits"
+    assert splits.PRESETS == ("abc-30k", "objaverse-counts", "shapenet-13-42")
     abc = load_split_preset("abc-30k")
     assert (abc.counts.train, abc.counts.val, abc.counts.test) == (20_000, 2_500, 7_500)
+
+
+def test_one_copy_of_each_preset_and_the_package_links_to_it():
+    """``splits/`` and ``blender_scenes/`` are the only copies; the package reaches them
+    through links (shapegen_data/presets/{splits,scenes}), which the wheel resolves."""
+    from shapegen_data.config import scenes_dir
+    repo = Path(__file__).resolve().parents[1]
+    assert scenes_dir().resolve() == repo / "blender_scenes"
+    for link, target in (("splits", "splits"), ("scenes", "blender_scenes")):
+        path = repo / "shapegen_data" / "presets" / link
+        assert path.is_symlink() and path.resolve() == repo / target, path
+    tops = [d for d in repo.iterdir() if d.is_dir() and not d.name.startswith(".")
+            and d.name not in ("build", "shapegen_data")]  # the package only links
+    names = [p.name for d in tops for p in d.rglob("*.toml")]
+    assert len(names) == len(set(names)), sorted(names)  # no preset held twice
+    assert not (repo / "blender_scenes" / "splits").exists()
+
+
+def test_presets_are_read_when_asked_for_not_at_import():
+    """Importing the package, its CLI and splits.py opens no preset; the first use does."""
+    code = (
+        "import sys\n"
+        "opened = []\n"
+        "sys.addaudithook(lambda e, a: opened.append(str(a[0])) if e == 'open' and "
+        "str(a[0]).endswith('.toml') else None)\n"
+        "import shapegen_data.cli, shapegen_data.splits, shapegen_data.pipeline\n"
+        "assert opened == [], opened\n"
+        "from shapegen_data import splits\n"
+        "assert len(splits.SHAPENET_SEEN_13) == 13\n"
+        "print(opened)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().endswith("shapenet-13-42.toml']"), r.stdout
+
+
+def test_a_wheel_carries_both_presets_as_files(tmp_path):
+    """The built wheel holds the linked presets as files (a link would not survive it)."""
+    import zipfile
+    repo = Path(__file__).resolve().parents[1]
+    src = tmp_path / "src"  # a copy, so the build's build/ and egg-info stay out of the tree
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(repo / name, src / name)
+    for name in ("splits", "blender_scenes"):
+        shutil.copytree(repo / name, src / name)
+    shutil.copytree(repo / "shapegen_data", src / "shapegen_data", symlinks=True,
+                    ignore=shutil.ignore_patterns("__pycache__", "samples"))
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(src), "-w", str(tmp_path),
+                        "--no-deps", "--no-build-isolation", "--no-index", "-q"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    (whl,) = tmp_path.glob("shapegen-*.whl")
+    with zipfile.ZipFile(whl) as z:
+        got = {n: z.read(n) for n in z.namelist() if n.startswith("shapegen_data/presets/")}
+    want = {f"shapegen_data/presets/{link}/{p.name}": p.read_bytes()
+            for link, folder in (("splits", "splits"), ("scenes", "blender_scenes"))
+            for p in (repo / folder).glob("*.toml")}
+    assert got == want
+
+
+def test_shapenet_preset_is_the_originals_class_lists(reference_dir):
+    from shapegen_data.config import load_split_preset
+    ref = json.loads((reference_dir / "shapenet_classes.json").read_text())
+    sn = load_split_preset("shapenet-13-42")
+    assert list(sn.seen) == ref["seen_13"] and list(sn.unseen) == ref["unseen_42"]
 
 
 def test_a_copied_split_preset_defines_a_split(tmp_path):
