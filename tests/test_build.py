@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 from click.testing import CliRunner
 
-from conftest import BACKGROUNDS, BROKEN, REPO, TINY_BUILD, TINY_MODELS, make_tree
+from conftest import BACKGROUNDS, BROKEN, REPO, TINY_BUILD, TINY_MODELS, fixture_path, make_tree
 from shapegen_data.cli import main
 from shapegen_data.fileio import file_sha256
 from shapegen_data.pipeline import build_dataset
@@ -317,6 +317,7 @@ def test_bundled_photos_over_100_objects_warn_and_are_recorded():
     bundled, warn = check_backgrounds(lrbg, "lrbg", None, 101, None)
     assert bundled and "101 objects" in warn and "--backgrounds" in warn and "SUN397" in warn
     assert check_backgrounds(lrbg, "lrbg", None, 100, None) == (True, None)
+    fixture_path(BACKGROUNDS)
     assert check_backgrounds(lrbg, "lrbg", BACKGROUNDS, 10**6, None) == (False, None)
     assert check_backgrounds(lrbg, "lrbg", BACKGROUNDS, 10**6, "paper") == (False, None)
     assert check_backgrounds(basic, "basic", None, 10**6, "paper") == (False, None)

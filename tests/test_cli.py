@@ -5,7 +5,7 @@ import sys
 import pytest
 from click.testing import CliRunner
 
-from conftest import SHAPENET
+from conftest import SHAPENET, fixture_path
 from shapegen_data.cli import main
 
 COMMANDS = ["build", "render", "verify", "inspect", "split", "metrics", "floor", "train",
@@ -37,7 +37,7 @@ def test_bad_root_exits_2_with_one_line(tmp_path):
 
 
 def test_wrong_layout_exits_2(tmp_path):
-    r = CliRunner().invoke(main, ["split", str(SHAPENET), "--source", "abc", "--preset",
+    r = CliRunner().invoke(main, ["split", str(fixture_path(SHAPENET)), "--source", "abc", "--preset",
                                   "abc-30k", "--out", str(tmp_path / "s.json")])
     assert r.exit_code == 2 and "not an ABC tree" in r.output
 

@@ -2,6 +2,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import REFERENCE  # shared/reference beside the checkout
 from shapegen_data import config as c
 from shapegen_data.errors import ConfigError
 
@@ -122,7 +123,6 @@ def test_replace_checked_validates_values_and_nested_configs():
 
 
 # --------------------------------------------------------------------------- --profile paper
-REFERENCE = Path("/work/shared/reference")
 
 
 @pytest.mark.parametrize("name,json_name", [

@@ -16,7 +16,7 @@ import scipy.sparse as sp
 import trimesh
 from scipy.sparse.csgraph import connected_components
 
-from conftest import FIXTURES, HAVE_FIXTURES
+from conftest import ABC as ABC_DIR, BROKEN as BROKEN_DIR, SHAPENET, fixture_path
 from shapegen_data.config import GeometryConfig
 from shapegen_data.errors import MeshError
 from shapegen_data.geometry import compute_geometry
@@ -28,15 +28,11 @@ from shapegen_data.geometry.watertight import effective_offset, offset_surface
 
 REPO = Path(__file__).resolve().parents[1]
 
-
-if not HAVE_FIXTURES:
-    pytest.skip("fixture meshes not found (set SHAPEGEN_FIXTURES)", allow_module_level=True)
-FIX = FIXTURES
-SHAPENET = FIX / "shapenet" / "ShapeNetCore.v2"
+# fixture meshes: a test that uses one is skipped where it is absent (fixture_path)
 CAR = SHAPENET / "02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
 SHIP = SHAPENET / "04530566/5ab59d297f4534876dad87cc54a5dfee/models/model_normalized.obj"
 TABLE = SHAPENET / "04379243/120a3539deb2490aed22a3276032af87/models/model_normalized.obj"
-ABC = next((FIX / "abc" / "abc_0000_obj_v00" / "00000003").glob("*.obj"))
+ABC = ABC_DIR / "abc_0000_obj_v00/00000003/00000003_1ffb81a71e5b402e966b9341_trimesh_002.obj"
 
 N = 4000
 CFG = GeometryConfig(grid_resolution=128, sdf_points=N, surface_points=N, iou_points=N)
@@ -88,7 +84,7 @@ def results():
     out = {}
     for name, path in (("car", CAR), ("ship", SHIP), ("abc", ABC)):
         timings = {}
-        arrays, attrs = compute_geometry(path, CFG, seed=0, uid=name, timings=timings)
+        arrays, attrs = compute_geometry(fixture_path(path), CFG, seed=0, uid=name, timings=timings)
         out[name] = (path, arrays, attrs, timings)
     return out
 
@@ -299,7 +295,7 @@ def test_same_seed_same_arrays(results):
 
 def test_default_resolution_car_is_fast_enough_and_faithful():
     cfg = GeometryConfig(sdf_points=2000, surface_points=2000, iou_points=2000)
-    arrays, attrs = compute_geometry(CAR, cfg, seed=0, uid="car256")
+    arrays, attrs = compute_geometry(fixture_path(CAR), cfg, seed=0, uid="car256")
     assert attrs["watertight_offset"] == 0.003 and attrs["grid_resolution"] == 256
     assert attrs["simplified"] and len(arrays["mesh_faces"]) <= cfg.face_budget
     assert attrs["simplify_max_error"] <= attrs["grid_spacing"]
@@ -308,7 +304,7 @@ def test_default_resolution_car_is_fast_enough_and_faithful():
 
 
 # ----------------------------------------------------------------------------- failures
-BROKEN = sorted(p for p in (FIX / "broken").rglob("*") if p.is_file() and
+BROKEN = sorted(p for p in BROKEN_DIR.rglob("*") if p.is_file() and
                 p.suffix.lower() in (".obj", ".stl"))
 
 
@@ -330,7 +326,7 @@ def test_broken_meshes_give_valid_result_or_named_error(path):
 
 def test_empty_and_missing_files_raise_mesh_error(tmp_path):
     with pytest.raises(MeshError, match="obj_empty.obj"):
-        compute_geometry(FIX / "broken" / "obj_empty.obj", CFG, seed=0, uid="x")
+        compute_geometry(fixture_path(BROKEN_DIR / "obj_empty.obj"), CFG, seed=0, uid="x")
     with pytest.raises(MeshError, match="nope.obj"):
         compute_geometry(tmp_path / "nope.obj", CFG, seed=0, uid="x")
     bad = tmp_path / "nan.obj"
@@ -346,7 +342,7 @@ def test_empty_and_missing_files_raise_mesh_error(tmp_path):
 def test_watertight_none_requires_a_closed_mesh(tmp_path):
     cfg = GeometryConfig(watertight="none", sdf_points=500, surface_points=500, iou_points=500)
     with pytest.raises(MeshError, match="model_normalized.obj"):
-        compute_geometry(TABLE, cfg, seed=0, uid="t")  # open sheets
+        compute_geometry(fixture_path(TABLE), cfg, seed=0, uid="t")  # open sheets
     box = tmp_path / "box.obj"
     trimesh.creation.box((1, 0.5, 0.5)).export(box)
     a, attrs = compute_geometry(box, cfg, seed=0, uid="b")
@@ -356,6 +352,6 @@ def test_watertight_none_requires_a_closed_mesh(tmp_path):
 def test_alpha_wrap_option_gives_a_valid_faithful_mesh():
     cfg = GeometryConfig(watertight="alpha_wrap", grid_resolution=128, sdf_points=500,
                          surface_points=500, iou_points=500)
-    a, attrs = compute_geometry(TABLE, cfg, seed=0, uid="aw")
+    a, attrs = compute_geometry(fixture_path(TABLE), cfg, seed=0, uid="aw")
     assert_closed_oriented_manifold(a["mesh_vertices"].astype(np.float64), a["mesh_faces"])
     assert attrs["watertight_method"] == "alpha_wrap" and attrs["fidelity_within_0_01"] >= 0.97

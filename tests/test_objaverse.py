@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
-from conftest import _fixtures
+from conftest import FIXTURES
 from gltf_assets import PATHS, RIGGED_FACES, TRUCK_FACES, TRUCK_PARTS, UID, write_glb
 from gltf_assets import objaverse_tree  # noqa: F401  (the session fixture)
 from scipy import ndimage
@@ -38,7 +38,7 @@ from shapegen_data.shards.verify import verify_dataset
 from shapegen_data.sources import discover
 
 #: Khronos sample assets in the same layout, where the developers' fixtures hold them
-KHRONOS = (_fixtures() or Path("/nonexistent")) / "objaverse"
+KHRONOS = FIXTURES / "objaverse"
 KHRONOS_GLBS = sorted(KHRONOS.glob("glbs/*/*.glb")) if KHRONOS.is_dir() else []
 
 

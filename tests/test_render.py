@@ -25,7 +25,7 @@ from shapegen_data.geometry.sdf import unsigned_distance
 from shapegen_data.render import RenderJob, RenderWorker
 from shapegen_data.render.materials import sanitize_obj
 
-from conftest import SHAPENET  # noqa: E402
+from conftest import SHAPENET, fixture_path  # noqa: E402
 CAR = SHAPENET / "02958343/2cbe6850de4fa5a34a6a7ab072f22d7d/models/model_normalized.obj"
 BOWL = SHAPENET / "02880940/1b74701440c4cf51cb1c3b5a0c6562bb/models/model_normalized.obj"
 TABLE = SHAPENET / "04379243/120a3539deb2490aed22a3276032af87/models/model_normalized.obj"
@@ -37,7 +37,7 @@ POSES = PoseConfig(dof=2, views=VIEWS)
 pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
 
 def job_for(path: Path, uid: str, root: Path = SHAPENET, seed: int = 0):
-    mesh, center, scale = load_normalized(path)
+    mesh, center, scale = load_normalized(fixture_path(path))
     return RenderJob(uid, str(path), str(root), tuple(center), scale, seed), mesh
 
 
@@ -198,7 +198,7 @@ def dataset_with_textures(tmp: Path, mtl_maps: str) -> tuple[Path, Path]:
     root = tmp / "root"
     model = root / "04379243" / "x" / "models"
     model.mkdir(parents=True)
-    shutil.copy(TABLE, model / "model_normalized.obj")
+    shutil.copy(fixture_path(TABLE), model / "model_normalized.obj")
     (model / "model_normalized.mtl").write_text(
         "newmtl material_0\nKd 0.2 0.6 0.2\n" + mtl_maps + "\n")
     return root, model / "model_normalized.obj"

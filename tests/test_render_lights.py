@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import SHAPENET
+from conftest import SHAPENET, fixture_path
 
 HERE = Path(__file__).resolve().parent
 SOFA = SHAPENET / "04256520/756f665c27b349f705d26c901a1a5fe2/models/model_normalized.obj"
@@ -21,7 +21,7 @@ SOFA = SHAPENET / "04256520/756f665c27b349f705d26c901a1a5fe2/models/model_normal
 def test_a_lamp_at_power_zero_renders_as_a_hidden_one(tmp_path):
     out = tmp_path / "lamps.json"
     with open(tmp_path / "blender.log", "w") as log:
-        subprocess.run([sys.executable, str(HERE / "lamp_check.py"), str(SOFA), str(SHAPENET),
+        subprocess.run([sys.executable, str(HERE / "lamp_check.py"), str(fixture_path(SOFA)), str(SHAPENET),
                         str(out)], check=True,
                        stdout=log, stderr=log, timeout=600)
     views = json.loads(out.read_text())["views"]

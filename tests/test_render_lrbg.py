@@ -20,7 +20,7 @@ from shapegen_data.render.backgrounds import PhotoCache, list_photos
 from shapegen_data.render.plan import draw_light, draw_lights_original
 from shapegen_data.render.post import composite
 
-from conftest import FIXTURES as FIX, SHAPENET  # noqa: E402
+from conftest import FIXTURES as FIX, SHAPENET, fixture_path  # noqa: E402
 SOFA = SHAPENET / "04256520/756f665c27b349f705d26c901a1a5fe2/models/model_normalized.obj"
 TABLE = SHAPENET / "04379243/120a3539deb2490aed22a3276032af87/models/model_normalized.obj"
 PHOTOS = list_photos(FIX / "backgrounds")
@@ -32,12 +32,13 @@ SCENE = replace(load_scene("lrbg"), **{"cycles.samples": 4, "albedo": True})
 pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
 
 def job_for(path: Path, uid: str, root: Path = SHAPENET, seed: int = 0):
-    mesh, center, scale = load_normalized(path)
+    mesh, center, scale = load_normalized(fixture_path(path))
     return RenderJob(uid, str(path), str(root), tuple(center), scale, seed), mesh
 
 
 @pytest.fixture(scope="module")
 def worker(tmp_path_factory):
+    fixture_path(FIX / "backgrounds")  # PHOTOS lists it
     w = RenderWorker(SCENE, CAM, PoseConfig(dof=3, views=VIEWS), device="cpu",
                      backgrounds=PHOTOS, timeout_s=120,
                      log_path=tmp_path_factory.mktemp("lrbg") / "blender.log")
@@ -93,6 +94,7 @@ def test_lrbg_backgrounds_come_from_the_photos(sofa):
 
 
 def test_greyscale_photos_become_rgb():
+    fixture_path(FIX / "backgrounds")  # PHOTOS lists it
     grey = [i for i, p in enumerate(PHOTOS) if Image.open(p).mode == "L"]
     assert grey
     crop = PhotoCache(PHOTOS).crop(grey[0], (0, 0, 100, 100), 16)
@@ -192,7 +194,7 @@ def test_texture_outside_root_is_not_used(worker, tmp_path):
     root = tmp_path / "root"
     model = root / "04379243" / "x" / "models"
     model.mkdir(parents=True)
-    shutil.copy(TABLE, model / "model_normalized.obj")
+    shutil.copy(fixture_path(TABLE), model / "model_normalized.obj")
     Image.new("RGB", (8, 8), (255, 0, 0)).save(tmp_path / "red.png")   # outside the root
     (model / "model_normalized.mtl").write_text(
         "newmtl material_0\nKd 0.1 0.1 0.9\nmap_Kd ../../../../red.png\n")

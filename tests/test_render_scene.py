@@ -27,7 +27,7 @@ from shapegen_data.geometry.normalize import load_normalized
 from shapegen_data.render import RenderJob, RenderWorker
 from shapegen_data.shards import read_index
 
-from conftest import SHAPENET, make_tree  # noqa: E402
+from conftest import REFERENCE, SHAPENET, fixture_path, make_tree  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 REFERENCE_OBJECTS = {  # car (29k faces), airplane (9k), bowl (stored normals pointing inward)
@@ -43,7 +43,7 @@ CV_TO_BL = np.diag([1.0, -1.0, -1.0])
 pytestmark = pytest.mark.slow  # renders with Cycles or builds datasets
 
 def job_for(path: Path, uid: str, root: Path = SHAPENET):
-    mesh, center, scale = load_normalized(path)
+    mesh, center, scale = load_normalized(fixture_path(path))
     return RenderJob(uid, str(path), str(root), tuple(center), scale, 0), mesh
 
 
@@ -269,8 +269,7 @@ def test_normal_pass_is_the_face_normal_on_flat_faces(faceted, name):
 
 # --------------------------------------------------------------------------- presets and CLI
 def test_presets_for_both_datasets_follow_their_json():
-    ref = Path("/work/shared/reference")
-    ref = ref if ref.is_dir() else HERE.parents[1] / "shared" / "reference"
+    ref = fixture_path(REFERENCE)
     for names, fname in ((("basic", "lrbg"), "shapenet_rendering_parameters.json"),
                          (("abc-basic", "abc-lrbg"), "abc_rendering_parameters.json")):
         if not (ref / fname).is_file():
@@ -311,6 +310,7 @@ def test_abc_renders_carry_the_50_mm_lens_in_their_K(tmp_path):
     from shapegen_data.pipeline import build_dataset
     from shapegen_data.shards import open_dataset
     from conftest import ABC
+    fixture_path(ABC)
     out = tmp_path / "abc"
     code = build_dataset(ABC, out, source="abc", scenes=("abc-basic",), limit=1, views=1,
                          resolution=32, samples=1, sdf_points=500, surface_points=500,
