@@ -145,9 +145,9 @@ def section(table: Table, name: str, fn, *args):
 # ------------------------------------------------------------------------------ sections
 def synthetic_shards(table: Table, work: Path) -> tuple[Path, str]:
     """Real shards without Blender or the geometry stage (an offline GPU node): ray-cast
-    boxes written through the shard writer (sdfnet.synthetic), the trainer's input as a
+    boxes written through the shard writer (benchmarks/synthetic.py), the trainer's input as a
     real dataset on disk; the figures are those of the trainer, loader and eval on them."""
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: PLC0415
+    from synthetic import SyntheticDataset  # noqa: PLC0415
 
     t0 = time.perf_counter()
     n = 4 if TINY else 32

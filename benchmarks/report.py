@@ -28,7 +28,7 @@ import numpy as np
 from shapegen_data.camera import sample_views
 from shapegen_data.config import CameraConfig, PoseConfig
 from shapegen_data.report import ReportOptions, write_report
-from shapegen_data.sdfnet.synthetic import ray_cast_box
+from synthetic import ray_cast_box
 from shapegen_data.shards.index import write_index
 from shapegen_data.shards.schema import SCHEMA, shard_name
 from shapegen_data.shards.writer import ShardWriter

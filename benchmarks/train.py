@@ -36,7 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from shapegen_data.sdfnet.checkpoint import read_log  # noqa: E402
-from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
+from synthetic import SyntheticDataset  # noqa: E402
 from shapegen_data.sdfnet.train import (TrainConfig, describe_device,  # noqa: E402
                                         resolve_device, train)
 

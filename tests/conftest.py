@@ -13,11 +13,15 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# benchmarks/synthetic.py (a box dataset behind the reader API) is shared with the benchmarks;
+# appended, so no benchmark module shadows an installed one
+sys.path.append(str(REPO / "benchmarks"))
 
 
 def _shared(name: str, env: str) -> Path | None:

@@ -94,7 +94,7 @@ def test_metrics_loads_only_what_scoring_needs(tmp_path):
 
 # --------------------------------------------------------------------------- messages
 def test_inspect_uid_prints_text_unless_json(tmp_path):
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     ds = SyntheticDataset(2, views=2, resolution=16, sdf_points=1000).write(tmp_path / "ds")
     r = CliRunner().invoke(main, ["inspect", str(ds), "--uid", "box001"])
     assert r.exit_code == 0, r.output
@@ -141,7 +141,7 @@ def test_summary_names_failures_jsonl_only_when_it_has_lines(tmp_path):
 def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
     """`shapegen inspect ... | head` : the reader closing the pipe is no failure of ours, so
     no "failed: BrokenPipeError" line and no traceback at exit, and exit status 0."""
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     ds = SyntheticDataset(1, views=1, resolution=8, sdf_points=100).write(tmp_path / "ds")
     for args in (["inspect", str(ds), "--uid", "box000"], ["inspect", str(ds), "--index"]):
         p = subprocess.Popen([sys.executable, "-m", "shapegen_data.cli", *args],

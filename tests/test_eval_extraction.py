@@ -20,7 +20,7 @@ from shapegen_data.eval.extract import extract_mesh, grid_axis, sample_grid  # n
 from shapegen_data.eval.volume import STRATA_CACHE  # noqa: E402
 from shapegen_data.sdfnet.evaluate import (averages, evaluate, extraction_plan,  # noqa: E402
                                            format_table, oracle_field)
-from shapegen_data.sdfnet.synthetic import SyntheticDataset, box_mesh  # noqa: E402
+from synthetic import SyntheticDataset, box_mesh  # noqa: E402
 
 AXIS = grid_axis(64)      # the 64-cell grid over the box of side 1.7
 FINE = float(AXIS[1] - AXIS[0])   # 0.0266

@@ -18,7 +18,7 @@ from shapegen_data.eval.volume import iou_from_values, original_strata  # noqa: 
 from shapegen_data.geometry.sampling import SDFNET_BINS, SDFNET_FRACTIONS  # noqa: E402
 from shapegen_data.sdfnet.evaluate import evaluate  # noqa: E402
 from shapegen_data.sdfnet.losses import inside  # noqa: E402
-from shapegen_data.sdfnet.synthetic import SyntheticDataset, box_mesh, box_sdf  # noqa: E402
+from synthetic import SyntheticDataset, box_mesh, box_sdf  # noqa: E402
 
 
 def _oracle_cli(ds, coords, resolution):

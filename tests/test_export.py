@@ -216,7 +216,7 @@ def test_angles_reproduce_2dof_and_3dof_cameras():
 
 
 def test_export_rejects_an_unknown_render_set(tmp_path):
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     dataset = SyntheticDataset(2, views=2, resolution=16).write(tmp_path / "ds")
     r = CliRunner().invoke(main, ["export", str(dataset), "--layout", "sdfnet-original",
                                   "--scene", "nope", "--out", str(tmp_path / "x")])
@@ -266,7 +266,7 @@ def test_export_over_an_earlier_export_replaces_it_whole(dataset, tmp_path):
 
 
 def _boxes(path, **kw):
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     return SyntheticDataset(4, views=3, resolution=16, splits=("train", "test"), **kw
                             ).write(path)
 

@@ -198,7 +198,7 @@ def test_inspect_index_prints_what_read_index_returns(tmp_path):
 def _two_sets(tmp_path: Path, views: int, seed: int) -> Path:
     """A synthetic dataset with render set basic (4 views) and a second set, dusk, of
     ``views`` views rendered with ``seed``'s poses."""
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     out = SyntheticDataset(2, views=4, resolution=16).write(tmp_path / "ds")
     other = SyntheticDataset(2, views=views, resolution=16, seed=seed,
                              scene="dusk").write(tmp_path / "other")

@@ -169,7 +169,7 @@ def test_report_of_a_folder_that_is_no_dataset_exits_2(tmp_path):
 
 def test_report_of_a_synthetic_dataset_without_sources(tmp_path):
     """No source tree (root unknown): the pages say so and the 3D view shows the rest."""
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     ds = SyntheticDataset(3, views=2, resolution=16).write(tmp_path / "ds")
     r = CliRunner().invoke(main, ["report", str(ds), "--out", str(tmp_path / "site"),
                                   "--workers", "2"])
@@ -184,7 +184,7 @@ def test_report_of_a_synthetic_dataset_without_sources(tmp_path):
 def test_a_report_written_again_removes_what_the_dataset_no_longer_has(tmp_path):
     """A report into the folder of an earlier one: pages of objects that are gone, old
     listings and failure pages past the count are removed; the rest and foreign files stay."""
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     ds = SyntheticDataset(3, views=2, resolution=16).write(tmp_path / "ds")
     site = tmp_path / "site"
     args = ["report", str(ds), "--out", str(site), "--workers", "1"]
@@ -241,7 +241,7 @@ def _dataset_for_sampling(tmp_path: Path) -> Path:
     """15 objects: 12 boxes over 2 categories and 3 splits (render timings in the index, as
     a build records them), one box whose render failed too, and 3 objects that failed every
     stage; the index is edited through DatasetState, the build's own writer of it."""
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     from shapegen_data.shards.index import DatasetState
     out = SyntheticDataset(12, views=1, resolution=8, sdf_points=64, surface_points=64,
                            splits=("train", "val", "test"),

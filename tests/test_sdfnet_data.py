@@ -13,7 +13,7 @@ from shapegen_data.sdfnet.frames import frame_rotation, to_frame  # noqa: E402
 from shapegen_data.sdfnet.inputs import (  # noqa: E402
     BACKGROUND_DEPTH, IMAGENET_MEAN, IMAGENET_STD, compose_sketch, depth_range, resize_nearest,
     rgb_input, sketch_input)
-from shapegen_data.sdfnet.synthetic import SyntheticDataset, box_sdf  # noqa: E402
+from synthetic import SyntheticDataset, box_sdf  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from shapegen_data.sdfnet.checkpoint import load_checkpoint  # noqa: E402
-from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
+from synthetic import SyntheticDataset  # noqa: E402
 
 ARGS = ("train", "sdfnet", "--renders", "basic", "--batch-size", "4", "--image-size", "32",
         "--points", "64", "--device", "cpu", "--workers", "0", "--log-every", "1",

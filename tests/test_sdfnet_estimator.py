@@ -12,7 +12,7 @@ from shapegen_data.sdfnet.data import ViewDataset  # noqa: E402
 from shapegen_data.sdfnet.inputs import (BACKGROUND_DEPTH, absolute_depth,  # noqa: E402
                                          compose_sketch, sketch_input)
 from shapegen_data.sdfnet.models import SketchEstimator, SketchFromEstimate  # noqa: E402
-from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
+from synthetic import SyntheticDataset  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from click.testing import CliRunner  # noqa: E402
 
 from shapegen_data.cli import main  # noqa: E402
 from shapegen_data.sdfnet.evaluate import evaluate, extract_mesh, grid_points  # noqa: E402
-from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
+from synthetic import SyntheticDataset  # noqa: E402
 from shapegen_data.sdfnet.train import TrainConfig, train  # noqa: E402
 
 

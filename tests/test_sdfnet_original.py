@@ -15,7 +15,7 @@ from shapegen_data.sdfnet.data import VAL_STREAM  # noqa: E402
 from shapegen_data.sdfnet.inputs import (BACKGROUND_DEPTH, compose_sketch,  # noqa: E402
                                          depth_range, quantize_depth, sketch_input)
 from shapegen_data.sdfnet.losses import sdf_loss  # noqa: E402
-from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
+from synthetic import SyntheticDataset  # noqa: E402
 from shapegen_data.sdfnet.train import Trainer  # noqa: E402
 
 

@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 from shapegen_data.errors import InputError  # noqa: E402
 from shapegen_data.sdfnet.checkpoint import load_checkpoint, read_log  # noqa: E402
 from shapegen_data.sdfnet.data import TRAIN_STREAM, ViewStream  # noqa: E402
-from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: E402
+from synthetic import SyntheticDataset  # noqa: E402
 from shapegen_data.sdfnet.train import (TrainConfig, Trainer, read_losses,  # noqa: E402
                                         resolve_device, train)
 

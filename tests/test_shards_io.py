@@ -219,7 +219,7 @@ def test_second_writer_is_refused(tmp_path):
 def test_verify_checks_view_meta_against_the_datasets(tmp_path):
     """A render group whose packed view_meta disagrees with its own datasets (checksums
     right) is a problem verify names; a consistent one passes."""
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     from shapegen_data.shards.verify import verify_report
     from shapegen_data.shards.writer import view_meta
 

@@ -237,6 +237,7 @@ def test_a_wheel_carries_both_presets_as_files(tmp_path):
     (whl,) = tmp_path.glob("shapegen-*.whl")
     with zipfile.ZipFile(whl) as z:
         got = {n: z.read(n) for n in z.namelist() if n.startswith("shapegen_data/presets/")}
+        assert not [n for n in z.namelist() if n.endswith("synthetic.py")]  # a test double
     want = {f"shapegen_data/presets/{link}/{p.name}": p.read_bytes()
             for link, folder in (("splits", "splits"), ("scenes", "blender_scenes"))
             for p in (repo / folder).glob("*.toml")}

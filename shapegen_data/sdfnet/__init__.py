@@ -11,7 +11,6 @@
 - ``distributed.py``: torchrun / DistributedDataParallel, synchronized batch norm.
 - ``evaluate.py``: grid prediction (the grid itself: ``shapegen_data/eval/extract.py``),
   marching cubes, scoring, the oracle, per-category means.
-- ``synthetic.py``: an in-memory box dataset behind the reader API (tests, benchmark).
 - ``cli.py``: what ``shapegen train`` and ``shapegen eval`` call.
 
 Importing this package does not import torch; the modules above do.

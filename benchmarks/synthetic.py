@@ -1,6 +1,9 @@
 """An in-memory dataset of boxes behind the reader API of CONTRACT.md (``uids``, ``scenes``,
-``geometry``, ``view``, ``sdf``), for the trainer's tests and benchmark where no built dataset
-is at hand. Exact geometry (analytic SDF, ray-cast depth and normals), no Blender.
+``geometry``, ``view``, ``sdf``), for the tests and the benchmarks where no built dataset is
+at hand (a test double: it lives here, beside its users, not in the package; the tests find
+it through tests/conftest.py). Exact geometry (analytic SDF, ray-cast depth and normals), no
+Blender. :meth:`SyntheticDataset.write` writes it as a dataset folder through the shard
+writer and the index writer, for the real reader.
 
 Frames and units are the dataset's: boxes are centred in the normalized object frame with
 their longest side 1, views come from :func:`shapegen_data.camera.sample_views`, depth is
@@ -15,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..camera import sample_views
-from ..config import CameraConfig, PoseConfig
-from ..geometry.surface import sample_surface
-from ..shards.schema import SCHEMA, shard_name
-from ..shards.index import write_index
-from ..shards.writer import ShardWriter
+from shapegen_data.camera import sample_views
+from shapegen_data.config import CameraConfig, PoseConfig
+from shapegen_data.geometry.surface import sample_surface
+from shapegen_data.shards.schema import SCHEMA, shard_name
+from shapegen_data.shards.index import write_index
+from shapegen_data.shards.writer import ShardWriter
 
 
 def box_sdf(points: np.ndarray, half: np.ndarray) -> np.ndarray:
