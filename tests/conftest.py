@@ -4,9 +4,8 @@ Both live in ``shared/`` beside the checkout (``../shared/fixtures``, ``../share
 as CI lays them out; a worktree one folder deeper finds the nearest ``shared/`` above it);
 ``SHAPEGEN_FIXTURES`` and ``SHAPEGEN_REFERENCE`` override (a path that is not a folder means:
 none). Where a file is absent, only the tests that ask for it are skipped: a test asks
-through a fixture (``shapenet``, ``abc_root``, ``broken_dir``, ``backgrounds_dir``,
-``fixtures_dir``, ``reference_dir``) or through :func:`fixture_path` in its body; the pure
-tests of the same module still run.
+through a fixture (``shapenet``, ``abc_root``, ``broken_dir``, ``reference_dir``) or through
+:func:`fixture_path` in its body; the pure tests of the same module still run.
 """
 
 from __future__ import annotations
@@ -36,10 +35,9 @@ def _shared(name: str, env: str) -> Path | None:
     return None
 
 
-_FOUND = _shared("fixtures", "SHAPEGEN_FIXTURES")
 #: Where the fixture meshes are (or would be: a path inside the checkout that does not exist
 #: where they are absent, so the paths below can be written at import and point nowhere).
-FIXTURES = _FOUND or REPO / ".no-fixtures"
+FIXTURES = _shared("fixtures", "SHAPEGEN_FIXTURES") or REPO / ".no-fixtures"
 SHAPENET = FIXTURES / "shapenet" / "ShapeNetCore.v2"
 ABC = FIXTURES / "abc"
 BROKEN = FIXTURES / "broken"
@@ -48,11 +46,9 @@ REFERENCE = _shared("reference", "SHAPEGEN_REFERENCE") or REPO / ".no-reference"
 SAMPLES = REPO / "shapegen_data" / "samples"
 
 
-def fixture_path(path: Path | str) -> Path:
-    """``path`` (absolute, or relative to the fixtures folder) where it exists; otherwise the
+def fixture_path(path: Path) -> Path:
+    """``path`` (a file or folder under FIXTURES or REFERENCE) where it exists; otherwise the
     calling test is skipped, naming what is missing and the variable that points to it."""
-    path = Path(path)
-    path = path if path.is_absolute() else FIXTURES / path
     if not path.exists():
         var = "SHAPEGEN_REFERENCE" if path.is_relative_to(REFERENCE) else "SHAPEGEN_FIXTURES"
         pytest.skip(f"{path} not found (set {var} to the shared folder that holds it)")
@@ -64,12 +60,6 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "tiny_dataset" in getattr(item, "fixturenames", ()):
             item.add_marker(slow)
-
-
-@pytest.fixture(scope="session")
-def fixtures_dir() -> Path:
-    """The fixture meshes' folder (shared/fixtures)."""
-    return fixture_path(FIXTURES)
 
 
 @pytest.fixture(scope="session")
@@ -88,12 +78,6 @@ def abc_root() -> Path:
 def broken_dir() -> Path:
     """The fixtures' broken meshes (a folder-source tree of 12 files)."""
     return fixture_path(BROKEN)
-
-
-@pytest.fixture(scope="session")
-def backgrounds_dir() -> Path:
-    """The fixtures' background photos (for LRBg)."""
-    return fixture_path(BACKGROUNDS)
 
 
 @pytest.fixture(scope="session")
