@@ -381,7 +381,7 @@ def test_render_shards_hold_the_lights_of_every_view(tiny_dataset):
 # --------------------------------------------------------------------------- the crop
 def test_crop_box_holds_every_projected_vertex():
     from shapegen_data.render.plan import CROP_MARGIN_PX, crop_box
-    mesh, _, _ = load_normalized(REFERENCE_OBJECTS["car"])
+    mesh, _, _ = load_normalized(fixture_path(REFERENCE_OBJECTS["car"]))
     v = np.asarray(mesh.vertices, float)
     cam = CameraConfig(resolution=128)
     K = C.intrinsics(cam)
