@@ -67,7 +67,8 @@ test: install
 # Every benchmark (benchmarks/*.py but BENCH_SKIP; gpu_table.py runs from benchmarks/gpu.sh),
 # its output shown as it runs and kept in $(BENCH_LOGS)/; then each one's "BENCH" line: its
 # figure beside its baseline, both measured in that same run.
-BENCH_SKIP ?= gpu_table
+# (synthetic.py is no benchmark: the box dataset the others and the tests import)
+BENCH_SKIP ?= gpu_table synthetic
 BENCH_LOGS ?= .bench
 bench: install
 	@mkdir -p $(BENCH_LOGS); rc=0; \
