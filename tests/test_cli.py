@@ -6,7 +6,7 @@ import click
 import pytest
 from click.testing import CliRunner
 
-from conftest import SHAPENET
+from conftest import SHAPENET, fixture_path
 from shapegen_data.cli import main
 
 COMMANDS = ["build", "render", "verify", "inspect", "split", "metrics", "floor", "train",
@@ -38,7 +38,7 @@ def test_bad_root_exits_2_with_one_line(tmp_path):
 
 
 def test_wrong_layout_exits_2(tmp_path):
-    r = CliRunner().invoke(main, ["split", str(SHAPENET), "--source", "abc", "--preset",
+    r = CliRunner().invoke(main, ["split", str(fixture_path(SHAPENET)), "--source", "abc", "--preset",
                                   "abc-30k", "--out", str(tmp_path / "s.json")])
     assert r.exit_code == 2 and "not an ABC tree" in r.output
 
@@ -102,7 +102,7 @@ def test_train_options_left_out_keep_the_presets_values(tmp_path):
     TrainConfig's default) in place, though the option shows that default; one given wins."""
     pytest.importorskip("torch")
     from shapegen_data.sdfnet.checkpoint import load_checkpoint
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
 
     ds = SyntheticDataset(2, views=2, resolution=32, sdf_points=500).write(tmp_path / "ds")
     run = tmp_path / "run"
@@ -169,7 +169,7 @@ def test_metrics_loads_only_what_scoring_needs(tmp_path):
 
 # --------------------------------------------------------------------------- messages
 def test_inspect_uid_prints_text_unless_json(tmp_path):
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     ds = SyntheticDataset(2, views=2, resolution=16, sdf_points=1000).write(tmp_path / "ds")
     r = CliRunner().invoke(main, ["inspect", str(ds), "--uid", "box001"])
     assert r.exit_code == 0, r.output
@@ -216,7 +216,7 @@ def test_summary_names_failures_jsonl_only_when_it_has_lines(tmp_path):
 def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
     """`shapegen inspect ... | head` : the reader closing the pipe is no failure of ours, so
     no "failed: BrokenPipeError" line and no traceback at exit, and exit status 0."""
-    from shapegen_data.sdfnet.synthetic import SyntheticDataset
+    from synthetic import SyntheticDataset
     ds = SyntheticDataset(1, views=1, resolution=8, sdf_points=100).write(tmp_path / "ds")
     for args in (["inspect", str(ds), "--uid", "box000"], ["inspect", str(ds), "--index"]):
         p = subprocess.Popen([sys.executable, "-m", "shapegen_data.cli", *args],

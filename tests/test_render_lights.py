@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import SHAPENET
+from conftest import SHAPENET, fixture_path
 from shapegen_data.render.names import CAMERA_OBJECT, LAMP_OBJECTS
 
 HERE = Path(__file__).resolve().parent
@@ -24,8 +24,8 @@ def lamp_check(tmp_path_factory) -> dict:
     tmp = tmp_path_factory.mktemp("lamps")
     out = tmp / "lamps.json"
     with open(tmp / "blender.log", "w") as log:
-        subprocess.run([sys.executable, str(HERE / "lamp_check.py"), str(SOFA), str(SHAPENET),
-                        str(out)], check=True,
+        subprocess.run([sys.executable, str(HERE / "lamp_check.py"), str(fixture_path(SOFA)),
+                        str(SHAPENET), str(out)], check=True,
                        stdout=log, stderr=log, timeout=600)
     return json.loads(out.read_text())
 
