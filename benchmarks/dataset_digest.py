@@ -19,8 +19,10 @@ import argparse
 import hashlib
 import json
 import re
+import shutil
 import sqlite3
 import sys
+import tempfile
 from pathlib import Path
 
 import h5py
@@ -53,6 +55,11 @@ def _attr(value) -> str:
     return repr(np.asarray(value).tolist())
 
 
+#: Attribute names left out on request (``--ignore-attr``): a change that adds a mark on
+#: purpose can still be shown to leave everything else as it was.
+IGNORED: set[str] = set()
+
+
 def h5_digest(path: Path) -> str:
     h = hashlib.sha256()
     with h5py.File(path, "r") as f:
@@ -61,7 +68,7 @@ def h5_digest(path: Path) -> str:
         for name, obj in [("/", f)] + sorted(items, key=lambda t: t[0]):
             h.update(name.encode())
             for k in sorted(obj.attrs):
-                if not VOLATILE.search(k):
+                if not VOLATILE.search(k) and k not in IGNORED:
                     h.update(f"{k}={_attr(obj.attrs[k])}".encode())
             if isinstance(obj, h5py.Dataset):
                 arr = obj[()]
@@ -116,14 +123,21 @@ def digest(out: Path) -> dict[str, str]:
     return parts
 
 
+#: The sample inputs are copied here first, so builds from two checkouts record the same
+#: source paths.
+SAMPLES_COPY = Path(tempfile.gettempdir()) / "shapegen-digest-samples"
+
+
 def build_sample(out: Path) -> None:
     from shapegen_data.cli import main
-    tree = REPO / "shapegen_data" / "samples" / "shapenet" / "ShapeNetCore.v2"
+    shutil.rmtree(SAMPLES_COPY, ignore_errors=True)
+    shutil.copytree(REPO / "shapegen_data" / "samples", SAMPLES_COPY)
+    tree = SAMPLES_COPY / "shapenet" / "ShapeNetCore.v2"
     args = ["build", str(tree), "--source", "shapenet", "--out", str(out),
             "--scene", "basic", "--scene", "lrbg", "--views", "3", "--resolution", "48",
             "--samples", "2", "--grid-resolution", "64", "--sdf-points", "20000",
             "--surface-points", "20000", "--iou-points", "20000",
-            "--backgrounds", str(REPO / "shapegen_data" / "samples" / "backgrounds")]
+            "--backgrounds", str(SAMPLES_COPY / "backgrounds")]
     try:
         main(args, standalone_mode=False)
     except SystemExit as e:
@@ -135,7 +149,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("datasets", nargs="*", type=Path)
     ap.add_argument("--build", type=Path, help="build the sample dataset here first")
+    ap.add_argument("--ignore-attr", action="append", default=[],
+                    help="an HDF5 attribute name to leave out (repeatable)")
     a = ap.parse_args()
+    IGNORED.update(a.ignore_attr)
     if a.build:
         build_sample(a.build)
         a.datasets.insert(0, a.build)
