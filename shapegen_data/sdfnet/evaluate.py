@@ -225,6 +225,37 @@ def _dataset_root(reader, dataset) -> Path | None:
     return Path(root) if root is not None else None
 
 
+@dataclass(frozen=True)
+class _Predictor:
+    """What an evaluation reconstructs with: a trained run (``loaded``) or the oracle
+    (``loaded`` None), in the frame ``coords``, its representation and input, the surface
+    level, and the render set its views come from (None: no views, the oracle in ``oc``)."""
+
+    loaded: LoadedRun | None
+    coords: str
+    rep: str
+    input_kind: str
+    image_size: int
+    level: float
+    renders: str | None
+
+
+@dataclass(frozen=True)
+class _Scoring:
+    """How each object is reconstructed and scored (:func:`evaluate`'s options)."""
+
+    resolution: int
+    box: float
+    coarse: int
+    rule: str
+    pred_points: int
+    gt_points: int | None
+    convention: str
+    iou_points: int
+    chunk: int | None
+    seed: int
+
+
 def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
              coords: str | None = None, renders: str | None = None, subset: str = "test",
              resolution: int = RESOLUTION, limit: int | None = None, device: str = "auto",
@@ -253,89 +284,116 @@ def evaluate(run: str | Path | None, dataset: Any, *, oracle: bool = False,
     ``evaluated`` the number of points the function was evaluated at.
     """
     reader = open_reader(dataset)
+    pred = _load_predictor(reader, dataset, run, oracle=oracle, coords=coords,
+                           renders=renders, device=device, last=last)
+    frame_rotation(np.eye(4), pred.coords)  # validates
+    coarse, rule = extraction_plan(pred.rep, coarse)
+    scoring = _Scoring(resolution, box, coarse, rule, pred_points_for(convention, pred_points),
+                       gt_points, convention, iou_points, chunk, seed)
+    uids = _select_objects(reader, dataset, subset, pred.renders, limit)
+    table = object_table(reader)
+    root = _dataset_root(reader, dataset)
+    ds = None
+    if pred.renders is not None:
+        ds = ViewDataset(reader, uids, pred.renders, input_kind=pred.input_kind,
+                         coords=pred.coords, image_size=pred.image_size, seed=seed,
+                         depth_8bit=pred.loaded is not None and pred.loaded.config.depth_8bit)
+    out_dir = Path(write_meshes) if write_meshes else None
+    if out_dir:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    objects: dict[str, dict] = {}
+    for uid in tqdm(uids, desc="eval", disable=None if progress is None else not progress):
+        objects[uid] = _score_object(reader, uid, pred, scoring, ds, table, root, out_dir)
+    return _aggregate(objects)
+
+
+def _load_predictor(reader, dataset, run, *, oracle: bool, coords: str | None,
+                    renders: str | None, device: str, last: bool) -> _Predictor:
+    """The oracle (``oc`` unless ``coords`` says otherwise; a rotated frame needs the views'
+    rotations, from ``renders`` or the dataset's first render set), or the run loaded on
+    ``device``, its coords checked against ``coords`` and its render set the default."""
     if oracle:
-        loaded = None
         coords = coords or "oc"
-        rep, input_kind, image_size = "sdf", "gt", 32
-        level = ISO
         if renders is None and coords != "oc":
             scenes = list(getattr(reader, "scenes", []) or [])
             if not scenes:
                 raise InputError(f"{dataset}: --coords {coords} needs a render set (the "
                                  f"views' rotations) and the dataset has none")
             renders = scenes[0]
-    else:
-        if run is None:
-            raise InputError("eval needs --checkpoint RUN or --oracle")
-        loaded = load_run(run, device, last=last)
-        cfg = loaded.config
-        if coords is not None and coords != cfg.coords:
-            raise InputError(f"--coords {coords}: the run {run} predicts in {cfg.coords}")
-        coords, rep, input_kind, image_size = cfg.coords, cfg.rep, cfg.input_kind, cfg.image_size
-        level = loaded.level
-        renders = renders or cfg.renders
-    frame_rotation(np.eye(4), coords)  # validates
-    coarse, rule = extraction_plan(rep, coarse)
-    pred_points = pred_points_for(convention, pred_points)
+        return _Predictor(None, coords, "sdf", "gt", 32, ISO, renders)
+    if run is None:
+        raise InputError("eval needs --checkpoint RUN or --oracle")
+    loaded = load_run(run, device, last=last)
+    cfg = loaded.config
+    if coords is not None and coords != cfg.coords:
+        raise InputError(f"--coords {coords}: the run {run} predicts in {cfg.coords}")
+    return _Predictor(loaded, cfg.coords, cfg.rep, cfg.input_kind, cfg.image_size,
+                      loaded.level, renders or cfg.renders)
+
+
+def _select_objects(reader, dataset, subset: str, renders: str | None,
+                    limit: int | None) -> list[str]:
+    """The uids of ``subset`` (with views in ``renders`` when given), the first ``limit``."""
     uids = select_uids(reader, subset, renders)
     if limit is not None:
         uids = uids[:limit]
     if not uids:
         raise InputError(f"{dataset}: no objects in subset '{subset}'"
                          + (f" with render set '{renders}'" if renders else ""))
-    table = object_table(reader)
-    root = _dataset_root(reader, dataset)
-    ds = None
-    if renders is not None:
-        ds = ViewDataset(reader, uids, renders, input_kind=input_kind, coords=coords,
-                         image_size=image_size, seed=seed,
-                         depth_8bit=loaded is not None and loaded.config.depth_8bit)
-    out_dir = Path(write_meshes) if write_meshes else None
+    return uids
+
+
+def _score_object(reader, uid: str, pred: _Predictor, s: _Scoring, ds: ViewDataset | None,
+                  table: dict, root: Path | None, out_dir: Path | None) -> dict:
+    """One object: its view drawn from (seed, uid), the function on the grid, marching
+    cubes, the scores (and the strata IoUs, paper convention); written to ``out_dir`` when
+    given. Returns the object's row of :func:`evaluate`'s ``objects``."""
+    g = reader.geometry(uid)
+    strata = object_strata(g, uid, root, s.seed) if s.convention == "paper" else None
+    t0 = time.perf_counter()
+    item, v = None, -1
+    if ds is not None:
+        rng = rng_for(s.seed, uid, "eval_view")
+        v = int(rng.integers(num_views(reader, uid, pred.renders)))
+        item = ds.item(uid, v, with_sdf=False)
+    rot = item["rotation"] if item is not None else np.eye(3, dtype=np.float32)
+    if pred.loaded is None:
+        fn = oracle_field(g, rot)
+    else:
+        fn = network_field(pred.loaded, torch.from_numpy(item["inputs"])[None],
+                           torch.from_numpy(item["mask"])[None],
+                           torch.from_numpy(item["depth_range"])[None], s.chunk)
+    axis, volume, n_eval = sample_grid(fn, s.resolution, s.box, level=pred.level,
+                                       coarse=s.coarse, rule=s.rule)
+    verts, faces = extract_mesh(volume, axis, pred.level, inside_low=pred.rep == "sdf")
+    object_to_pred = np.eye(4)
+    object_to_pred[:3, :3] = rot
+    with warnings.catch_warnings():  # an empty prediction scores as the original's worst
+        warnings.simplefilter("ignore", EmptyPredictionWarning)
+        m = dict(score_against_object(
+            verts, faces, g, object_to_pred=object_to_pred, pred_points=s.pred_points,
+            gt_points=s.gt_points, convention=s.convention, iou_points=s.iou_points,
+            compute_iou=None if s.convention == "occnet" else False, seed=s.seed, uid=uid))
+    if strata is not None:
+        at = to_frame(strata[0], rot)
+        mesh_inside = (occupancy(verts, faces, at) if len(faces)
+                       else np.zeros(len(at), bool))  # no mesh: IoU 0, as the original
+        m["iou"] = iou_from_values(mesh_inside, strata[1])
+        m["iou_values"] = iou_from_values(inside(fn(at), pred.rep), strata[1])
+    m["seconds"] = time.perf_counter() - t0
+    m["evaluated"] = int(n_eval)
+    m["empty"] = len(faces) == 0
+    category = str(table.get(uid, {}).get("category", g.get("attrs", {}).get("category", "")))
+    m.update({"category": category, "view": v, "faces": int(len(faces))})
     if out_dir:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    objects: dict[str, dict] = {}
-    for uid in tqdm(uids, desc="eval", disable=None if progress is None else not progress):
-        g = reader.geometry(uid)
-        strata = object_strata(g, uid, root, seed) if convention == "paper" else None
-        t0 = time.perf_counter()
-        item, v = None, -1
-        if ds is not None:
-            rng = rng_for(seed, uid, "eval_view")
-            v = int(rng.integers(num_views(reader, uid, renders)))
-            item = ds.item(uid, v, with_sdf=False)
-        rot = item["rotation"] if item is not None else np.eye(3, dtype=np.float32)
-        if loaded is None:
-            fn = oracle_field(g, rot)
-        else:
-            fn = network_field(loaded, torch.from_numpy(item["inputs"])[None],
-                               torch.from_numpy(item["mask"])[None],
-                               torch.from_numpy(item["depth_range"])[None], chunk)
-        axis, volume, n_eval = sample_grid(fn, resolution, box, level=level, coarse=coarse,
-                                           rule=rule)
-        verts, faces = extract_mesh(volume, axis, level, inside_low=rep == "sdf")
-        object_to_pred = np.eye(4)
-        object_to_pred[:3, :3] = rot
-        with warnings.catch_warnings():  # an empty prediction scores as the original's worst
-            warnings.simplefilter("ignore", EmptyPredictionWarning)
-            m = dict(score_against_object(
-                verts, faces, g, object_to_pred=object_to_pred, pred_points=pred_points,
-                gt_points=gt_points, convention=convention, iou_points=iou_points,
-                compute_iou=None if convention == "occnet" else False, seed=seed, uid=uid))
-        if strata is not None:
-            at = to_frame(strata[0], rot)
-            mesh_inside = (occupancy(verts, faces, at) if len(faces)
-                           else np.zeros(len(at), bool))  # no mesh: IoU 0, as the original
-            m["iou"] = iou_from_values(mesh_inside, strata[1])
-            m["iou_values"] = iou_from_values(inside(fn(at), rep), strata[1])
-        m["seconds"] = time.perf_counter() - t0
-        m["evaluated"] = int(n_eval)
-        m["empty"] = len(faces) == 0
-        category = str(table.get(uid, {}).get("category", g.get("attrs", {}).get("category", "")))
-        m.update({"category": category, "view": v, "faces": int(len(faces))})
-        objects[uid] = m
-        if out_dir:
-            write_prediction(out_dir, uid, verts, faces, item, to_frame(g["surface_points"], rot),
-                             rot)
+        write_prediction(out_dir, uid, verts, faces, item, to_frame(g["surface_points"], rot),
+                         rot)
+    return m
+
+
+def _aggregate(objects: dict[str, dict]) -> dict[str, Any]:
+    """:func:`evaluate`'s result from its per-object rows: the per-object means, the rows,
+    :func:`averages` and the means per category and per seen / unseen group."""
     groups: dict[str, list[dict]] = defaultdict(list)
     for m in objects.values():
         groups[f"category/{m['category']}"].append(m)

@@ -302,9 +302,23 @@ class Trainer:
             return self.ends_epoch(self.step) or last
         return self.step % every == 0 or last
 
+    # ------------------------------------------------------------------ fit
     def fit(self) -> dict[str, Any]:
-        """Train to the run's end (resuming from its checkpoint); returns a summary."""
-        cfg = self.cfg
+        """Train to the run's end (resuming from its checkpoint); returns a summary:
+        ``{"step", "losses" (this call's, one a step), "resumed_from", "best"}``."""
+        self._prepare()
+        start, end = self.step, self.end_step()
+        if end is not None and start >= end:
+            self.echo(f"train: {self.run} is already at step {start} (the run ends at {end})")
+            return {"step": start, "losses": [], "resumed_from": start}
+        self._announce(start)
+        losses = self._train_steps(self._loader(start, end), start, end)
+        self.echo(f"train: {self.run} step {self.step}, loss {losses[-1]:.5g}")
+        return {"step": self.step, "losses": losses, "resumed_from": start, "best": self.best}
+
+    def _prepare(self) -> None:
+        """The run directory, the resumed (or fresh) state, the ``est`` adapter, the device's
+        memory format and, under torchrun, the DDP wrapper."""
         if self.dist.main:
             self.run.mkdir(parents=True, exist_ok=True)
         barrier(self.dist)
@@ -312,7 +326,7 @@ class Trainer:
         if self.estimator_state is not None:
             est = SketchEstimator()
             est.load_state_dict(self.estimator_state)
-            self.adapter = SketchFromEstimate(est, cfg.depth_8bit).to(self.device)
+            self.adapter = SketchFromEstimate(est, self.cfg.depth_8bit).to(self.device)
         if self.cuda:
             self.net.to(memory_format=torch.channels_last)
             if self.adapter is not None:
@@ -323,30 +337,37 @@ class Trainer:
             self.model = DistributedDataParallel(
                 self.net, device_ids=[self.device.index] if self.cuda else None,
                 broadcast_buffers=False)
-        start, end = self.step, self.end_step()
-        if end is not None and start >= end:
-            self.echo(f"train: {self.run} is already at step {start} (the run ends at {end})")
-            return {"step": start, "losses": [], "resumed_from": start}
+
+    def _announce(self, start: int) -> None:
         if start:
             self.echo(f"train: resuming {self.run} at step {start}")
         if self.dist.active:
-            self.echo(f"train: {self.dist.world} processes, {cfg.batch_size // self.dist.world} "
-                      f"items each per step, {describe_device(self.device)}")
+            self.echo(f"train: {self.dist.world} processes, "
+                      f"{self.cfg.batch_size // self.dist.world} items each per step, "
+                      f"{describe_device(self.device)}")
+
+    def _loader(self, start: int, end: int | None) -> DataLoader:
+        """The batches of steps start+1 .. end (this rank's share of each)."""
+        cfg = self.cfg
         ds = self._dataset(self.uids, TRAIN_STREAM)
         sampler = ViewStream(len(self.uids), cfg.batch_size, cfg.seed, start, end,
                              rank=self.dist.rank, world=self.dist.world)
-        loader = DataLoader(ds, batch_sampler=sampler, num_workers=cfg.workers,
-                            worker_init_fn=_worker_init, pin_memory=self.cuda)
+        return DataLoader(ds, batch_sampler=sampler, num_workers=cfg.workers,
+                          worker_init_fn=_worker_init, pin_memory=self.cuda)
+
+    def _train_steps(self, loader: DataLoader, start: int, end: int | None) -> list[float]:
+        """Step through the loader to the run's end, each step followed by its log record,
+        validation and checkpoint (:meth:`_after_step`); returns the steps' losses. Ctrl-C
+        only raises a flag: the loop stops (and saves) between steps, so a checkpoint never
+        holds weights of a step its step counter does not count."""
         self.model.train()
         bar = _progress(total=end, initial=start,
                         enabled=self.progress if self.dist.main else False,
-                        desc=f"train {cfg.task}")
+                        desc=f"train {self.cfg.task}")
         losses: list[float] = []
         t_start = time.perf_counter()
         t_ready = time.perf_counter()
         it = iter(loader)
-        # Ctrl-C only raises a flag; the loop stops (and saves) between steps, so a checkpoint
-        # never holds weights of a step its step counter does not count.
         interrupted: list[int] = []
         previous = None
         if threading.current_thread() is threading.main_thread():
@@ -355,35 +376,12 @@ class Trainer:
             while end is None or self.step < end:
                 batch = next(it)
                 t_data = time.perf_counter()
-                batch = self._to_device(batch)
-                self.optimizer.zero_grad(set_to_none=True)
-                loss = self.loss(batch)
-                self.scaler.scale(loss).backward()
-                self.scaler.step(self.optimizer)
-                self.scaler.update()
-                # the global batch's loss; synchronizes, so the step time below is real
-                value = float(mean_over_ranks(loss.detach(), self.dist))
-                self.step += 1
+                value = self._train_step(batch)
                 losses.append(value)
                 t_done = time.perf_counter()
-                last = end is not None and self.step == end
-                val = self._wants_val(last)
-                if val or last or self.step % max(cfg.log_every, 1) == 0:
-                    rec = {"step": self.step, "loss": value,
-                           "lr": self.optimizer.param_groups[0]["lr"],
-                           "epoch": self.step / self.epoch_steps,
-                           "data_time": t_data - t_ready, "step_time": t_done - t_ready,
-                           "time": t_done - t_start}
-                    if val:
-                        v = self.validate() if self.dist.main else None
-                        barrier(self.dist)
-                        if v is not None:
-                            rec.update(v)
-                            rec["best"] = self._keep_best(v)
-                    if self.dist.main:
-                        append_log(self.run, rec)
-                if val or self.step % cfg.checkpoint_every == 0 or last:
-                    self.save()
+                self._after_step(value, end is not None and self.step == end,
+                                 {"data_time": t_data - t_ready, "step_time": t_done - t_ready,
+                                  "time": t_done - t_start})
                 bar.update(1)
                 bar.set_postfix(loss=f"{value:.4g}")
                 t_ready = time.perf_counter()
@@ -397,8 +395,39 @@ class Trainer:
                 signal.signal(signal.SIGINT, previous)
             bar.close()
             barrier(self.dist)
-        self.echo(f"train: {self.run} step {self.step}, loss {losses[-1]:.5g}")
-        return {"step": self.step, "losses": losses, "resumed_from": start, "best": self.best}
+        return losses
+
+    def _train_step(self, batch: dict) -> float:
+        """One optimizer step on a loader batch; returns the global batch's loss (which
+        synchronizes, so the step's time is real) and counts the step."""
+        batch = self._to_device(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss = self.loss(batch)
+        self.scaler.scale(loss).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        value = float(mean_over_ranks(loss.detach(), self.dist))
+        self.step += 1
+        return value
+
+    def _after_step(self, value: float, last: bool, times: dict[str, float]) -> None:
+        """The step's log record (every ``log_every`` steps, at a validation and at the
+        end), its validation (and best.pt) when due, and checkpoint.pt when due."""
+        val = self._wants_val(last)
+        if val or last or self.step % max(self.cfg.log_every, 1) == 0:
+            rec = {"step": self.step, "loss": value,
+                   "lr": self.optimizer.param_groups[0]["lr"],
+                   "epoch": self.step / self.epoch_steps, **times}
+            if val:
+                v = self.validate() if self.dist.main else None
+                barrier(self.dist)
+                if v is not None:
+                    rec.update(v)
+                    rec["best"] = self._keep_best(v)
+            if self.dist.main:
+                append_log(self.run, rec)
+        if val or self.step % self.cfg.checkpoint_every == 0 or last:
+            self.save()
 
 
 def _progress(total: int, initial: int, enabled: bool | None, desc: str):
