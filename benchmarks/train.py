@@ -12,15 +12,19 @@ end of its optimizer update; its data time is how long it waited for its batch. 
 (--device cuda) the trainer uses mixed precision and channels-last, as in training.
 
 The machine's limit (issue 25; on by default, ``--no-limit`` skips it): the attainable FLOP/s
-of this device from two microbenchmarks, an fp32 matrix product (4096 x 1024 by 1024 x 1024)
-and ResNet-18's 3x3 convolution of layer2 (batch 8, 128 channels, 28 x 28, forward and
-backward), and the FLOPs of one SDFNet training step (forward and backward of the encoder on
---image-size px and the decoder on --points points, counted by torch's FlopCounterMode; the
+of this device at the step's own shapes, the better of two microbenchmarks: the decoder's
+fp32 linear layer (--batch-size x --points rows, 256 -> 256; forward, grad input and grad
+weight) and ResNet-18's 3x3 convolutions (each stage's shape at batch --batch-size and
+--image-size px, forward, grad input and grad weight; the best stage counts). A large square
+matrix product (4096 x 1024 by 1024 x 1024), the BLAS peak no layer of the step reaches, is
+measured beside them and reported for reference. The FLOPs of one SDFNet training step
+(forward and backward of the encoder and the decoder, counted by torch's FlopCounterMode; the
 optimizer's update is a few MFLOPs and left out). The microbenchmarks and the trainer's own
 compute step on one fixed batch (the model, loss, backward and Adam update exactly as
 ``train`` runs them, no data loading) alternate --rounds times; each figure is the min and the
 median of its rounds, and the step's share of the limit is the FLOPs over its min time over
-the better microbenchmark's best rate. The full loop (data path included) runs after.
+the better step-shape microbenchmark's best rate. The full loop (data path included) runs
+after.
 """
 
 from __future__ import annotations
@@ -59,12 +63,24 @@ def machine_limit(cfg: TrainConfig, rounds: int) -> dict:
 
     torch.manual_seed(0)
     a, b = torch.randn(4096, 1024), torch.randn(1024, 1024)
-    mm_flops = 2 * 4096 * 1024 * 1024
-    conv = torch.nn.Conv2d(128, 128, 3, 1, 1, bias=False)
-    x = torch.randn(8, 128, 28, 28, requires_grad=True)
-    conv_flops = 3 * 2 * 8 * 128 * 128 * 9 * 28 * 28  # forward, grad input, grad weight
+    peak_flops = 2 * 4096 * 1024 * 1024
+    n, width = cfg.batch_size * cfg.points, 256
+    lin = torch.nn.Linear(width, width)
+    h = torch.randn(n, width, requires_grad=True)
+    mm_flops = 3 * 2 * n * width * width  # forward, grad input, grad weight
 
-    def conv_step():
+    def mm_step():
+        lin.weight.grad = lin.bias.grad = h.grad = None
+        lin(h).sum().backward()
+
+    convs = []  # (conv, input, FLOPs) of each ResNet-18 stage's 3x3 convolution
+    for stage, ch in enumerate((64, 128, 256, 512)):
+        side = cfg.image_size // (4 * 2 ** stage)
+        conv = torch.nn.Conv2d(ch, ch, 3, 1, 1, bias=False)
+        x = torch.randn(cfg.batch_size, ch, side, side, requires_grad=True)
+        convs.append((conv, x, 3 * 2 * cfg.batch_size * ch * ch * 9 * side * side))
+
+    def conv_step(conv, x):
         conv.weight.grad = None
         x.grad = None
         conv(x).sum().backward()
@@ -87,22 +103,30 @@ def machine_limit(cfg: TrainConfig, rounds: int) -> dict:
             trainer.loss(batch).backward()
         step_flops = counter.get_total_flops()
         trainer.optimizer.zero_grad(set_to_none=True)
-        rows = {"matmul": [], "conv": [], "step": []}
+        names = [f"conv{i + 1}" for i in range(len(convs))]
+        flops = {"peak_matmul": peak_flops, "matmul": mm_flops, "step": step_flops,
+                 **{k: c[2] for k, c in zip(names, convs)}}
+        rows = {k: [] for k in flops}
         for _ in range(rounds):
-            rows["matmul"].append(_time(lambda: torch.mm(a, b), 8))
-            rows["conv"].append(_time(conv_step, 3))
+            rows["peak_matmul"].append(_time(lambda: torch.mm(a, b), 8))
+            rows["matmul"].append(_time(mm_step, 3))
+            for k, (conv, x, _) in zip(names, convs):
+                rows[k].append(_time(lambda: conv_step(conv, x), 3))
             rows["step"].append(_time(train_step, 1))
     best = {k: min(v) for k, v in rows.items()}
     med = {k: float(sorted(v)[len(v) // 2]) for k, v in rows.items()}
-    rate = {"matmul": mm_flops / best["matmul"], "conv": conv_flops / best["conv"],
-            "step": step_flops / best["step"]}
+    rate = {k: flops[k] / best[k] for k in flops}
+    rate_med = {k: flops[k] / med[k] for k in flops}
+    conv_best = max(names, key=rate.get)
+    rate["conv"], flops["conv"] = rate[conv_best], flops[conv_best]
+    best["conv"], med["conv"] = best[conv_best], med[conv_best]
     limit = max(rate["matmul"], rate["conv"])
-    return {"rounds": rounds, "seconds_min": best, "seconds_median": med,
-            "flops": {"matmul": mm_flops, "conv": conv_flops, "step": step_flops},
-            "flop_per_s": rate, "attainable_flop_per_s": limit,
+    return {"rounds": rounds, "seconds_min": best, "seconds_median": med, "flops": flops,
+            "flop_per_s": rate, "attainable_flop_per_s": limit, "conv_stage": conv_best,
             "step_share_of_limit": rate["step"] / limit,
-            "step_share_of_limit_median": (step_flops / med["step"])
-            / max(mm_flops / med["matmul"], conv_flops / med["conv"])}
+            "step_share_of_limit_median": rate_med["step"]
+            / max(rate_med["matmul"], *(rate_med[k] for k in names)),
+            "step_share_of_peak_matmul": rate["step"] / rate["peak_matmul"]}
 
 
 def main(argv=None) -> int:
@@ -172,19 +196,26 @@ def main(argv=None) -> int:
         print(f"  waiting on data: {100 * result['data_wait_share']:.1f}% of step time")
         if limit is not None:
             fl, r = limit["flops"], limit["flop_per_s"]
-            print(f"  machine limit ({limit['rounds']} interleaved rounds, min | median s): "
-                  f"matmul {r['matmul'] / 1e9:.1f} GFLOP/s "
+            print(f"  machine limit at the step's shapes ({limit['rounds']} interleaved rounds, "
+                  f"min | median s): linear {args.batch_size * args.points} x 256 -> 256 "
+                  f"fwd+bwd {r['matmul'] / 1e9:.1f} GFLOP/s "
                   f"({limit['seconds_min']['matmul']:.4f} | "
                   f"{limit['seconds_median']['matmul']:.4f}), conv 3x3 fwd+bwd "
-                  f"{r['conv'] / 1e9:.1f} GFLOP/s ({limit['seconds_min']['conv']:.4f} | "
+                  + ", ".join(f"{k} {r[k] / 1e9:.1f}" for k in r if k.startswith("conv")
+                              and k != "conv") + " GFLOP/s (best "
+                  f"{limit['conv_stage']}: {limit['seconds_min']['conv']:.4f} | "
                   f"{limit['seconds_median']['conv']:.4f})")
+            print(f"  for reference, a 4096 x 1024 by 1024 x 1024 matmul: "
+                  f"{r['peak_matmul'] / 1e9:.1f} GFLOP/s; the step is "
+                  f"{100 * limit['step_share_of_peak_matmul']:.0f}% of that")
             print(f"  SDFNet step: {fl['step'] / 1e9:.1f} GFLOP (forward + backward), "
                   f"{limit['seconds_min']['step']:.3f} | {limit['seconds_median']['step']:.3f} "
                   f"s compute-only = {r['step'] / 1e9:.1f} GFLOP/s")
             print(f"BENCH train limit: SDFNet step {r['step'] / 1e9:.1f} GFLOP/s | attainable "
-                  f"{limit['attainable_flop_per_s'] / 1e9:.1f} GFLOP/s (best of matmul, conv; "
-                  f"same run, interleaved) | {100 * limit['step_share_of_limit']:.0f}% of the "
-                  f"limit (median rounds {100 * limit['step_share_of_limit_median']:.0f}%; "
+                  f"{limit['attainable_flop_per_s'] / 1e9:.1f} GFLOP/s (best of linear, conv at "
+                  f"the step's shapes; same run, interleaved) | "
+                  f"{100 * limit['step_share_of_limit']:.0f}% of the limit (median rounds "
+                  f"{100 * limit['step_share_of_limit_median']:.0f}%; "
                   f"load average {result['load_average']:.1f})")
         print(f"BENCH train: {result['samples_per_s']:.2f} samples/s on {result['device']} | "
               f"no baseline of the original's trainer here; {100 * result['data_wait_share']:.1f}"

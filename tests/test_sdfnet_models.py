@@ -82,13 +82,24 @@ def test_cbn_features_last_training_matches_batch_norm_then_the_code():
         folded = a.forward_last(x, c)
         plain = b(x.transpose(1, 2), c).transpose(1, 2)  # the channels-first reference
         assert torch.allclose(folded, plain, atol=1e-5)
-        g1 = torch.autograd.grad(folded.square().sum(), (x, c))
-        g2 = torch.autograd.grad(plain.square().sum(), (x, c))
+        g1 = torch.autograd.grad(folded.square().sum(), (x, c, *a.parameters()))
+        g2 = torch.autograd.grad(plain.square().sum(), (x, c, *b.parameters()))
         for u, v in zip(g1, g2):
             assert torch.allclose(u, v, rtol=1e-4, atol=1e-4 * v.abs().max().item())
     assert int(a.bn.num_batches_tracked) == int(b.bn.num_batches_tracked) == 2
     assert torch.allclose(a.bn.running_mean, b.bn.running_mean, atol=1e-6)
     assert torch.allclose(a.bn.running_var, b.bn.running_var, rtol=1e-5)
+
+
+def test_folded_batch_norm_backward_is_the_derivative():
+    """The folded batch norm's closed-form backward against finite differences (float64),
+    for the input and the code's per-item scale and shift."""
+    from shapegen_data.sdfnet.models.sdfnet import _FoldedBatchNorm
+    x = (3 * torch.randn(2, 7, 5, dtype=torch.float64) + 1).requires_grad_()
+    gamma = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
+    beta = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda x, g, b: _FoldedBatchNorm.apply(x, g, b, 1e-5)[0], (x, gamma, beta))
 
 def test_decoder_output_depends_on_the_code():
     net = SDFNet(in_channels=3).eval()

@@ -15,7 +15,54 @@ from .resnet import ResNet18
 def _pointwise(conv: nn.Conv1d, x: torch.Tensor) -> torch.Tensor:
     """A 1x1 Conv1d applied to features-last (B, T, C_in) -> (B, T, C_out): the same
     parameters as a matrix product, about twice as fast on the CPU as the convolution."""
-    return F.linear(x, conv.weight[:, :, 0], conv.bias)
+    return F.linear(x, _matrix(conv), conv.bias)
+
+
+def _matrix(conv: nn.Conv1d) -> torch.Tensor:
+    """A 1x1 Conv1d's weight (C_out, C_in, 1) as the matrix (C_out, C_in): a view, so its
+    gradient is a reshape (indexing ``[:, :, 0]`` would zero-fill and copy a full-size
+    gradient in the backward pass, 34 of them a step)."""
+    return conv.weight.flatten(1)
+
+
+class _FoldedBatchNorm(torch.autograd.Function):
+    """Training-mode batch norm over (B, T) of features-last x (B, T, C), folded into a
+    per-item scale and shift: ``y = x * scale + shift`` (B, T, C) with ``scale = gamma *
+    rsqrt(var + eps)``, ``shift = beta - scale * mean`` for the code's gamma, beta (B, C)
+    and the biased batch statistics var, mean (C,), also returned (not differentiable) for
+    the running-statistics update.
+
+    The backward pass is batch norm's closed form in two reductions over (B, T) (the sums of
+    gy and gy * x per item and channel) and one multiply-add pass for the input's gradient,
+    where autograd through ``var_mean`` and ``addcmul`` makes a dozen passes over the
+    (B, T, C) features. Same gradients up to float rounding (test against autograd)."""
+
+    @staticmethod
+    def forward(ctx, x, gamma, beta, eps: float):
+        b, t, ch = x.shape
+        var, mean = torch.var_mean(x.reshape(b * t, ch), dim=0, correction=0)
+        rstd = torch.rsqrt(var + eps)
+        scale = gamma * rstd
+        shift = beta - scale * mean
+        ctx.save_for_backward(x, gamma, mean, rstd)
+        ctx.mark_non_differentiable(var, mean)
+        return torch.addcmul(shift[:, None, :], x, scale[:, None, :]), var, mean
+
+    @staticmethod
+    def backward(ctx, gy, _gvar, _gmean):
+        x, gamma, mean, rstd = ctx.saved_tensors
+        n = x.shape[0] * x.shape[1]
+        s1 = gy.sum(1)                            # (B, C): sum over T of gy
+        s2 = (gy * x).sum(1)                      # (B, C): sum over T of gy * x
+        g_gamma = rstd * (s2 - mean * s1)         # sum over T of gy * x_hat
+        m1 = (gamma * s1).sum(0) / n              # (C,) mean over (B, T) of d x_hat
+        m2 = (gamma * g_gamma).sum(0) / n         # (C,) mean of d x_hat * x_hat
+        # dx = rstd * (d x_hat - m1 - x_hat * m2), x_hat = (x - mean) * rstd, written as
+        # gy * scale + x * a + c with per-channel a, c: two passes over the features
+        a = -(rstd * rstd) * m2
+        gx = torch.addcmul(-rstd * m1 - a * mean, x, a)
+        gx.addcmul_(gy, (gamma * rstd)[:, None, :])
+        return gx, g_gamma, s1, None
 
 
 class ShapeEncoder(nn.Module):
@@ -53,8 +100,8 @@ class CBatchNorm(nn.Module):
     def forward_last(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """The same on features-last x (B, T, C) -> (B, T, C)."""
         b, t, ch = x.shape
-        gamma = F.linear(c, self.conv_gamma.weight[:, :, 0], self.conv_gamma.bias)
-        beta = F.linear(c, self.conv_beta.weight[:, :, 0], self.conv_beta.bias)
+        gamma = F.linear(c, _matrix(self.conv_gamma), self.conv_gamma.bias)
+        beta = F.linear(c, _matrix(self.conv_beta), self.conv_beta.bias)
         if not self.training and self.bn.track_running_stats and self.bn.running_var is not None:
             # eval: the normalization folds into the code's scale and shift (one pass)
             s = torch.rsqrt(self.bn.running_var + self.bn.eps)
@@ -70,17 +117,15 @@ class CBatchNorm(nn.Module):
         # train: the batch statistics folded into the code's scale and shift: one pass for
         # the statistics and one multiply-add, where BatchNorm1d then the code's scale and
         # shift make three passes over the (B * T, C) features (and three back)
-        var, mean = torch.var_mean(x.reshape(b * t, ch), dim=0, correction=0)
         bn = self.bn
+        y, var, mean = _FoldedBatchNorm.apply(x, gamma, beta, bn.eps)
         with torch.no_grad():  # BatchNorm1d's own running-statistics update
             bn.num_batches_tracked.add_(1)
             m = (1.0 / float(bn.num_batches_tracked) if bn.momentum is None
                  else bn.momentum)
-            bn.running_mean.lerp_(mean.detach(), m)
-            bn.running_var.lerp_(var.detach() * (b * t / (b * t - 1)), m)
-        scale = gamma * torch.rsqrt(var + bn.eps)
-        shift = beta - scale * mean
-        return torch.addcmul(shift[:, None, :], x, scale[:, None, :])
+            bn.running_mean.lerp_(mean, m)
+            bn.running_var.lerp_(var * (b * t / (b * t - 1)), m)
+        return y
 
 
 class CResnetBlock(nn.Module):
@@ -103,8 +148,9 @@ class CResnetBlock(nn.Module):
 
     def forward_last(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """The same on features-last x (B, T, width)."""
-        net = _pointwise(self.fc_0, self.actvn(self.bn_0.forward_last(x, c)))
-        return x + _pointwise(self.fc_1, self.actvn(self.bn_1.forward_last(net, c)))
+        # ReLU in place: the CBN's output is a fresh tensor no backward formula reads
+        net = _pointwise(self.fc_0, F.relu(self.bn_0.forward_last(x, c), inplace=True))
+        return x + _pointwise(self.fc_1, F.relu(self.bn_1.forward_last(net, c), inplace=True))
 
 
 class SDFDecoder(nn.Module):
@@ -126,7 +172,8 @@ class SDFDecoder(nn.Module):
         net = _pointwise(self.fc_p, points)
         for block in self.blocks:
             net = block.forward_last(net, code)
-        return _pointwise(self.fc_out, self.actvn(self.bn.forward_last(net, code))).squeeze(-1)
+        return _pointwise(self.fc_out, F.relu(self.bn.forward_last(net, code), inplace=True)
+                          ).squeeze(-1)
 
 
 class SDFNet(nn.Module):
