@@ -3,6 +3,7 @@
 
     python benchmarks/train_digest.py OUT.json          # write the digest
     python benchmarks/train_digest.py A.json B.json     # compare two: prints `identical`
+    python benchmarks/train_digest.py                   # print the digest's SHA-256
 
 Runs on 6 synthetic boxes (32 px, written through the shard writer into a temporary folder):
 an estimator run; SDFNet runs with the ``img``, ``gt`` and ``est`` inputs (validation every
@@ -118,6 +119,12 @@ def digest() -> dict:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if not argv:  # as `make bench` runs it: the digest's own hash, to compare across trees
+        text = json.dumps(digest(), indent=1, sort_keys=True) + "\n"
+        print(f"BENCH train_digest: sha256 {hashlib.sha256(text.encode()).hexdigest()[:16]} "
+              "of the fixed-seed runs and evaluations (no baseline: equal to an earlier "
+              "tree's means identical outputs)")
+        return 0
     if len(argv) == 1:
         Path(argv[0]).write_text(json.dumps(digest(), indent=1, sort_keys=True) + "\n")
         return 0
