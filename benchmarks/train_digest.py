@@ -28,11 +28,8 @@ TIMINGS = ("data_time", "step_time", "time", "seconds")
 
 
 def _synthetic():
-    try:  # the synthetic boxes may live outside the package (issue 26 item 6)
-        from shapegen_data.sdfnet.synthetic import SyntheticDataset  # noqa: PLC0415
-    except ImportError:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-        from synthetic import SyntheticDataset  # noqa: PLC0415
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/synthetic.py
+    from synthetic import SyntheticDataset  # noqa: PLC0415
     return SyntheticDataset
 
 
