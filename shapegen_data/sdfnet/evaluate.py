@@ -49,7 +49,7 @@ from ..eval.score import pred_points_for
 from ..eval.volume import iou_from_values, object_strata, occupancy
 from ..geometry.distance import MeshDistance
 from ..seeding import rng_for
-from ..splits import SHAPENET_SEEN_13
+from .. import splits
 from .checkpoint import eval_checkpoint, load_checkpoint
 from .config import TrainConfig, config_from_dict, resolve_device
 from .data import ViewDataset, num_views, object_table, open_reader, select_uids
@@ -173,7 +173,9 @@ def oracle_field(geometry: dict, rotation: np.ndarray) -> Callable[[np.ndarray],
 
 
 def group_of(category: str) -> str:
-    return "seen" if category in SHAPENET_SEEN_13 else "unseen"
+    """'seen' for the 13 training synsets of the ShapeNet preset (read when first asked
+    for), else 'unseen'."""
+    return "seen" if category in splits.SHAPENET_SEEN_13 else "unseen"
 
 
 def class_mean_of(rows: list[dict]) -> dict[str, float]:
