@@ -3,7 +3,7 @@ beside the original's 256^3 computeDistanceField on the same meshes in the same 
 
     PYTHONPATH=. python benchmarks/geometry.py [--fixtures DIR] [--repeat 3] [--json OUT]
         [--original PATH/computeDistanceField] [--sections stage,original,resolution,faces]
-        [--threads N] [--copies K]
+        [--threads N] [--copies K] [--set-fixtures K] [--set-rounds R]
 
 The baseline: the original repository's binary (SDFNet/isosurface/computeDistanceField, with
 its libraries), called exactly as its gt_gen/create_sdf.py calls it (``<obj> 256 256 256 -s
@@ -44,7 +44,8 @@ Reports, for the car (02958343, 29K faces) and ship (04530566, 50K faces) fixtur
   validate, the SDF samples' distance queries and winding numbers, surface and IoU sampling,
   fidelity, shard writing) from one mesh alone in this process, then the steady state of a
   build (the stage's pool over ``--copies`` copies, default one per process) beside the
-  original's 256^3 grid on the same mesh, alternating mesh by mesh. Its BENCH line gives the
+  original's 256^3 grid on the same mesh, alternating mesh by mesh, --set-rounds times over
+  the set (default 2; a mesh's ratio is the median of its rounds'). Its BENCH line gives the
   median ratio over the set (the goal: >= 20x);
 - ``--sections build`` (issue 25): a whole ``shapegen build --stages geometry`` of
   BUILD_MESHES (5 fixture meshes, ShapeNet layout) as a separate process, its wall time from
@@ -412,9 +413,11 @@ def profile_one(path: Path) -> dict:
 
 
 def bench_set(fix: Path, exe: Path | None, copies: int | None, fixtures: int = 0,
-              only: str | None = None) -> dict:
-    """Per mesh of the set: the per-step profile (one mesh alone), the stage's pool per mesh
-    (steady state of a build) and the original's 256^3 grid, alternating mesh by mesh."""
+              only: str | None = None, rounds: int = 1) -> dict:
+    """Per mesh of the set: the per-step profile (one mesh alone, first round), the stage's
+    pool per mesh (steady state of a build) and the original's 256^3 grid, alternating mesh
+    by mesh, ``rounds`` times over the set. A mesh's ratio is the median of its rounds'
+    (each round's original wall / our pool wall, timed back to back under the same load)."""
     folder = Path(tempfile.mkdtemp(prefix="geom_set_"))
     pool = None
     out = {}
@@ -425,21 +428,31 @@ def bench_set(fix: Path, exe: Path | None, copies: int | None, fixtures: int = 0
         pool = StagePool()
         copies = copies or pool.workers
         pool.warm(meshes[0][1])
-        for name, path in meshes:
-            row = profile_one(path)
-            row["pool"] = pool.per_mesh(path, copies)
-            if exe is not None:
-                row["original_grid_256"] = run_original(exe, path)
-                row["ratio_pool"] = row["original_grid_256"]["wall"] / row["pool"]["wall"]
-            out[name] = row
-            st, me = row["steps"], row["methods"]
-            line = " ".join(f"{k}={v:.2f}" for k, v in st.items() if k != "total")
-            meth = " ".join(f"{k}={v:.2f}" for k, v in sorted(me.items()))
-            orig = (f" | original {row['original_grid_256']['wall']:.2f} s = "
-                    f"{row['ratio_pool']:.1f}x" if exe is not None else "")
-            print(f"{name} ({row['source_faces']} faces -> {row['mesh_faces']}): alone "
-                  f"{st['total']:.2f} s [{line}] [{meth}] | pool {row['pool']['wall']:.2f} "
-                  f"s/mesh{orig}", flush=True)
+        for r in range(max(1, rounds)):
+            for name, path in meshes:
+                if r == 0:
+                    row = out[name] = profile_one(path)
+                    row["pool_rounds"], row["original_rounds"], row["ratio_rounds"] = [], [], []
+                row = out[name]
+                row["pool_rounds"].append(pool.per_mesh(path, copies))
+                row["pool"] = min(row["pool_rounds"], key=lambda x: x["wall"])
+                orig = ""
+                if exe is not None:
+                    row["original_rounds"].append(run_original(exe, path))
+                    row["ratio_rounds"].append(row["original_rounds"][-1]["wall"]
+                                               / row["pool_rounds"][-1]["wall"])
+                    row["original_grid_256"] = min(row["original_rounds"],
+                                                   key=lambda x: x["wall"])
+                    row["ratio_pool"] = float(np.median(row["ratio_rounds"]))
+                    orig = (f" | original {row['original_rounds'][-1]['wall']:.2f} s = "
+                            f"{row['ratio_rounds'][-1]:.1f}x")
+                st, me = row["steps"], row["methods"]
+                line = " ".join(f"{k}={v:.2f}" for k, v in st.items() if k != "total")
+                meth = " ".join(f"{k}={v:.2f}" for k, v in sorted(me.items()))
+                alone = (f"alone {st['total']:.2f} s [{line}] [{meth}] | " if r == 0 else "")
+                print(f"round {r} {name} ({row['source_faces']} faces -> {row['mesh_faces']}): "
+                      f"{alone}pool {row['pool_rounds'][-1]['wall']:.2f} s/mesh{orig} "
+                      f"(load {os.getloadavg()[0]:.1f})", flush=True)
     finally:
         if pool is not None:
             pool.close()
@@ -504,6 +517,9 @@ def main(argv=None):
                     help="set section: this many fixture meshes, spread evenly (default all)")
     ap.add_argument("--set-only", help="set section: only the meshes whose names start with "
                                          "one of these comma-separated prefixes")
+    ap.add_argument("--set-rounds", type=int, default=2,
+                    help="set section: rounds over the set (each mesh's ratio: the median of "
+                         "its rounds')")
     ap.add_argument("--build-rounds", type=int, default=2,
                     help="build section: rounds of build and original grids, alternating")
     ap.add_argument("--json")
@@ -566,14 +582,19 @@ def main(argv=None):
                   f"{row['cpu']:.2f} s cpu")
     if "set" in sections:
         exe = original_binary(args.original)
-        rs = bench_set(fix, exe, args.copies, args.set_fixtures, args.set_only)
+        rs = bench_set(fix, exe, args.copies, args.set_fixtures, args.set_only, args.set_rounds)
         report["set"] = rs
         pool_med = float(np.median([r["pool"]["wall"] for r in rs.values()]))
         if exe is not None:
             ratios = np.array([r["ratio_pool"] for r in rs.values()])
             orig_med = float(np.median([r["original_grid_256"]["wall"] for r in rs.values()]))
+            for name, r in rs.items():
+                print(f"{name}: ratio per round "
+                      + " ".join(f"{x:.1f}x" for x in r["ratio_rounds"])
+                      + f", median {r['ratio_pool']:.1f}x")
             bench_line = (f"BENCH geometry set: ours median {pool_med:.2f} s/mesh over "
-                          f"{len(rs)} meshes (steady state, the build's pool) | original "
+                          f"{len(rs)} meshes, {args.set_rounds} round(s) each (steady state, "
+                          f"the build's pool) | original "
                           f"256^3 grid alone median {orig_med:.2f} s/mesh | median ratio "
                           f"{np.median(ratios):.1f}x (min {ratios.min():.1f}x, max "
                           f"{ratios.max():.1f}x; load average {os.getloadavg()[0]:.1f} at end)")

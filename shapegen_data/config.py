@@ -30,7 +30,9 @@ from .errors import ConfigError
 #: keys that make builds incremental (issue: "keyed by source sha256, config hash, code version").
 #: render 3: non-contiguous edges marked sharp, so Cycles shades (and the Normal pass holds)
 #: the corner normals Blender computes on non-manifold meshes (issue 23).
-CODE_VERSIONS = {"geometry": 1, "render": 3}
+#: geometry 2: a stored mesh closed by its own indices but not once merged by position
+#: (simplification pinches) takes pseudonormal signs, as any closed mesh does (issue 25).
+CODE_VERSIONS = {"geometry": 2, "render": 3}
 
 
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None,

@@ -10,8 +10,9 @@ seams, as ShapeNet's are, is the mesh merged; pseudonormals over the split indic
 seam as a boundary, and beside a sharp edge a point came back inside with the right
 magnitude).
 - A mesh that is closed and consistently oriented once merged (every edge in exactly two
-  faces, once each way: the geometry stage's watertight meshes, a closed mesh split at seams)
-  takes the sign of the angle-weighted pseudonormal of the nearest feature (face, edge or
+  faces, once each way: the geometry stage's watertight meshes, a closed mesh split at seams),
+  or by its own indices where merging would join two sheets (a simplified watertight mesh
+  pinched where thin walls meet: its pseudonormals are then over its own indices), takes the sign of the angle-weighted pseudonormal of the nearest feature (face, edge or
   vertex; Baerentzen and Aanaes 2005): on such a surface it is the winding number's sign
   wherever the surface does not pass through itself, at no cost beyond the nearest-triangle
   query.
@@ -35,6 +36,7 @@ the caller's order.
 
 from __future__ import annotations
 
+import operator
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -64,6 +66,9 @@ WINDING_CLEAR = 0.25
 #: libigl's fast winding number: Taylor expansion order and accuracy (Barnes-Hut beta; its
 #: recommended 2: the far-field error stays far below WINDING_CLEAR).
 WINDING_ORDER, WINDING_ACCURACY = 2, 2.0
+
+#: What a query reads from each of fcpw's interactions.
+_PRIMITIVE, _DISTANCE = operator.attrgetter("primitive_index"), operator.attrgetter("d")
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOLS_LOCK = threading.Lock()
@@ -248,10 +253,10 @@ class MeshDistance:
             def run(a, b):
                 inter = _fcpw.interaction_3D_list()
                 self._scene.find_closest_points(p32[a:b], r2[a:b], inter)
-                if what == "face":
-                    out[a:b] = [i.primitive_index for i in inter]
-                else:
-                    out[a:b] = [i.d for i in inter]
+                # fromiter over an attrgetter: a third of a list comprehension's time, and
+                # this runs under the GIL, beside no other work
+                out[a:b] = np.fromiter(map(_PRIMITIVE if what == "face" else _DISTANCE, inter),
+                                       dtype=out.dtype, count=b - a)
 
             # fcpw holds the GIL: chunks in this thread (the pool gains nothing here)
             map_chunks(run, len(p), 1)
@@ -350,6 +355,13 @@ class MeshDistance:
         seam changes nothing."""
         if self._pseudo is None:
             v, f = self.vertices, weld_by_position(self.vertices, self.faces)
+            closed = is_closed_oriented(f, len(v))
+            if not closed and is_closed_oriented(self.faces, len(v)):
+                # Closed by its own indices, not once merged: distinct vertices share a
+                # position (quadric simplification pinches a surface where two sheets
+                # meet, at the 0.003 offset's thin walls). Its own connectivity is then the
+                # surface's, and merging would make its edges non-manifold.
+                f, closed = self.faces, True
             tri = v[self.faces]
             n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
             ln = np.linalg.norm(n, axis=1, keepdims=True)
@@ -371,7 +383,7 @@ class MeshDistance:
             rep = np.repeat(n, 3, axis=0)
             en = np.stack([np.bincount(inverse, weights=rep[:, j]) for j in range(3)], axis=1)
             self._pseudo = (n, vn, en[inverse].reshape(-1, 3, 3), f)
-            self._closed = is_closed_oriented(f, len(v))
+            self._closed = closed
         return self._pseudo
 
     def inside(self, points: np.ndarray) -> np.ndarray:
@@ -389,7 +401,9 @@ class MeshDistance:
         out = w > 0.5
         unsure = np.abs(w - 0.5) < WINDING_CLEAR
         if unsure.any():
-            out[unsure] = self.signed(p[unsure]) < 0
+            # signed() would take the winding number of these points again, only to find it
+            # unclear and fall back to the pseudonormals: go to them directly
+            out[unsure] = self._signed(p[unsure], np.inf, winding=False) < 0
         return out
 
     def signed(self, points: np.ndarray, max_distance: float = np.inf) -> np.ndarray:
@@ -398,9 +412,15 @@ class MeshDistance:
         where no face lies within max_distance (a bound the BVH prunes with: the values
         within it are those of an unbounded query). Chunked over the thread pool (see the
         module docstring)."""
+        return self._signed(points, max_distance, winding=True)
+
+    def _signed(self, points, max_distance, *, winding: bool) -> np.ndarray:
+        """signed(); winding=False: the pseudonormal sign everywhere (what signed gives
+        where the winding number is not clear)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         pseudo = self._pseudonormals()  # once, before the threads
-        if not self._closed:
+        winding = winding and not self._closed
+        if winding:
             self._winding_tree()
         bound = np.full(min(len(p), CHUNK), float(max_distance))
 
@@ -408,14 +428,14 @@ class MeshDistance:
             out = np.empty(len(q))
 
             def run(a, b):
-                out[a:b] = self._signed_chunk(q[a:b], bound[:b - a], pseudo)
+                out[a:b] = self._signed_chunk(q[a:b], bound[:b - a], pseudo, winding)
 
             map_chunks(run, len(q), self.threads)
             return out
 
         return in_space_order(run_all, p)
 
-    def _signed_chunk(self, p, max_distance, pseudo):
+    def _signed_chunk(self, p, max_distance, pseudo, winding):
         dist, face, q, region = self._closest_chunk(p, max_distance)
         fn, vn, en, welded = pseudo
         pn = np.empty((len(p), 3))
@@ -432,7 +452,7 @@ class MeshDistance:
         pn[miss] = 0.0
         outside = np.einsum("ij,ij->i", p - q, pn) >= 0
         hit = ~miss
-        if not self._closed and hit.any():  # the winding number decides wherever it is clear
+        if winding and hit.any():  # the winding number decides wherever it is clear
             w = self.winding_number(p[hit])
             clear = np.abs(w - 0.5) >= WINDING_CLEAR
             outside[np.flatnonzero(hit)[clear]] = w[clear] < 0.5
