@@ -147,3 +147,29 @@ def test_an_open_bottle_gets_the_same_signs_however_its_vertices_are_indexed():
     exact_w = igl.winding_number(vm, fm, p)
     clear = ~unclear & (np.abs(got) > 1e-9)
     np.testing.assert_array_equal((got < 0)[clear], (exact_w > 0.5)[clear])
+
+
+def test_two_cubes_meeting_at_an_edge_take_the_pseudonormal_sign_of_their_own_indices():
+    """Closed by its own indices, not once merged by position (the two cubes' vertices on the
+    edge they share become one, and that edge then has four faces), as a simplified watertight
+    mesh pinched where two thin walls meet: the signs come from its own pseudonormals, with no
+    winding number per query, and are exact on a grid around the pinch."""
+    import trimesh  # noqa: PLC0415
+
+    a = trimesh.creation.box(bounds=[[0.0, 0.0, 0.0], [0.5, 0.5, 0.5]])
+    b = trimesh.creation.box(bounds=[[0.5, 0.5, 0.0], [1.0, 1.0, 0.5]])
+    v = np.concatenate([a.vertices, b.vertices])
+    f = np.concatenate([a.faces, b.faces + len(a.vertices)])
+    d = MeshDistance(v, f)
+    g = np.linspace(-0.13, 1.13, 38)  # no node on a face: steps of 1.26 / 37 miss 0, 0.5, 1
+    p = np.stack(np.meshgrid(g, g, g[:20], indexing="ij"), -1).reshape(-1, 3)
+    got = d.signed(p)
+    assert d._closed and d._winding is None  # the pseudonormal path, no winding tree built
+    inside = np.zeros(len(p), dtype=bool)
+    for lo, hi in (([0, 0, 0], [0.5, 0.5, 0.5]), ([0.5, 0.5, 0], [1, 1, 0.5])):
+        inside |= np.all((p > lo) & (p < hi), axis=1)
+    np.testing.assert_array_equal(got < 0, inside)
+    d2, _, _ = igl.point_mesh_squared_distance(p, v, f.astype(np.int64))
+    np.testing.assert_allclose(np.abs(got), np.sqrt(d2), rtol=0, atol=1e-12)
+    # inside() asks the winding number (clear everywhere here) and agrees
+    np.testing.assert_array_equal(MeshDistance(v, f).inside(p), inside)
