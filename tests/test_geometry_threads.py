@@ -219,17 +219,18 @@ def test_offset_surface_refuses_the_distance_of_another_mesh(watertight_mug):
 def test_the_local_executor_gives_its_geometry_processes_the_configs_thread_count(
         monkeypatch):
     """The thread count travels in the config (SHAPEGEN_GEOMETRY_THREADS only chose its
-    default): the config's value is what the spawned geometry processes get, and 0 gives
-    each of them its share of the cores."""
-    import os
-
+    default): the config each geometry process is handed carries the config's value, and 0
+    becomes each process's share of the cores; nothing else changes in that config."""
     from shapegen_data.config import BuildConfig, replace
     from shapegen_data.pipeline.executors import cpu_count, make_executor
 
     monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", "5")
     cfg = BuildConfig()
     assert cfg.geometry_threads == 5
-    for threads, want in ((3, "3"), (0, str(cpu_count()))):
-        with make_executor("local", replace(cfg, workers=1, geometry_threads=threads)) as ex:
-            got = ex._geometry_pool().submit(os.getenv, "SHAPEGEN_GEOMETRY_THREADS").result()
-        assert got == want, threads
+    for workers, threads, want in ((1, 3, 3), (1, 0, cpu_count()),
+                                   (2, 0, max(1, cpu_count() // 2))):
+        unit_cfg = replace(cfg, workers=workers, geometry_threads=threads)
+        with make_executor("local", unit_cfg) as ex:
+            handed = ex._geometry_config(unit_cfg)
+        assert handed.geometry_threads == want, (workers, threads)
+        assert replace(handed, geometry_threads=threads) == unit_cfg

@@ -32,15 +32,16 @@ def two_sided_distance(v1, f1, v2, f2, n: int, rng: np.random.Generator, *,
 
 
 def simplify_to_budget(vertices: np.ndarray, faces: np.ndarray, budget: int, tolerance: float,
-                       rng: np.random.Generator, *, samples: int = 10_000
-                       ) -> tuple[np.ndarray, np.ndarray, dict]:
+                       rng: np.random.Generator, *, samples: int = 10_000,
+                       threads: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """(vertices (V', 3) float64, faces (F', 3) int64, info) with F' <= budget where fidelity
     holds: a closed 2-manifold whose sampled two-sided distance to the input is at most
     ``tolerance`` (max) and ``tolerance / 10`` (mean). Otherwise the budget doubles; the input
     comes back unchanged when no smaller budget holds. info: simplified (bool), faces_before,
     simplify_max_error, simplify_mean_error (of the accepted result), report (the
     manifold_report of the accepted result) and distance (its MeshDistance, a "sah" BVH on
-    exactly the returned arrays, for the caller to query on)."""
+    exactly the returned arrays, for the caller to query on). ``threads``: its distance
+    queries' threads (None: distance.default_threads())."""
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -56,8 +57,8 @@ def simplify_to_budget(vertices: np.ndarray, faces: np.ndarray, budget: int, tol
             sv, sf, report = validate_closed_manifold(sv, sf)
             sv = sv.astype(np.float64)
             if d_input is None:
-                d_input = MeshDistance(v, f, build="fast")
-            d_result = MeshDistance(sv, sf)  # kept for the caller's SDF queries
+                d_input = MeshDistance(v, f, build="fast", threads=threads)
+            d_result = MeshDistance(sv, sf, threads=threads)  # kept for the caller's SDF queries
             err_max, err_mean = two_sided_distance(v, f, sv, sf, samples, rng, d1=d_input,
                                                    d2=d_result)
         except InvalidMesh:

@@ -105,7 +105,7 @@ def watertight_offset(path: Path, cfg: GeometryConfig) -> float:
 
 
 def make_watertight(path: Path, cfg: GeometryConfig, src_v: np.ndarray, src_f: np.ndarray,
-                    offset: float, stats: dict):
+                    offset: float, stats: dict, threads: int | None = None):
     """The closed outer surface of the soup (src_v (V, 3) f64, src_f (F, 3) int64) by
     cfg.watertight -> (vertices (V', 3) f64, faces (F', 3) int64, unreferenced vertices
     dropped; the soup's MeshDistance when the method built one, else None). ``stats``
@@ -116,7 +116,7 @@ def make_watertight(path: Path, cfg: GeometryConfig, src_v: np.ndarray, src_f: n
     src_distance = None
     try:
         if cfg.watertight == "udf":
-            src_distance = MeshDistance(src_v, src_f)  # asked again for the fidelity
+            src_distance = MeshDistance(src_v, src_f, threads=threads)  # asked again later
             wv, wf = offset_surface(src_v, src_f, offset, cfg.grid_resolution, stats=stats,
                                     distance=src_distance)
         elif cfg.watertight == "alpha_wrap":
@@ -134,7 +134,8 @@ def make_watertight(path: Path, cfg: GeometryConfig, src_v: np.ndarray, src_f: n
 
 
 def simplify_and_validate(path: Path, cfg: GeometryConfig, wv: np.ndarray, wf: np.ndarray,
-                          rng: np.random.Generator, attrs: dict, laps: _StepTimer):
+                          rng: np.random.Generator, attrs: dict, laps: _StepTimer,
+                          threads: int | None = None):
     """The watertight mesh at most cfg.face_budget faces where fidelity holds, checked a
     closed 2-manifold -> (mesh_vertices (V, 3) float32, mesh_faces (F, 3) int32, report
     (manifold_report), the stored mesh's MeshDistance when simplification built one, else
@@ -147,7 +148,8 @@ def simplify_and_validate(path: Path, cfg: GeometryConfig, wv: np.ndarray, wf: n
     # Simplify first: an accepted simplification is validated inside simplify_to_budget, so
     # the marching-cubes mesh needs its own check only when it is what gets stored.
     h = grid_spacing(cfg.grid_resolution)
-    wv, wf, info = simplify_to_budget(wv, wf, cfg.face_budget, tolerance=h, rng=rng)
+    wv, wf, info = simplify_to_budget(wv, wf, cfg.face_budget, tolerance=h, rng=rng,
+                                      threads=threads)
     rep = info.pop("report", None)
     sdf = info.pop("distance", None)  # the simplified mesh's BVH, on exactly what is stored
     attrs.update(info)
@@ -165,7 +167,7 @@ def simplify_and_validate(path: Path, cfg: GeometryConfig, wv: np.ndarray, wf: n
 
 
 def measure_fidelity(sdf, src_v: np.ndarray, src_f: np.ndarray, src_distance,
-                     rng: np.random.Generator) -> dict:
+                     rng: np.random.Generator, threads: int | None = None) -> dict:
     """How far the stored surface (sdf: its MeshDistance) strays from the source soup, over
     FIDELITY_SAMPLES surface draws -> {fidelity_within_0_01, fidelity_mean, fidelity_p99}
     (normalized units). src_distance: the soup's MeshDistance if built, else None."""
@@ -173,14 +175,16 @@ def measure_fidelity(sdf, src_v: np.ndarray, src_f: np.ndarray, src_distance,
 
     fp, _ = sdf.sample_surface(FIDELITY_SAMPLES, rng)
     if src_distance is None:
-        src_distance = MeshDistance(src_v, src_f, build="fast")  # 10K queries only
+        src_distance = MeshDistance(src_v, src_f, build="fast",  # 10K queries only
+                                    threads=threads)
     fd = src_distance.approx_unsigned(fp)  # float32 BVH: ample at 0.01
     return {"fidelity_within_0_01": float(np.mean(fd <= FIDELITY_DISTANCE)),
             "fidelity_mean": float(fd.mean()), "fidelity_p99": float(np.percentile(fd, 99))}
 
 
 def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: str,
-                     timings: dict | None = None) -> tuple[dict[str, np.ndarray], dict]:
+                     timings: dict | None = None, threads: int | None = None
+                     ) -> tuple[dict[str, np.ndarray], dict]:
     """The geometry group of one object (CONTRACT.md) -> (arrays, attrs).
 
     arrays: sdf_points (N, 3) f32, sdf_values (N,) f32 (exact signed distance to the
@@ -190,8 +194,9 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     "paper" layout and 32,768 for "sdfnet-code" (the original's count).
     attrs: norm_center (3,) f64, norm_scale float, source_sha256 str, and deterministic
     diagnostics (JSON-able scalars). ``timings`` (if given) receives seconds per step: load,
-    watertight, simplify, validate, sdf, surface, iou, fidelity, total.
-    Randomness comes from rng_for(seed, uid, "geometry", step) only. Raises MeshError naming
+    watertight, simplify, validate, sdf, surface, iou, fidelity, total. ``threads``: the
+    distance queries' threads (None: distance.default_threads(); the values are the same for
+    any count). Randomness comes from rng_for(seed, uid, "geometry", step) only. Raises MeshError naming
     the file and the cause (unreadable, no faces, NaN, zero area, invalid watertight result).
     """
     # The stage's libraries (igl, trimesh, manifold3d, skimage, fast_simplification) load
@@ -217,17 +222,18 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
         attrs["source_faces"] = source["source_faces"]
         attrs["source_faces_simplified"] = source["source_faces_simplified"]
     stats: dict = {}
-    wv, wf, src_distance = make_watertight(path, cfg, src_v, src_f, offset, stats)
+    wv, wf, src_distance = make_watertight(path, cfg, src_v, src_f, offset, stats, threads)
     attrs.update({k: v for k, v in stats.items()})
     laps.lap("watertight")
 
     mesh_vertices, mesh_faces, rep, sdf = simplify_and_validate(
-        path, cfg, wv, wf, rng_for(seed, uid, STAGE, "simplify"), attrs, laps)
+        path, cfg, wv, wf, rng_for(seed, uid, STAGE, "simplify"), attrs, laps, threads)
     attrs.update(mesh_faces=int(len(mesh_faces)), mesh_volume=rep["volume"],
                  mesh_area=rep["area"], mesh_genus=rep["genus"])
 
     if sdf is None:
-        sdf = MeshDistance(mesh_vertices.astype(np.float64), mesh_faces.astype(np.int64))
+        sdf = MeshDistance(mesh_vertices.astype(np.float64), mesh_faces.astype(np.int64),
+                           threads=threads)
     # (sdf.vertices, sdf.faces) are the stored mesh in f64, int64: the samplers below draw
     # from sdf's own sampler
     n_sdf = cfg.sdf_points if cfg.sdf_layout == "paper" else SDFNET_POINTS
@@ -250,7 +256,7 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     laps.lap("iou")
 
     attrs.update(measure_fidelity(sdf, src_v, src_f, src_distance,
-                                  rng_for(seed, uid, STAGE, "fidelity")))
+                                  rng_for(seed, uid, STAGE, "fidelity"), threads))
     laps.lap("fidelity")
     laps.total()
 

@@ -18,7 +18,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Iterator, Protocol
 
-from ..config import BuildConfig
+from ..config import BuildConfig, replace
 from ..errors import InputError
 from .merge import Committer
 from .ray_executor import RayExecutor
@@ -54,29 +54,25 @@ def cpu_count() -> int:
         return os.cpu_count() or 1
 
 
-def _set_geometry_threads(threads: str) -> None:
-    os.environ["SHAPEGEN_GEOMETRY_THREADS"] = threads
-
-
 class LocalExecutor:
     """Process pool for geometry, persistent Blender workers for rendering, on this machine.
-    ``workers``: geometry processes (0: one per core); ``geometry_threads``: each process's
-    distance-query threads (0: its share of the cores)."""
+    ``workers``: geometry processes (0: one per core)."""
 
-    def __init__(self, workers: int = 0, geometry_threads: int = 0):
+    def __init__(self, workers: int = 0):
         self.workers = workers or cpu_count()
-        self.geometry_threads = geometry_threads
         self._pool: ProcessPoolExecutor | None = None
 
     def _geometry_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            # Each process's distance queries get the config's thread count, else their
-            # share of the cores, not all of them (the outputs are the same for any count).
-            threads = str(self.geometry_threads or max(1, cpu_count() // self.workers))
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                             initializer=_set_geometry_threads,
-                                             initargs=(threads,))
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"))
         return self._pool
+
+    def _geometry_config(self, cfg: BuildConfig) -> BuildConfig:
+        """The unit's config with its geometry thread count settled: the config's, else
+        each process's share of the cores, not all of them (the outputs are the same for any
+        count)."""
+        threads = cfg.geometry_threads or max(1, cpu_count() // self.workers)
+        return cfg if threads == cfg.geometry_threads else replace(cfg, geometry_threads=threads)
 
     def _reset_pool(self) -> None:
         if self._pool is not None:
@@ -88,15 +84,15 @@ class LocalExecutor:
         for o in spec.objects:
             try:
                 yield self._geometry_pool().submit(compute_object_geometry, o,
-                                                   spec.config).result()
+                                                   self._geometry_config(spec.config)).result()
             except BrokenProcessPool:
                 self._reset_pool()
                 yield ObjectOutcome.failure(
                     o.uid, f"{o.path}: the geometry worker process crashed", transient=True)
 
     def _submit(self, spec: UnitSpec) -> list[Future]:
-        pool = self._geometry_pool()
-        return [pool.submit(compute_object_geometry, o, spec.config) for o in spec.objects]
+        pool, cfg = self._geometry_pool(), self._geometry_config(spec.config)
+        return [pool.submit(compute_object_geometry, o, cfg) for o in spec.objects]
 
     def run(self, units: list[UnitSpec], on_result: OnResult,
             on_object: OnObject | None = None) -> None:
@@ -172,9 +168,9 @@ def make_executor(name: str, cfg: BuildConfig, ray_address: str | None = None,
                   **options: Any) -> Executor:
     """The executor called ``name`` ('local', 'ray' or 'slurm'); ``options`` are its own
     keyword arguments (an unknown one is an error, not ignored). Of ``cfg`` only the local
-    executor's process and thread counts are read here: every other setting travels in the units."""
+    executor's process count is read here: every other setting travels in the units."""
     if name == "local":
-        return LocalExecutor(cfg.workers, geometry_threads=cfg.geometry_threads, **options)
+        return LocalExecutor(cfg.workers, **options)
     if name == "ray":
         return RayExecutor(ray_address=ray_address, **options)
     if name == "slurm":

@@ -139,8 +139,10 @@ def _import_ray():
 
 def geometry_unit_task(spec: UnitSpec) -> UnitResult:
     """Body of the Ray geometry task: one shard, its objects in sequence. The task holds one
-    CPU, so its distance queries get one thread (Ray runs a task per core)."""
-    os.environ.setdefault("SHAPEGEN_GEOMETRY_THREADS", "1")
+    CPU, so its distance queries get one thread (Ray runs a task per core) unless the
+    config names a count."""
+    if not spec.config.geometry_threads:
+        spec = replace(spec, config=replace(spec.config, geometry_threads=1))
     return write_unit(spec, compute_unit_geometry(spec))
 
 

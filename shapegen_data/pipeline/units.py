@@ -142,9 +142,11 @@ def same_settings_runs(units: Iterable[UnitSpec]) -> Iterator[list[UnitSpec]]:
 
 # --------------------------------------------------------------------------- per object
 def compute_object_geometry(obj: ObjectSpec, cfg: BuildConfig) -> ObjectOutcome:
-    """One object's geometry group; failures come back in the outcome, never raised."""
+    """One object's geometry group; failures come back in the outcome, never raised. The
+    distance queries get cfg.geometry_threads threads (0: distance.default_threads())."""
     try:
-        arrays, attrs = compute_geometry(obj.path, cfg.geometry, seed=cfg.seed, uid=obj.uid)
+        arrays, attrs = compute_geometry(obj.path, cfg.geometry, seed=cfg.seed, uid=obj.uid,
+                                         threads=cfg.geometry_threads or None)
     except (MeshError, ShapegenError) as e:
         return ObjectOutcome.failure(obj.uid, str(e))
     except Exception as e:  # noqa: BLE001 - a bug on one mesh must not stop the build
