@@ -180,7 +180,8 @@ def timed_report(ds: Path, dest: Path, pages: int, workers: int) -> dict:
 def main(argv=None) -> int:
     import os
 
-    from shapegen_data.report.sample import DEFAULT_OBJECTS
+    from shapegen_data.config import ReportOptions as _Options
+    DEFAULT_OBJECTS = _Options().objects
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--objects", type=int, default=10_000)
     ap.add_argument("--pages", type=int, default=1000,

@@ -29,7 +29,7 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .config import BUILD_OPTIONS, BuildConfig, setting_default, setting_field
+from .config import BUILD_OPTIONS, BuildConfig, ReportOptions, setting_default, setting_field
 from .errors import InputError, ShapegenError
 from .sdfnet.config import TrainConfig
 
@@ -130,6 +130,11 @@ def _train_option(name: str, *decls: str, **extra):
     """An option of `shapegen train`, made from the TrainConfig field ``name``."""
     return _setting_option(TrainConfig, name, *(decls or (f"--{name.replace('_', '-')}",)),
                            name, **extra)
+
+
+def _report_option(name: str, **extra):
+    """An option of `shapegen report`, made from the ReportOptions field ``name``."""
+    return _setting_option(ReportOptions, name, f"--{name.replace('_', '-')}", name, **extra)
 
 
 def _given(opts: dict, names) -> dict:
@@ -549,19 +554,12 @@ def eval_(out, as_json, **opts):
 @click.option("--out", "dest", required=True, type=click.Path(path_type=Path),
               help="Folder for the site (index.html and the rest; opens from disk).")
 @click.option("--workers", type=int, default=0, help="Worker processes (0: one per core).")
-@click.option("--tile", type=int, default=96, show_default=True,
-              help="Pixels per image in the view sheets.")
-@click.option("--mesh-faces", type=int, default=10_000, show_default=True,
-              help="Faces per mesh in the 3D view (decimated for display only).")
-@click.option("--points", type=int, default=4000, show_default=True,
-              help="Surface points in the 3D view.")
-@click.option("--page-size", type=int, default=200, show_default=True,
-              help="Objects per listing page.")
+@_report_option("tile")
+@_report_option("mesh_faces")
+@_report_option("points")
+@_report_option("page_size")
 @click.option("--no-source", is_flag=True, help="Leave the source meshes out of the 3D view.")
-@click.option("--objects", type=click.IntRange(min=0), default=None,
-              help="Object pages: a sample stratified by category, split and failure "
-                   "(default 5000; 0: every object). Counts, histograms and failures "
-                   "cover every object whatever it is.")
+@_report_option("objects", type=click.IntRange(min=0))
 @_exit_codes
 def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source, objects):
     """Write a static HTML site of dataset OUT: overview, failures, shard listings and a page
@@ -570,8 +568,7 @@ def report(out, dest, workers, tile, mesh_faces, points, page_size, no_source, o
 
     _require_dataset(out)
     opts = ReportOptions(tile=tile, mesh_faces=mesh_faces, points=points, page_size=page_size,
-                         source=not no_source,
-                         **({} if objects is None else {"objects": objects}))
+                         source=not no_source, objects=objects)
     return write_report(out, dest, workers=workers, options=opts, echo=click.echo)
 
 

@@ -438,6 +438,28 @@ def profile_pose_mode(profile: str | None, pose_mode: str | None) -> str:
     return want
 
 
+# --------------------------------------------------------------------------- report
+#: ReportOptions.objects, the object pages by default, from benchmarks/report.py's costs: a
+#: page is about 40 CPU ms and 170 kB at 6 views of 128 px in two scenes, about 100 CPU ms
+#: and 330 kB at the paper's 25 views; the overview's pass over every object is about 0.7 CPU ms each (12 CPU minutes at
+#: 1M objects). 5,000 pages at 25 views are then 8 CPU minutes and 1.7 GB, so a 1M-object
+#: report stays under 10 minutes on 8 cores (about 2.5) and its pages under 2 GB; twice as
+#: many pages would pass 2 GB at 25 views.
+@dataclass(frozen=True)
+class ReportOptions:
+    """What a report shows (the command line's options are made from these fields)."""
+
+    tile: int = setting(96, lo=8, doc="Pixels per image in the view sheets.")
+    mesh_faces: int = setting(10_000, lo=1, doc="Faces per mesh in the 3D view (decimated "
+                                                "for display only).")
+    points: int = setting(4000, lo=0, doc="Surface points in the 3D view.")
+    page_size: int = setting(200, lo=1, doc="Objects per listing page.")
+    source: bool = setting(True, doc="Show the source meshes in the 3D view.")
+    objects: int = setting(5000, lo=0, doc=(
+        "Object pages: a sample stratified by category, split and failure (0: every object). "
+        "Counts, histograms and failures cover every object whatever it is."))
+
+
 # --------------------------------------------------------------------------- build options
 #: `shapegen build`'s options that set a BuildConfig value: option name -> field path. The
 #: command line's options are made from these fields (type, choices, default, the field's
@@ -776,7 +798,7 @@ def scene_to_toml(scene: SceneConfig) -> str:
     return tomli_w.dumps(to_dict(scene))
 
 
-__all__ = [
+__all__ = ["ReportOptions", 
     "CODE_VERSIONS", "CameraConfig", "PoseConfig", "GeometryConfig", "MaterialConfig",
     "LightConfig", "SceneCameraConfig", "BackgroundConfig", "CyclesConfig", "SceneConfig",
     "RenderWorkerConfig", "BuildConfig", "stable_hash", "geometry_key", "render_key",

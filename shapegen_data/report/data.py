@@ -12,11 +12,11 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 
+from ..config import ReportOptions
 from ..geometry.normalize import load_mesh
-from .sample import DEFAULT_OBJECTS
+from ..shards.reader import geometry_attributes
 
 #: Geometry attributes shown as histograms on the overview: (attr, title, log axis).
 GEOMETRY_HISTOGRAMS = (("fidelity_within_0_01", "watertight fidelity: share of samples "
@@ -29,20 +29,6 @@ GEOMETRY_HISTOGRAMS = (("fidelity_within_0_01", "watertight fidelity: share of s
 #: Render group arrays that are not per-view extras (everything else with V rows is shown).
 _KNOWN_RENDER = {"rgb", "depth", "normal", "mask", "albedo", "K", "world_to_camera",
                  "azimuth", "elevation", "object_rotation"}
-
-
-@dataclass(frozen=True)
-class ReportOptions:
-    """tile: pixels per image in the view sheets; mesh_faces: faces shown per mesh (display
-    decimation); points: surface points shown; page_size: objects per listing page;
-    objects: object pages (a stratified sample; 0: one for every object)."""
-
-    tile: int = 96
-    mesh_faces: int = 10_000
-    points: int = 4000
-    page_size: int = 200
-    source: bool = True
-    objects: int = DEFAULT_OBJECTS
 
 
 # --------------------------------------------------------------------------- one object
@@ -111,20 +97,16 @@ def geometry_values(out: str | Path, part: list[tuple[str, list[str]]]) -> dict:
     vals["unreadable"] = []
     for rel, uids in part:
         try:
-            with h5py.File(Path(out) / rel, "r") as f:
-                groups = f["objects"]
-                for uid in uids:
-                    g = groups[uid]
-                    a = g.attrs
-                    for k in keys:
-                        v = a.get(k)
-                        if v is None and k == "mesh_faces" and "mesh_faces" in g:
-                            v = g["mesh_faces"].shape[0]
-                        if isinstance(v, (int, float, np.integer, np.floating)) and \
-                                not isinstance(v, (bool, np.bool_)):
-                            vals[k].append(float(v))
+            rows = geometry_attributes(Path(out) / rel, uids, keys)
         except (OSError, KeyError) as e:  # the listings' pages say more; the rest goes on
             vals["unreadable"].append((rel, f"{type(e).__name__}: {e}"))
+            continue
+        for row in rows:
+            for k in keys:
+                v = row.get(k)
+                if isinstance(v, (int, float, np.integer, np.floating)) and \
+                        not isinstance(v, (bool, np.bool_)):
+                    vals[k].append(float(v))
     return vals
 
 

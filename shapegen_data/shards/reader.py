@@ -723,6 +723,25 @@ class SdfDraw:
         return s.points[()][self._index], s.values[()][self._index]
 
 
+def geometry_attributes(shard: str | Path, uids: list[str], keys: list[str]
+                        ) -> list[dict[str, Any]]:
+    """The attributes ``keys`` of the geometry groups of ``uids`` in the geometry shard
+    ``shard``, read from the groups' attributes alone (no array is read), one dict per uid
+    in order; ``mesh_faces``, where a group has no such attribute, is its stored mesh's face
+    count, which is metadata too. Raises OSError or KeyError for a shard that cannot be read
+    or a uid it does not hold."""
+    rows = []
+    with h5py.File(shard, "r") as f:
+        groups = f["objects"]
+        for uid in uids:
+            g = groups[uid]
+            row = {k: g.attrs[k] for k in keys if k in g.attrs}
+            if "mesh_faces" in keys and "mesh_faces" not in row and "mesh_faces" in g:
+                row["mesh_faces"] = g["mesh_faces"].shape[0]
+            rows.append(row)
+    return rows
+
+
 def open_dataset(out: str | Path) -> Dataset:
     """Open the dataset at ``out`` (reads the index's top-level records; objects are read
     as asked for, shards open lazily, per process)."""
@@ -730,4 +749,4 @@ def open_dataset(out: str | Path) -> Dataset:
 
 
 __all__ = ["open_dataset", "Dataset", "SdfDraw", "read_index", "is_dataset", "index_path",
-           "require_dataset"]
+           "require_dataset", "geometry_attributes"]
