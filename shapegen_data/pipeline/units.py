@@ -27,7 +27,7 @@ import numpy as np
 from ..config import BuildConfig, replace
 from ..errors import MeshError, RenderError, ShapegenError
 from ..fileio import write_json_atomic
-from ..geometry import compute_geometry
+from ..geometry.stage import compute_geometry
 from ..geometry.normalize import load_normalized
 from ..render.devices import plan_devices
 from ..render.job import RenderJob
