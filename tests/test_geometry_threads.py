@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from shapegen_data.config import GeometryConfig
+from shapegen_data.errors import ConfigError
 from shapegen_data.geometry import compute_geometry
 from shapegen_data.geometry import distance as D
 from shapegen_data.geometry.normalize import load_normalized
@@ -60,8 +61,8 @@ def test_thread_count_from_the_environment(monkeypatch):
     monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", "3")
     assert D.default_threads() == 3
     monkeypatch.setenv("SHAPEGEN_GEOMETRY_THREADS", "zero")
-    with pytest.raises(ValueError, match="SHAPEGEN_GEOMETRY_THREADS"):
-        D.default_threads()
+    with pytest.raises(ConfigError, match="SHAPEGEN_GEOMETRY_THREADS"):
+        D.default_threads()  # the config's reader of the variable: one rule, one error type
     monkeypatch.delenv("SHAPEGEN_GEOMETRY_THREADS")
     assert D.default_threads() >= 1
 

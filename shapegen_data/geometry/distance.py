@@ -44,6 +44,7 @@ from concurrent.futures import ThreadPoolExecutor
 import igl
 import numpy as np
 
+from ..config import geometry_threads_default
 from .morton import morton_order
 from .surface import SurfaceSampler
 
@@ -85,15 +86,10 @@ if hasattr(os, "register_at_fork"):
 
 
 def default_threads() -> int:
-    """SHAPEGEN_GEOMETRY_THREADS if set (>= 1), else the number of usable cores."""
-    env = os.environ.get("SHAPEGEN_GEOMETRY_THREADS", "").strip()
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            raise ValueError(f"SHAPEGEN_GEOMETRY_THREADS={env!r} is not an integer") from None
-        if n < 1:
-            raise ValueError(f"SHAPEGEN_GEOMETRY_THREADS={env!r} must be >= 1")
+    """SHAPEGEN_GEOMETRY_THREADS if set (>= 1; read by config.geometry_threads_default, a
+    ConfigError for a bad value), else the number of usable cores."""
+    n = geometry_threads_default()
+    if n:
         return n
     try:
         return max(1, len(os.sched_getaffinity(0)))
