@@ -29,9 +29,9 @@ from .errors import ConfigError
 #: Bumped when a stage's code changes its output for the same configuration; part of the
 #: keys that make builds incremental (issue: "keyed by source sha256, config hash, code version").
 #: render 3: non-contiguous edges marked sharp, so Cycles shades (and the Normal pass holds)
-#: the corner normals Blender computes on non-manifold meshes (issue 23).
+#: the corner normals Blender computes on non-manifold meshes.
 #: geometry 2: a stored mesh closed by its own indices but not once merged by position
-#: (simplification pinches) takes pseudonormal signs, as any closed mesh does (issue 25).
+#: (simplification pinches) takes pseudonormal signs, as any closed mesh does.
 CODE_VERSIONS = {"geometry": 2, "render": 3}
 
 
@@ -87,7 +87,7 @@ GLTF_MAX_FACES = 5_000_000
 
 @dataclass(frozen=True)
 class GeometryConfig:
-    """Watertight surface and the samples taken from it (issue 3)."""
+    """Watertight surface and the samples taken from it."""
 
     watertight: str = setting("udf", choices=("udf", "alpha_wrap", "none"),
                               doc="udf: offset surface of the unsigned distance; alpha_wrap: "

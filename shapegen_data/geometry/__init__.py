@@ -1,6 +1,6 @@
 """Normalize, watertight, SDF samples, surface and IoU points (numpy only).
 
-``compute_geometry`` (stage.py) is the geometry stage for one object (issue 3): source mesh
+``compute_geometry`` (stage.py) is the geometry stage for one object: source mesh
 -> the CONTRACT geometry datasets, as named steps. The steps' work, one module each:
 
 - normalize.py: load the soup, centre and scale it into the normalized frame

@@ -4,7 +4,7 @@ All positions are in the normalized object frame, float32 as stored; every value
 (float64, error ~1e-7) signed distance of the stored float32 position to the stored mesh,
 negative inside, then rounded to float32.
 
-Layouts (issue 3):
+Layouts:
 - "paper": 50 % with |sdf| < 0.03, 30 % with 0.03 <= |sdf| < 0.1, 20 % uniform in the cube
   [-0.6, 0.6]^3. Near points are surface samples moved along the outward or inward normal
   (even odds) by a distance uniform in [0, 0.03) (always |sdf| < 0.03) or [0.03, 0.1) (kept

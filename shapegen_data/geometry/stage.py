@@ -30,7 +30,7 @@ from ..seeding import rng_for
 
 STAGE = "geometry"
 FIDELITY_SAMPLES = 20_000
-FIDELITY_DISTANCE = 0.01  # issue 3: >= 97 % of the watertight surface within this of the source
+FIDELITY_DISTANCE = 0.01  # the acceptance bar: >= 97 % of the watertight surface within this of the source
 
 
 def _compact(vertices, faces):
