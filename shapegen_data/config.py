@@ -439,12 +439,12 @@ def profile_pose_mode(profile: str | None, pose_mode: str | None) -> str:
 
 
 # --------------------------------------------------------------------------- report
-#: ReportOptions.objects, the object pages by default, from benchmarks/report.py's costs: a
-#: page is about 40 CPU ms and 170 kB at 6 views of 128 px in two scenes, about 100 CPU ms
-#: and 330 kB at the paper's 25 views; the overview's pass over every object is about 0.7 CPU ms each (12 CPU minutes at
-#: 1M objects). 5,000 pages at 25 views are then 8 CPU minutes and 1.7 GB, so a 1M-object
-#: report stays under 10 minutes on 8 cores (about 2.5) and its pages under 2 GB; twice as
-#: many pages would pass 2 GB at 25 views.
+#: ReportOptions.objects, the object pages by default, from benchmarks/report.py's costs: a page is
+#: about 40 CPU ms and 170 kB at 6 views of 128 px in two scenes, about 100 CPU ms and 330 kB at
+#: the paper's 25 views; the overview's pass over every object is about 0.7 CPU ms each (12 CPU
+#: minutes at 1M objects). 5,000 pages at 25 views are then 8 CPU minutes and 1.7 GB, so a
+#: 1M-object report stays under 10 minutes on 8 cores (about 2.5) and its pages under 2 GB; twice
+#: as many pages would pass 2 GB at 25 views.
 @dataclass(frozen=True)
 class ReportOptions:
     """What a report shows (the command line's options are made from these fields)."""

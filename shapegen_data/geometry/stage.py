@@ -30,7 +30,8 @@ from ..seeding import rng_for
 
 STAGE = "geometry"
 FIDELITY_SAMPLES = 20_000
-FIDELITY_DISTANCE = 0.01  # the acceptance bar: >= 97 % of the watertight surface within this of the source
+#: The fidelity bar: >= 97 % of the watertight surface within this of the source.
+FIDELITY_DISTANCE = 0.01
 
 
 def _compact(vertices, faces):
@@ -196,8 +197,9 @@ def compute_geometry(path: str | Path, cfg: GeometryConfig, *, seed: int, uid: s
     diagnostics (JSON-able scalars). ``timings`` (if given) receives seconds per step: load,
     watertight, simplify, validate, sdf, surface, iou, fidelity, total. ``threads``: the
     distance queries' threads (None: distance.default_threads(); the values are the same for
-    any count). Randomness comes from rng_for(seed, uid, "geometry", step) only. Raises MeshError naming
-    the file and the cause (unreadable, no faces, NaN, zero area, invalid watertight result).
+    any count). Randomness comes from rng_for(seed, uid, "geometry", step) only. Raises
+    MeshError naming the file and the cause (unreadable, no faces, NaN, zero area, invalid
+    watertight result).
     """
     # The stage's libraries (igl, trimesh, manifold3d, skimage, fast_simplification) load
     # here, not with the package: `shapegen metrics` and the readers use a few of its
