@@ -128,33 +128,35 @@ class _SdfArrays:
         self.raw = tuple(_raw_offset(d) if self.fd is not None else None
                          for d in (self.points, self.values))
 
+    def _pieces(self, start: int, n: int) -> list[tuple[int, int, int]]:
+        """The window's contiguous pieces (out_lo, out_hi, first stored row): one, or two
+        where it wraps past row N - 1."""
+        first = min(n, self.total - start)
+        return [(lo, hi, src) for lo, hi, src in ((0, first, start), (first, n, 0)) if hi > lo]
+
     def read(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Rows start, start + 1, ... (mod N), n <= N of them: points (n, 3) f32, values
-        (n,) f32; at most two contiguous reads per array (the window may wrap)."""
-        first = min(n, self.total - start)
-        parts = ((0, first, start), (first, n, 0))
-        self.prefetch(start, n)
+        (n,) f32; at most two contiguous reads per array (the window may wrap). The disk was
+        asked for them by ``prefetch`` when the draw was made (``Dataset.sdf_draw``)."""
         out = []
         for d, raw in zip((self.points, self.values), self.raw):
             a = np.empty((n,) + d.shape[1:], dtype=np.float32)
-            for lo, hi, src in parts:
-                if hi > lo:
-                    if raw is None:
-                        d.read_direct(a, np.s_[src:src + hi - lo], np.s_[lo:hi])
-                    else:
-                        self._pread(a[lo:hi], raw + src * a.strides[0])
+            for lo, hi, src in self._pieces(start, n):
+                if raw is None:
+                    d.read_direct(a, np.s_[src:src + hi - lo], np.s_[lo:hi])
+                else:
+                    self._pread(a[lo:hi], raw + src * a.strides[0])
             out.append(a)
         return out[0], out[1]
 
     def prefetch(self, start: int, n: int) -> None:
         """Ask the disk for the window's pieces at once (it reads them side by side)."""
-        first = min(n, self.total - start)
-        for raw, row in zip(self.raw, (12, 4)):
+        for d, raw in zip((self.points, self.values), self.raw):
             if raw is not None:
-                for lo, hi, src in ((0, first, start), (first, n, 0)):
-                    if hi > lo:
-                        os.posix_fadvise(self.fd, raw + src * row, (hi - lo) * row,
-                                         os.POSIX_FADV_WILLNEED)
+                row = d.dtype.itemsize * int(np.prod(d.shape[1:], dtype=np.int64))
+                for lo, hi, src in self._pieces(start, n):
+                    os.posix_fadvise(self.fd, raw + src * row, (hi - lo) * row,
+                                     os.POSIX_FADV_WILLNEED)
 
     def _pread(self, a: np.ndarray, offset: int) -> None:
         got = os.preadv(self.fd, [memoryview(a).cast("B")], offset)
