@@ -165,7 +165,6 @@ class SDFDecoder(nn.Module):
         self.fc_p = nn.Conv1d(point_dim, width, 1)
         self.blocks = nn.ModuleList(CResnetBlock(latent_dim, width) for _ in range(blocks))
         self.bn = CBatchNorm(latent_dim, width)
-        self.actvn = nn.ReLU()
         self.fc_out = nn.Conv1d(width, 1, 1)
 
     def forward(self, points: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
