@@ -174,8 +174,11 @@ class StagePool:
     starts it once)."""
 
     def __init__(self):
-        self.cfg = BuildConfig()
-        self.executor = LocalExecutor(self.cfg.workers)
+        cfg = BuildConfig()
+        self.executor = LocalExecutor(cfg.workers)
+        # the config a build hands its objects: geometry threads settled per process (each
+        # its share of the cores), not every core in every process
+        self.cfg = self.executor._geometry_config(cfg)
         self.pool = self.executor._geometry_pool()
         self.workers = self.executor.workers
 

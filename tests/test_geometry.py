@@ -24,7 +24,9 @@ from shapegen_data.geometry.distance import MeshDistance
 from shapegen_data.geometry.normalize import load_normalized
 from shapegen_data.geometry.sampling import (SDFNET_BINS, SDFNET_FRACTIONS, grid_bin_blocks,
                                              sample_sdf_sdfnet_code, split_counts)
-from shapegen_data.geometry.watertight import effective_offset, offset_surface
+from shapegen_data.geometry.stage import _compact
+from shapegen_data.geometry.watertight import (effective_offset, offset_surface,
+                                               outside_neighbours)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -169,6 +171,41 @@ def test_open_sheet_becomes_thin_closed_shell():
     m = trimesh.Trimesh(v, f, process=False)
     assert len(m.split(only_watertight=False)) == 1  # no holes split it
     assert 0.5 * 0.006 < m.volume < 2.0 * 0.006  # about area x 2 offset
+
+
+def test_outside_neighbours_is_the_dilation_ring():
+    """The crossing-edge ends found from the inside nodes' flat indices are exactly the
+    6-dilation of the inside set minus the candidates, on random bands with free layers all
+    round and on one whose inside nodes touch the box (the dilation fallback)."""
+    from scipy import ndimage as ndi
+
+    rng = np.random.default_rng(0)
+    six = ndi.generate_binary_structure(3, 1)
+    for shape, border in [((20, 17, 23), 2), ((9, 9, 9), 0), ((12, 30, 8), 1)]:
+        for density in (0.02, 0.3):
+            inside = np.zeros(shape, dtype=bool)
+            core = tuple(slice(border, n - border) for n in shape)
+            inside[core] = rng.random(inside[core].shape) < density
+            cand = (ndi.binary_dilation(inside, six) & (rng.random(shape) < 0.5)) | inside
+            got = outside_neighbours(inside, cand, np.flatnonzero(inside))
+            np.testing.assert_array_equal(got, ndi.binary_dilation(inside, six) & ~cand)
+
+
+def test_compact_matches_the_sorting_reference():
+    """_compact drops unreferenced vertices and renumbers faces exactly as np.unique did,
+    and hands back a fully referenced mesh as it is."""
+    rng = np.random.default_rng(1)
+    for nv, nf in [(10, 4), (500, 3000), (2000, 100)]:
+        v = rng.random((nv, 3))
+        f = rng.integers(0, nv, (nf, 3))
+        used, inverse = np.unique(f.reshape(-1), return_inverse=True)
+        cv, cf = _compact(v, f.astype(np.int32))
+        np.testing.assert_array_equal(cv, v[used])
+        np.testing.assert_array_equal(cf, inverse.reshape(-1, 3))
+        assert cf.dtype == np.int64
+    f = np.arange(30).reshape(10, 3)
+    cv, cf = _compact(v[:30], f)
+    assert cv is not None and np.array_equal(cv, v[:30]) and np.array_equal(cf, f)
 
 
 # ----------------------------------------------------------------------------- SDF samples

@@ -206,6 +206,9 @@ def test_queries_in_space_order_answer_as_in_the_callers_order(watertight_mug):
     np.testing.assert_array_equal(md.approx_unsigned(pts[perm], 0.05),
                                   md.approx_unsigned(pts, 0.05)[perm])
     np.testing.assert_array_equal(md.nearest_face(pts[perm]), md.nearest_face(pts)[perm])
+    # queried as given (coherent=True, the grid nodes' raster order): the same answers
+    np.testing.assert_array_equal(md.approx_unsigned(pts, 0.05, coherent=True),
+                                  md.approx_unsigned(pts, 0.05))
     # and a small batch (below SORT_MIN, not sorted) agrees with the big one
     np.testing.assert_array_equal(md.signed(pts[:100]), s[:100])
 

@@ -267,8 +267,11 @@ class MeshDistance:
         d = np.sqrt(np.maximum(np.asarray(d2, dtype=np.float64), 0.0))
         return np.where(d <= max_distance, d, np.inf)
 
-    def _sorted_query(self, points, max_distance, what: str) -> np.ndarray:
+    def _sorted_query(self, points, max_distance, what: str, coherent: bool = False
+                      ) -> np.ndarray:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if coherent:  # already in a walkable order: sorting would cost more than it saves
+            return self._query(p, max_distance, what)
         md = np.broadcast_to(np.asarray(max_distance, dtype=np.float64), (len(p),))
         return in_space_order(lambda q, r: self._query(q, r, what), p, md)
 
@@ -278,11 +281,14 @@ class MeshDistance:
         max_distance (only the fcpw backend prunes; igl answers every query)."""
         return self._sorted_query(points, max_distance, "face")
 
-    def approx_unsigned(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
-                        ) -> np.ndarray:
+    def approx_unsigned(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf,
+                        *, coherent: bool = False) -> np.ndarray:
         """(N,) float64 distance to the nearest triangle as the BVH computes it (float32 with
-        fcpw: error up to about 1e-4 on slivers; exact with igl); inf beyond max_distance."""
-        return self._sorted_query(points, max_distance, "distance")
+        fcpw: error up to about 1e-4 on slivers; exact with igl); inf beyond max_distance.
+        coherent: the points already come in a spatially coherent order (grid nodes in
+        raster order, which fcpw walks as fast as Morton order) and are queried as given;
+        each answer is its own, so the values are the same either way."""
+        return self._sorted_query(points, max_distance, "distance", coherent)
 
     def closest(self, points: np.ndarray, max_distance: float | np.ndarray = np.inf
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -35,9 +35,17 @@ FIDELITY_DISTANCE = 0.01
 
 
 def _compact(vertices, faces):
-    """Drop unreferenced vertices; faces reindexed."""
-    used, inverse = np.unique(np.asarray(faces).reshape(-1), return_inverse=True)
-    return np.asarray(vertices)[used], inverse.reshape(-1, 3)
+    """Drop unreferenced vertices; faces reindexed (int64), the kept vertices in their order.
+    O(V + F): a mask and a running count, not a sort (marching cubes references every
+    vertex, and then the arrays come back as they are)."""
+    v = np.asarray(vertices)
+    f = np.asarray(faces).reshape(-1, 3).astype(np.int64, copy=False)
+    used = np.zeros(len(v), dtype=bool)
+    used[f.reshape(-1)] = True
+    if used.all():
+        return v, f
+    new_index = np.cumsum(used) - 1
+    return v[used], new_index[f]
 
 
 class _StepTimer:

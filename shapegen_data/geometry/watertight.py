@@ -89,6 +89,27 @@ def _dilate_box(mask: np.ndarray, m: int) -> np.ndarray:
     return out
 
 
+def outside_neighbours(inside: np.ndarray, cand: np.ndarray, inside_idx: np.ndarray
+                       ) -> np.ndarray:
+    """The 6-neighbours of the ``inside`` nodes that are not in ``cand`` (boolean volumes of
+    one shape; inside_idx: np.flatnonzero(inside)) -> boolean volume: what
+    ``binary_dilation(inside) & ~cand`` gives, from the inside nodes' flat indices instead of
+    a pass over the whole box (the offset surface's box keeps free layers all round its
+    band); an inside node on the box's faces falls back to the dilation."""
+    shape = inside.shape
+    ijk = np.unravel_index(inside_idx, shape)
+    if len(inside_idx) == 0 or not all(int(c.min()) > 0 and int(c.max()) < n - 1
+                                       for c, n in zip(ijk, shape)):
+        ring = ndi.binary_dilation(inside, structure=ndi.generate_binary_structure(3, 1))
+        return ring & ~cand
+    ring = np.zeros(shape, dtype=bool)
+    ring_flat, cand_flat = ring.reshape(-1), np.ascontiguousarray(cand).reshape(-1)
+    for step in (shape[1] * shape[2], shape[2], 1):
+        for nb in (inside_idx - step, inside_idx + step):
+            ring_flat[nb[~cand_flat[nb]]] = True
+    return ring
+
+
 def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resolution: int,
                    *, stats: dict | None = None, distance: MeshDistance | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
@@ -136,9 +157,10 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
 
     def evaluate(mask, radius):
         # The BVH's distance (float32 with fcpw, error ~1e-5) is ample for the level set.
+        # The nodes come in raster order, which the BVH walks as fast as a Morton sort.
         idx = np.flatnonzero(mask)
         ijk = np.stack(np.unravel_index(idx, shape), axis=1)
-        return idx, dist.approx_unsigned(origin + (ijk + lo) * h, radius)
+        return idx, dist.approx_unsigned(origin + (ijk + lo) * h, radius, coherent=True)
 
     # Distances up to offset + h: the inside nodes and the outside ends of their crossing
     # edges (6-neighbours, within offset + h of the surface) get exact values in one pass.
@@ -150,8 +172,9 @@ def offset_surface(vertices: np.ndarray, faces: np.ndarray, offset: float, resol
     if not inside.any():
         raise WatertightError(f"no grid node within {offset:g} of the surface")
     # 3. Crossing-edge ends outside the candidate box (rare: the box holds most of them).
-    ring = ndi.binary_dilation(inside, structure=ndi.generate_binary_structure(3, 1))
-    ring &= ~cand
+    #    Every inside node is a candidate (the rest of udf is inf): its flat indices are
+    #    those of idx_a where inside.
+    ring = outside_neighbours(inside, cand, idx_a[inside.reshape(-1)[idx_a]])
     idx_b, d_b = evaluate(ring, radius)
     udf.flat[idx_b] = d_b
     n_eval = len(idx_a) + len(idx_b)
@@ -216,4 +239,5 @@ def alpha_wrap(vertices: np.ndarray, faces: np.ndarray, offset: float, resolutio
 
 
 __all__ = ["GRID_HALF", "WatertightError", "grid_spacing", "effective_offset",
-           "surface_lattice", "offset_surface", "merge_by_position", "alpha_wrap"]
+           "surface_lattice", "outside_neighbours", "offset_surface", "merge_by_position",
+           "alpha_wrap"]
